@@ -1,0 +1,76 @@
+"""Command line: ``pulley-verify COMMAND ...`` (also ``python -m pulley_verify``).
+
+Exit status: 0 success, 1 a check failed, 2 bad input (one line naming the file, key and value; no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pulley_verify.errors import ConfigError
+
+#: Largest relative error per block of xdot that `check-model` accepts between two implementations.
+MODEL_TOLERANCE = 1e-9
+
+
+def _cmd_check_model(args: argparse.Namespace) -> int:
+    from pulley_verify.consistency import PAIRS, check_model
+    from pulley_verify.io import write_json
+    from pulley_verify.params import load_params
+    from pulley_verify.state import STATE_BLOCKS
+
+    if args.n < 1:
+        raise ConfigError("must be >= 1", key="--n", value=args.n)
+    params = load_params(args.params)
+    report = check_model(params, n=args.n, seed=args.seed)
+    blocks = [*STATE_BLOCKS, "overall"]
+    print(f"model consistency at {report.n} random states (seed {report.seed}), parameters {params.source}")
+    print("max abs / rel error of xdot per block")
+    print(f"{'pair':28s}" + "".join(f"{b:>18s}" for b in blocks))
+    for first, second in PAIRS:
+        row = report.errors[f"{first}_vs_{second}"]
+        print(f"{first + ' vs ' + second:28s}" + "".join(
+            f"{row[b]['max_abs_err']:9.1e}/{row[b]['max_rel_err']:8.1e}" for b in blocks))
+    print("time per xdot evaluation: " + ", ".join(
+        f"{name} {seconds * 1e6:.1f} us" for name, seconds in report.seconds_per_eval.items()))
+    print("rotor terms the paper drops (median / max, N m; median ratio):")
+    for name, size in report.rotor_terms.items():
+        print(f"  {name:22s} {size['median_Nm']:.2e} / {size['max_Nm']:.2e}  ({size['median_ratio']:.1e})")
+    worst = report.max_rel_err()
+    passed = worst < MODEL_TOLERANCE
+    print(f"largest relative error {worst:.2e}: {'PASS' if passed else 'FAIL'} (tolerance {MODEL_TOLERANCE:g})")
+    if args.json:
+        write_json(args.json, {**report.to_dict(), "tolerance": MODEL_TOLERANCE, "passed": passed,
+                               "params": params.to_dict()})
+    return 0 if passed else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    check = sub.add_parser("check-model", help="closed form vs Drake vs Pinocchio at random states")
+    check.add_argument("--n", type=int, default=1000, help="number of random states (default 1000)")
+    check.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    check.add_argument("--json", type=Path, help="write the errors and timings as JSON here")
+    check.add_argument("--params", type=Path, help="parameter TOML (default: the packaged models/default.toml)")
+    check.set_defaults(run=_cmd_check_model)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except ConfigError as exc:
+        print(f"pulley-verify: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pulley-verify: interrupted; completed outputs are intact", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

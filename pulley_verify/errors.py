@@ -1,0 +1,26 @@
+"""Error types that carry the file, key and value a user got wrong."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, malformed or out of range.
+
+    The message is one line: ``FILE: KEY = VALUE: what is wrong``, so the CLI can print it as is.
+    """
+
+    def __init__(self, reason: str, *, file: str | Path | None = None, key: str | None = None,
+                 value: object = None) -> None:
+        self.file = None if file is None else str(file)
+        self.key = key
+        self.value = value
+        self.reason = reason
+        parts = []
+        if self.file is not None:
+            parts.append(self.file)
+        if key is not None:
+            parts.append(f"{key} = {value!r}" if value is not None else key)
+        parts.append(reason)
+        super().__init__(": ".join(parts))
