@@ -51,8 +51,12 @@ def euler_rate_matrix_sym(phi_theta_psi):
     return ca.vertcat(ca.horzcat(1, sf * tt, cf * tt), ca.horzcat(0, cf, -sf), ca.horzcat(0, sf / ct, cf / ct))
 
 
-def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float]):
-    """Symbolic (xdot, tension) of the closed-form model; ``sign[term]`` scales each optional term (1, 0 or -1)."""
+def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False):
+    """Symbolic (xdot, tension) of the closed-form model; ``sign[term]`` scales each optional term (1, 0 or -1).
+
+    ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
+    alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
+    """
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
@@ -76,7 +80,7 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float]):
     b_top = (ca.dot(p, thrust_w) - centripetal) * p
     b_bottom = tau
     schur = i_p / r + coupling * m_q * ca.dot(p, p) / m_total
-    length_ddot = (b_bottom - coupling * ca.dot(p, b_top) / m_total) / schur
+    length_ddot = 0.0 * schur if locked_pulley else (b_bottom - coupling * ca.dot(p, b_top) / m_total) / schur
     load_acc_plus_g = (b_top + m_q * p * length_ddot) / m_total
     xdot = ca.vertcat(
         v_l, p_dot, euler_rate_matrix_sym(phi) @ omega_b, load_acc_plus_g - g * ca.DM(S.E3), omega_dot, omega_b_dot,
@@ -86,21 +90,23 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float]):
     return xdot, tension
 
 
-def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = ()) -> ca.Function:
+def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
+                   locked_pulley: bool = False) -> ca.Function:
     """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of equations (1)-(6).
 
     ``omit`` and ``flip`` name entries of `MODEL_TERMS` to drop or negate (ablations); the default is the paper's model.
+    ``locked_pulley`` holds L fixed (see `_accelerations`).
     """
     sign = _term_signs(omit, flip)
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
-    xdot, _ = _accelerations(x, u, params, sign)
+    xdot, _ = _accelerations(x, u, params, sign, locked_pulley)
     return ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
 
 
-def build_tension(params: PhysicalParams) -> ca.Function:
+def build_tension(params: PhysicalParams, locked_pulley: bool = False) -> ca.Function:
     """CasADi Function ``tension(x, u) -> T`` (N): the cable tension implied by (6), T = -m_L p.(v_L' + g e3)."""
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
-    _, tension = _accelerations(x, u, params, _term_signs((), ()))
+    _, tension = _accelerations(x, u, params, _term_signs((), ()), locked_pulley)
     return ca.Function("tension", [x, u], [tension], ["x", "u"], ["T"])
 
 
@@ -116,10 +122,12 @@ def _term_signs(omit: Iterable[str], flip: Iterable[str]) -> dict[str, float]:
 class ClosedFormModel:
     """The closed-form model of one parameter set: CasADi functions built once, numpy evaluation on top."""
 
-    def __init__(self, params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = ()) -> None:
+    def __init__(self, params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
+                 locked_pulley: bool = False) -> None:
         self.params = params
-        self.f = build_dynamics(params, omit=omit, flip=flip)
-        self.tension_function = build_tension(params)
+        self.locked_pulley = locked_pulley
+        self.f = build_dynamics(params, omit=omit, flip=flip, locked_pulley=locked_pulley)
+        self.tension_function = build_tension(params, locked_pulley)
 
     def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """State derivative (20,) at one state (20,) and input (5,)."""
@@ -161,3 +169,17 @@ def paper_hover_input(params: PhysicalParams) -> np.ndarray:
     u[S.THRUST] = params.m_total * params.g
     u[S.TAU] = -params.m_L * params.g * params.r
     return u
+
+
+def rk4_step_function(f: ca.Function, dt: float, steps: int = 1, name: str = "F") -> ca.Function:
+    """``F(x, u) -> x_next``: ``steps`` classic RK4 steps of ``f`` over ``dt`` (s) with u held constant."""
+    x, u = ca.SX.sym("x", f.size1_in(0)), ca.SX.sym("u", f.size1_in(1))
+    h = dt / steps
+    x_next = x
+    for _ in range(steps):
+        k1 = f(x_next, u)
+        k2 = f(x_next + h / 2 * k1, u)
+        k3 = f(x_next + h / 2 * k2, u)
+        k4 = f(x_next + h * k3, u)
+        x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function(name, [x, u], [x_next], ["x", "u"], ["x_next"])

@@ -1,0 +1,176 @@
+"""Closed-loop MPC: a solver (RTI or full SQP) flying a plant, recorded into a `Trajectory`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from pulley_verify import state as S
+from pulley_verify.geometry import BODIES, clearances
+from pulley_verify.io import read_npz, write_json, write_npz, write_text
+from pulley_verify.ocp.solver import SOLVERS, StepStats
+from pulley_verify.params import PhysicalParams, load_params
+from pulley_verify.plant import ClosedFormPlant
+from pulley_verify.scenario import Scenario
+
+
+@dataclass
+class Trajectory:
+    """A closed-loop run. ``u[k]`` is held on ``[t[k], t[k+1])``; fine plant samples in ``t_fine``, ``x_fine``."""
+
+    t: np.ndarray  #: (T,) s
+    x: np.ndarray  #: (T, 20)
+    u: np.ndarray  #: (T - 1, 5)
+    t_fine: np.ndarray  #: (F,) s, the plant's integration grid
+    x_fine: np.ndarray  #: (F, 20)
+    solve_time: np.ndarray  #: (T - 1,) s per MPC step
+    linearize_time: np.ndarray
+    assemble_time: np.ndarray
+    qp_time: np.ndarray
+    qp_iterations: np.ndarray  #: (T - 1,) Clarabel iterations per step (summed over SQP iterations)
+    sqp_iterations: np.ndarray
+    qp_solved: np.ndarray  #: (T - 1,) bool
+    fault: np.ndarray  #: (T - 1,) bool: the step fell back on the shifted previous solution
+    predicted_x: np.ndarray  #: (T - 1, N + 1, 20) the horizon planned at each step
+    status: str = "completed"
+    fault_messages: list[str] = field(default_factory=list)
+
+    def save(self, path: str | Path) -> Path:
+        arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if isinstance(getattr(self, f.name), np.ndarray)}
+        arrays["status"] = np.array(self.status)
+        arrays["fault_messages"] = np.array(self.fault_messages if self.fault_messages else [""])
+        return write_npz(path, **arrays)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Trajectory:
+        data = read_npz(path)
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {k: v for k, v in data.items() if k in names and k not in ("status", "fault_messages")}
+        messages = [str(m) for m in data.get("fault_messages", np.array([""])) if str(m)]
+        return cls(**kwargs, status=str(data.get("status", "completed")), fault_messages=messages)
+
+
+def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", progress: bool = False,
+            plant=None, solver_object=None) -> Trajectory:
+    """Fly ``scenario`` in closed loop with the named solver; the plant defaults to the closed-form model."""
+    h = scenario.horizon
+    plant = plant or ClosedFormPlant(params, h.dt, scenario.plant.step, locked_pulley=scenario.plant.lock_pulley)
+    mpc = solver_object or SOLVERS[solver](params, scenario)
+    steps = int(round(scenario.duration / h.dt))
+    x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
+    stats_list: list[StepStats] = []
+    predicted = []
+    consecutive, status, messages = 0, "completed", []
+    bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
+    try:
+        for k in range(steps):
+            t = k * h.dt
+            u, stats = mpc.step(x, t)
+            stats_list.append(stats)
+            sol = getattr(mpc, "solution", None)
+            predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
+            if stats.fault:
+                consecutive += 1
+                messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")
+            else:
+                consecutive = 0
+            fine = plant.advance(x, u)
+            x = plant.renormalize(fine[-1])
+            fine_t.append(t + plant.step * np.arange(1, plant.substeps + 1))
+            fine_x.append(fine)
+            ts.append(t + h.dt)
+            xs.append(x)
+            us.append(u)
+            bar.update(1)
+            if not np.all(np.isfinite(x)):
+                status = "diverged: the plant state is not finite"
+                break
+            if consecutive >= scenario.solver.max_consecutive_faults:
+                status = f"stopped: {consecutive} consecutive solver faults"
+                break
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        bar.close()
+    n = len(us)
+
+    def col(name):
+        return np.array([getattr(s, name) for s in stats_list[:n]], dtype=float)
+
+    return Trajectory(
+        t=np.array(ts[:n + 1]), x=np.array(xs[:n + 1]), u=np.array(us).reshape(n, S.NU),
+        t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
+        solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
+        qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
+        qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
+        fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
+        predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)
+
+
+def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
+    """The run's summary: goal reached, final error, clearances, ranges, solve times, faults."""
+    goal = scenario.goal_load_position
+    final_error = float(np.linalg.norm(traj.x[-1, S.X_L] - goal))
+    clear = clearances(traj.x_fine, list(scenario.tunnels), params, traj.t_fine)
+    per_body = {name: float(np.min(clear[name])) if np.isfinite(np.min(clear[name])) else None for name in BODIES}
+    finite = [v for v in per_body.values() if v is not None]
+    min_clearance = min(finite) if finite else None
+    reached = bool(final_error <= scenario.solver.goal_tolerance and traj.status == "completed")
+    u = traj.u
+    tilt = S.tilt_angle(traj.x_fine)
+    solve_ms = traj.solve_time * 1e3
+    return {
+        "scenario": scenario.name,
+        "status": traj.status,
+        "reached": reached,
+        "final_error_m": final_error,
+        "collision_free": bool(min_clearance is None or min_clearance > 0.0),
+        "min_clearance_m": min_clearance,
+        "min_clearance_per_body_m": per_body,
+        "cable_length_range_m": [float(traj.x_fine[:, S.L].min()), float(traj.x_fine[:, S.L].max())],
+        "max_tilt_rad": float(tilt.max()),
+        "input_ranges": {name: [float(u[:, i].min()), float(u[:, i].max())] if len(u) else [None, None]
+                         for i, name in enumerate(("f", "M_x", "M_y", "M_z", "tau"))},
+        "inputs_within_bounds": _inputs_within_bounds(u, scenario),
+        "solve_time_ms": {"mean": float(solve_ms.mean()) if len(solve_ms) else None,
+                          "median": float(np.median(solve_ms)) if len(solve_ms) else None,
+                          "max": float(solve_ms.max()) if len(solve_ms) else None},
+        "faults": int(traj.fault.sum()),
+        "fault_messages": traj.fault_messages[:20],
+        "steps": len(u),
+        "horizon": {"N": scenario.horizon.N, "dt": scenario.horizon.dt},
+    }
+
+
+def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) -> bool:
+    b = scenario.bounds
+    if not len(u):
+        return True
+    return bool(np.all(u[:, S.THRUST] >= b.thrust[0] - tol) and np.all(u[:, S.THRUST] <= b.thrust[1] + tol)
+                and np.all(np.abs(u[:, S.MOMENT]) <= b.moment + tol)
+                and np.all(np.abs(u[:, S.TAU]) <= b.pulley_torque + tol))
+
+
+def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalParams | None = None, *,
+         solver: str = "rti", progress: bool = False) -> tuple[Trajectory, dict]:
+    """Closed-loop run of ``scenario``; with ``out`` writes trajectory.npz, summary.json and scenario.toml there."""
+    params = params or load_params()
+    traj = run_mpc(params, scenario, solver=solver, progress=progress)
+    summary = summarize(traj, params, scenario)
+    if out is not None:
+        out = Path(out)
+        write_text(out / "scenario.toml", scenario.to_toml())
+        traj.save(out / "trajectory.npz")
+        write_json(out / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
+    return traj, summary
+
+
+def load_summary(directory: str | Path) -> dict:
+    return json.loads((Path(directory) / "summary.json").read_text(encoding="utf-8"))

@@ -1,0 +1,189 @@
+"""Direct multiple shooting of the OCP (17)-(20): RK4 intervals, J1 + J2 as least-squares residuals, bounds.
+
+Every function is built once per (parameters, scenario structure) and evaluated for all shooting intervals at once
+(`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
+moving tunnel needs no rebuild.
+
+Stage residual r_k (37): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1), Ldot (1),
+u - u_des (5), sqrt(Q2) Lambda (11), mid-height pull (1)], each scaled by the square root of its weight, so that
+J1 + J2 = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2 and the Gauss-Newton Hessian J^T J is exact for the quadratic part of J1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from pulley_verify import obstacles as ob
+from pulley_verify import state as S
+from pulley_verify.dynamics import build_dynamics, hover_input, paper_hover_input, rk4_step_function
+from pulley_verify.params import PhysicalParams
+from pulley_verify.scenario import Scenario
+
+NR_STATE = 20  #: residual entries on the state (the terminal residual has these only)
+NR = NR_STATE + S.NU + ob.CABLE_POINTS + 1  #: stage residual size
+
+
+@dataclass(frozen=True)
+class BoundsVectors:
+    """Lower and upper bounds of the inputs (5) and the bounded state components at nodes 1..N."""
+
+    u_low: np.ndarray
+    u_high: np.ndarray
+    x_index: np.ndarray  #: indices of the bounded state components: L, roll, pitch
+    x_low: np.ndarray
+    x_high: np.ndarray
+
+
+class Transcription:
+    """The NLP of one scenario: dynamics, residuals, windows, bounds and parameters, as built CasADi functions."""
+
+    def __init__(self, params: PhysicalParams, scenario: Scenario) -> None:
+        self.params, self.scenario = params, scenario
+        h = scenario.horizon
+        self.N, self.dt = h.N, h.dt
+        self.n_tunnels = len(scenario.tunnels)
+        self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS
+        self.extended = scenario.cost.mode == "extended"
+        locked = scenario.plant.lock_pulley
+        self.f = build_dynamics(params, locked_pulley=locked)
+        self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
+        self._build()
+        self.bounds = self._bounds()
+
+    # --- parameters --------------------------------------------------------------------------------------------
+    def x_des(self) -> np.ndarray:
+        return S.hanging_state(self.scenario.goal_load_position, self.scenario.goal_cable_length)
+
+    def u_des(self) -> np.ndarray:
+        return hover_input(self.params) if self.extended else paper_hover_input(self.params)
+
+    def node_parameters(self, t: float) -> np.ndarray:
+        """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s)."""
+        head = np.concatenate([self.x_des(), self.u_des()])
+        out = np.empty((self.n_p, self.N + 1))
+        out[:S.NX + S.NU] = head[:, None]
+        if self.n_tunnels:
+            moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in self.scenario.tunnels)
+            if moving:
+                for k in range(self.N + 1):
+                    out[S.NX + S.NU:, k] = ob.tunnel_parameters(self.scenario, self.params, t + k * self.dt)
+            else:
+                out[S.NX + S.NU:] = ob.tunnel_parameters(self.scenario, self.params, 0.0)[:, None]
+        return out
+
+    # --- symbolic functions ------------------------------------------------------------------------------------
+    def _tunnels(self, p):
+        base = S.NX + S.NU
+        return [p[base + j * ob.TUNNEL_PARAMS: base + (j + 1) * ob.TUNNEL_PARAMS] for j in range(self.n_tunnels)]
+
+    def _state_residual(self, x, p, w):
+        sc, wt = self.scenario, self.scenario.weights
+        x_des = p[:S.NX]
+        tunnels = self._tunnels(p)
+        e_pos = x[S.X_L] - x_des[S.X_L]
+        if self.extended:
+            rho = ca.dot(e_pos, e_pos)
+            delta = sc.cost.huber_delta
+            e_pos = e_pos * ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + rho / delta**2)))
+        length_ref = x_des[S.L]
+        for j, tunnel in enumerate(tunnels):
+            length_ref = length_ref + w[j] * (tunnel[ob.L_SHORT] - x_des[S.L])
+        blocks = [
+            np.sqrt(wt.load_position) * e_pos,
+            np.sqrt(wt.cable_direction) * (x[S.P] - x_des[S.P]),
+            np.sqrt(wt.attitude) * (x[S.PHI] - x_des[S.PHI]),
+            np.sqrt(wt.load_velocity) * x[S.V_L],
+            np.sqrt(wt.cable_rate) * x[S.OMEGA],
+            np.sqrt(wt.body_rate) * x[S.OMEGA_B],
+            np.sqrt(wt.cable_length) * (x[S.L] - length_ref),
+            np.sqrt(wt.cable_length_rate) * x[S.LDOT],
+        ]
+        return ca.vertcat(*blocks)
+
+    def _stage_residual(self, x, u, p, w):
+        sc, wt = self.scenario, self.scenario.weights
+        u_des = p[S.NX:S.NX + S.NU]
+        input_weights = np.sqrt([wt.thrust, wt.moment, wt.moment, wt.moment, wt.pulley_torque])
+        tunnels = self._tunnels(p)
+        potential = (ob.potential_vector_sym(x, tunnels, sc.potential.alpha, sc.potential.beta) if tunnels
+                     else ca.SX.zeros(ob.CABLE_POINTS))
+        mid = ca.SX(0)
+        if self.extended:
+            mid_z = x[S.X_L][2] - 0.5 * x[S.L] * x[S.P][2]
+            for j, tunnel in enumerate(tunnels):
+                mid = mid + w[j] * (mid_z - 0.5 * (tunnel[ob.Z1] + tunnel[ob.Z2]))
+        return ca.vertcat(self._state_residual(x, p, w), input_weights * (u - u_des),
+                          np.sqrt(wt.obstacle) * potential, np.sqrt(wt.tunnel_mid_height) * mid)
+
+    def _build(self) -> None:
+        N, nt = self.N, max(self.n_tunnels, 1)
+        sc = self.scenario
+        x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
+        p, w = ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt)
+        x_next = self.F(x, u)
+        self.dynamics_linearization = ca.Function(
+            "dynamics_linearization", [x, u], [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, u)],
+            ["x", "u"], ["x_next", "A", "B"]).map(N)
+        r = self._stage_residual(x, u, p, w)
+        self.stage = ca.Function("stage_residual", [x, u, p, w], [r], ["x", "u", "p", "w"], ["r"])
+        self.stage_linearization = ca.Function(
+            "stage_linearization", [x, u, p, w], [r, ca.jacobian(r, x), ca.jacobian(r, u)],
+            ["x", "u", "p", "w"], ["r", "Jx", "Ju"]).map(N)
+        r_terminal = np.sqrt(sc.weights.terminal_factor) * self._state_residual(x, p, w)
+        self.terminal = ca.Function("terminal_residual", [x, p, w], [r_terminal], ["x", "p", "w"], ["r"])
+        self.terminal_linearization = ca.Function(
+            "terminal_linearization", [x, p, w], [r_terminal, ca.jacobian(r_terminal, x)], ["x", "p", "w"],
+            ["r", "Jx"])
+        windows = [ob.window_sym(x[S.X_L], t, sc.cost.window_softness, sc.cost.window_lateral_margin,
+                                 sc.cost.window_lag) for t in self._tunnels(p)] if self.extended else []
+        while len(windows) < nt:
+            windows.append(ca.SX(0))
+        self.window = ca.Function("window", [x, p], [ca.vertcat(*windows)], ["x", "p"], ["w"]).map(N + 1)
+        self.shoot = self.F.map(N)
+        self.stage_map = self.stage.map(N)
+
+    # --- numeric evaluation ------------------------------------------------------------------------------------
+    def windows(self, xs: np.ndarray, ps: np.ndarray) -> np.ndarray:
+        """Window values (n_windows, N + 1) at the node states ``xs`` (N + 1, 20), frozen for the Jacobians."""
+        return np.asarray(self.window(xs.T, ps))
+
+    def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> dict[str, np.ndarray]:
+        """All intervals at once: x_next, A, B (dynamics) and r, Jx, Ju (stage), r_N, Jx_N (terminal)."""
+        N, nx, nu = self.N, S.NX, S.NU
+        x_next, a, b = self.dynamics_linearization(xs[:N].T, us.T)
+        r, jx, ju = self.stage_linearization(xs[:N].T, us.T, ps[:, :N], ws[:, :N])
+        r_n, jx_n = self.terminal_linearization(xs[N], ps[:, N], ws[:, N])
+        return {
+            "x_next": np.asarray(x_next).T,
+            "A": np.asarray(a).reshape(nx, N, nx).transpose(1, 0, 2),
+            "B": np.asarray(b).reshape(nx, N, nu).transpose(1, 0, 2),
+            "r": np.asarray(r).T,
+            "Jx": np.asarray(jx).reshape(NR, N, nx).transpose(1, 0, 2),
+            "Ju": np.asarray(ju).reshape(NR, N, nu).transpose(1, 0, 2),
+            "r_N": np.asarray(r_n).ravel(),
+            "Jx_N": np.asarray(jx_n),
+        }
+
+    def cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> float:
+        """J1 + J2 = sum 1/2 |r_k|^2 + 1/2 |r_N|^2 (with the windows ``ws`` frozen)."""
+        r = np.asarray(self.stage_map(xs[:self.N].T, us.T, ps[:, :self.N], ws[:, :self.N]))
+        r_n = np.asarray(self.terminal(xs[self.N], ps[:, self.N], ws[:, self.N])).ravel()
+        return 0.5 * float(np.sum(r * r) + r_n @ r_n)
+
+    def defects(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """Shooting gaps F(x_k, u_k) - x_{k+1} (N, 20)."""
+        return np.asarray(self.shoot(xs[:self.N].T, us.T)).T - xs[1:]
+
+    def _bounds(self) -> BoundsVectors:
+        b = self.scenario.bounds
+        u_low = np.array([b.thrust[0], -b.moment, -b.moment, -b.moment, -b.pulley_torque])
+        u_high = np.array([b.thrust[1], b.moment, b.moment, b.moment, b.pulley_torque])
+        tight = b.cable_length_tightening
+        length_low, length_high = b.cable_length[0] + tight, b.cable_length[1] - tight
+        x_index = np.array([S.L, S.PHI.start, S.PHI.start + 1])
+        x_low = np.array([length_low, -b.tilt, -b.tilt])
+        x_high = np.array([length_high, b.tilt, b.tilt])
+        return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)

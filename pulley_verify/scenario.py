@@ -1,0 +1,295 @@
+"""Problem definitions (``ocp/*.toml``): validated, frozen, with every default from ``ocp/defaults.toml``."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pulley_verify.config import Table, read_toml
+from pulley_verify.errors import ConfigError
+from pulley_verify.resources import data_dir
+
+DEFAULTS_FILE = "defaults.toml"
+
+
+@dataclass(frozen=True, eq=False)
+class Tunnel:
+    """Two horizontal plates (paper Fig. 2): x and y extents, plate heights (m); an optional velocity (m/s)."""
+
+    x: tuple[float, float]
+    y: tuple[float, float]
+    z: tuple[float, float]  #: heights of the lower and the upper plate
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def gap(self) -> float:
+        return self.z[1] - self.z[0]
+
+    @property
+    def length(self) -> float:
+        return self.x[1] - self.x[0]
+
+    def at(self, t: float) -> Tunnel:
+        """The tunnel moved to time ``t`` (s)."""
+        dx, dy, dz = (v * t for v in self.velocity)
+        return dataclasses.replace(self, x=(self.x[0] + dx, self.x[1] + dx), y=(self.y[0] + dy, self.y[1] + dy),
+                                   z=(self.z[0] + dz, self.z[1] + dz))
+
+
+@dataclass(frozen=True)
+class Horizon:
+    N: int  #: shooting intervals
+    dt: float  #: s per interval
+    rk4_steps: int  #: RK4 steps per interval
+
+
+@dataclass(frozen=True)
+class CostSettings:
+    mode: str  #: "extended" or "strict"
+    huber_delta: float
+    window_softness: float
+    window_lead: float
+    window_lead_per_length: float
+    window_lag: float
+    window_lateral_margin: float
+    clearance_margin: float
+    potential_at_margin: float
+
+
+@dataclass(frozen=True)
+class Weights:
+    load_position: float
+    cable_direction: float
+    attitude: float
+    load_velocity: float
+    cable_rate: float
+    body_rate: float
+    cable_length: float
+    cable_length_rate: float
+    thrust: float
+    moment: float
+    pulley_torque: float
+    terminal_factor: float
+    obstacle: float
+    tunnel_mid_height: float
+
+
+@dataclass(frozen=True)
+class Potential:
+    alpha: int
+    beta: float
+    gamma: float
+
+
+@dataclass(frozen=True)
+class Bounds:
+    cable_length: tuple[float, float]
+    cable_length_tightening: float
+    thrust: tuple[float, float]
+    moment: float
+    pulley_torque: float
+    tilt: float
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    model: str
+    step: float
+    lock_pulley: bool
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    max_consecutive_faults: int
+    qp_tolerance: float
+    qp_max_iter: int
+    goal_tolerance: float
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """One closed-loop problem: start, goal, obstacles, horizon, weights, bounds, plant and solver settings."""
+
+    name: str
+    duration: float  #: s of closed-loop simulation
+    start_load_position: np.ndarray  #: m
+    start_cable_length: float  #: m
+    goal_load_position: np.ndarray  #: m
+    goal_cable_length: float  #: m
+    tunnels: tuple[Tunnel, ...]
+    horizon: Horizon
+    cost: CostSettings
+    weights: Weights
+    potential: Potential
+    bounds: Bounds
+    plant: PlantSettings
+    solver: SolverSettings
+    source: str = "<python>"
+
+    def replace(self, **changes) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+    def with_horizon(self, N: int | None = None, dt: float | None = None) -> Scenario:
+        """A copy with another horizon (as `bench --N --dt`)."""
+        return self.replace(horizon=dataclasses.replace(self.horizon, N=N or self.horizon.N,
+                                                        dt=dt or self.horizon.dt))
+
+    def to_toml(self) -> str:
+        """The scenario with every default filled in, as TOML text (a run directory's ``scenario.toml``)."""
+        return _to_toml(self.to_dict())
+
+    def to_dict(self) -> dict[str, Any]:
+        sections = {}
+        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver"):
+            sections[name] = dataclasses.asdict(getattr(self, name))
+        return {
+            "duration": self.duration,
+            "start": {"load_position": self.start_load_position.tolist(), "cable_length": self.start_cable_length},
+            "goal": {"load_position": self.goal_load_position.tolist(), "cable_length": self.goal_cable_length},
+            "tunnels": [{"x": list(t.x), "y": list(t.y), "z": list(t.z), "velocity": list(t.velocity)}
+                        for t in self.tunnels],
+            **sections,
+        }
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)
+
+
+def _to_toml(data: dict[str, Any]) -> str:
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)
+             or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines += ["", f"[{key}]"] + [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            for item in value:
+                lines += ["", f"[[{key}]]"] + [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _interval(table: Table, name: str, default=None, *, positive: bool = False) -> tuple[float, float]:
+    values = table.vector(name, 2, default=default, positive=positive)
+    if not values[0] < values[1]:
+        raise table.error(name, "must be an increasing interval [low, high]", values.tolist())
+    return float(values[0]), float(values[1])
+
+
+def _merge(defaults: dict, overrides: dict, file, prefix: str = "") -> dict:
+    out = dict(defaults)
+    for key, value in overrides.items():
+        if key in defaults and isinstance(defaults[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError("expected a table", file=file, key=prefix + key, value=value)
+            out[key] = _merge(defaults[key], value, file, prefix + key + ".")
+        else:
+            out[key] = value
+    return out
+
+
+def _section(root: Table, name: str, cls, reader) -> Any:
+    table = root.table(name)
+    values = {f.name: reader(table, f.name) for f in dataclasses.fields(cls)}
+    table.finish()
+    return cls(**values)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read, default-fill and validate a scenario TOML; `ConfigError` names the file, key and bad value."""
+    path = Path(path)
+    data = read_toml(path)
+    defaults = read_toml(data_dir("ocp") / DEFAULTS_FILE)
+    root = Table(_merge(defaults, data, path), file=path)
+    return _build(root, path)
+
+
+def _build(root: Table, path: Path) -> Scenario:
+    duration = root.number("duration", required=True, positive=True)
+    start, goal = root.table("start", required=True), root.table("goal", required=True)
+    start_position = start.vector("load_position", 3, required=True)
+    start_length = start.number("cable_length", required=True, positive=True)
+    goal_position = goal.vector("load_position", 3, required=True)
+    goal_length = goal.number("cable_length", required=True, positive=True)
+    tunnels = []
+    if not root.has("tunnels"):
+        raise ConfigError("required key is missing (use tunnels = [] for free flight)", file=path, key="tunnels")
+    for t in root.tables("tunnels"):
+        tunnels.append(Tunnel(x=_interval(t, "x"), y=_interval(t, "y"), z=_interval(t, "z"),
+                              velocity=tuple(t.vector("velocity", 3, default=(0.0, 0.0, 0.0)).tolist())))
+        t.finish()
+    horizon = root.table("horizon")
+    horizon_values = Horizon(N=horizon.integer("N", minimum=2, maximum=1000),
+                             dt=horizon.number("dt", positive=True, maximum=10.0),
+                             rk4_steps=horizon.integer("rk4_steps", minimum=1, maximum=100))
+    horizon.finish()
+
+    def number_reader(table: Table, name: str):
+        return table.number(name, nonnegative=True)
+
+    cost = root.table("cost")
+    cost_values = CostSettings(mode=cost.string("mode", choices=("extended", "strict")),
+                               **{f.name: cost.number(f.name, nonnegative=True)
+                                  for f in dataclasses.fields(CostSettings) if f.name != "mode"})
+    cost.finish()
+    if cost_values.huber_delta <= 0 or cost_values.window_softness <= 0:
+        raise ConfigError("must be > 0", file=path, key="cost.huber_delta / cost.window_softness",
+                          value=(cost_values.huber_delta, cost_values.window_softness))
+    weights = _section(root, "weights", Weights, number_reader)
+    potential = root.table("potential")
+    alpha = potential.integer("alpha", minimum=2, maximum=64)
+    if alpha % 2:
+        raise potential.error("alpha", "must be an even integer (an odd power is not a potential)", alpha)
+    potential_values = Potential(alpha=alpha, beta=potential.number("beta", positive=True),
+                                 gamma=potential.number("gamma", positive=True))
+    potential.finish()
+    bounds = root.table("bounds")
+    bounds_values = Bounds(cable_length=_interval(bounds, "cable_length", positive=True),
+                           cable_length_tightening=bounds.number("cable_length_tightening", nonnegative=True),
+                           thrust=_interval(bounds, "thrust"), moment=bounds.number("moment", positive=True),
+                           pulley_torque=bounds.number("pulley_torque", positive=True),
+                           tilt=bounds.number("tilt", positive=True, maximum=1.5))
+    bounds.finish()
+    if bounds_values.thrust[0] < 0:
+        raise ConfigError("the lower thrust bound must be >= 0 (rotors push)", file=path, key="bounds.thrust",
+                          value=list(bounds_values.thrust))
+    plant = root.table("plant")
+    plant_values = PlantSettings(model=plant.string("model", choices=("closed_form",)),
+                                 step=plant.number("step", positive=True, maximum=0.1),
+                                 lock_pulley=plant.boolean("lock_pulley", False))
+    plant.finish()
+    solver = root.table("solver")
+    solver_values = SolverSettings(max_consecutive_faults=solver.integer("max_consecutive_faults", minimum=1),
+                                   qp_tolerance=solver.number("qp_tolerance", positive=True),
+                                   qp_max_iter=solver.integer("qp_max_iter", minimum=1),
+                                   goal_tolerance=solver.number("goal_tolerance", positive=True))
+    solver.finish()
+    for table in (root, start, goal):
+        table.finish()
+    low, high = bounds_values.cable_length
+    for key, value in (("start.cable_length", start_length), ("goal.cable_length", goal_length)):
+        if not low <= value <= high:
+            raise ConfigError(f"outside the cable-length bounds [{low}, {high}]", file=path, key=key, value=value)
+    if plant_values.step > horizon_values.dt:
+        raise ConfigError(f"must not exceed horizon.dt = {horizon_values.dt}", file=path, key="plant.step",
+                          value=plant_values.step)
+    return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
+                    start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
+                    tunnels=tuple(tunnels), horizon=horizon_values, cost=cost_values, weights=weights,
+                    potential=potential_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
+                    source=str(path))
+
+
+def paper_scenarios() -> list[Path]:
+    """The scenario files of the paper's figures, ``ocp/fig4*.toml`` and ``ocp/fig5*.toml``, sorted."""
+    folder = data_dir("ocp")
+    return sorted([*folder.glob("fig4*.toml"), *folder.glob("fig5*.toml")])
