@@ -47,11 +47,27 @@ def tunnel_field_sym(point, tunnel, alpha: int, beta: float):
                              + plate_potential_sym(point, tunnel, tunnel[Z2], alpha, beta))
 
 
-def potential_vector_sym(x, tunnels: list, alpha: int, beta: float):
-    """Lambda(x) of (15): the field of all tunnels at the 11 cable points (11,)."""
+#: Points on the quadrotor's rotor-disc rim (body +-x, +-y at the disc radius) added to Lambda in "extended" mode.
+RIM_POINTS = 4
+
+
+def rim_points_sym(x, radius: float):
+    """The quadrotor's rim points x_Q +- radius R e_1, x_Q +- radius R e_2 (3 x 4, CasADi)."""
+    from pulley_verify.dynamics import rotation_zyx_sym
+
+    rotation = rotation_zyx_sym(x[S.PHI])
+    centre = x[S.X_L] - x[S.L] * x[S.P]
+    return ca.horzcat(*[centre + sign * radius * rotation[:, axis] for axis in (0, 1) for sign in (1.0, -1.0)])
+
+
+def potential_vector_sym(x, tunnels: list, alpha: int, beta: float, rim_radius: float | None = None):
+    """Lambda(x) of (15): the field of all tunnels at the 11 cable points, then (with ``rim_radius``) at the 4 rim
+    points of the quadrotor, whose tilted rotor disc the cable points do not see."""
     points = cable_points_sym(x)
+    if rim_radius is not None:
+        points = ca.horzcat(points, rim_points_sym(x, rim_radius))
     values = []
-    for i in range(CABLE_POINTS):
+    for i in range(points.shape[1]):
         values.append(sum((tunnel_field_sym(points[:, i], t, alpha, beta) for t in tunnels), ca.SX(0)))
     return ca.vertcat(*values)
 
@@ -108,3 +124,22 @@ def _one_tunnel(scenario: Scenario, params: PhysicalParams, tunnel: Tunnel) -> n
     free_each_end = max(0.5 * (tunnel.gap - length_short), 1e-3)
     values[GAMMA] = max(potential.gamma, cost.potential_at_margin / free_each_end**2)
     return values
+
+
+def crossing_penalty_sym(x, tunnel, alpha: int, beta: float, softness: float = 0.05):
+    """Smooth indicator (0..1, per plate: 2,) that the cable spans a plate's height inside the plate's soft footprint.
+
+    The point of the cable at the plate's height, c = x_L + s (x_Q - x_L) with s = (z_L - z_plate) / (z_L - z_Q),
+    exists when 0 < s < 1; the penalty is bump(s) times the footprint factors of (13) at c. It sees a plate that
+    falls between two of the 11 points of (15), which a thin plate and a long cable otherwise allow.
+    """
+    x_l, p, length = x[S.X_L], x[S.P], x[S.L]
+    rise = ca.fmax(-length * p[2], 1e-3)  # z_Q - z_L (> 0 when the quadrotor is above the load)
+    out = []
+    for z_plate in (tunnel[Z1], tunnel[Z2]):
+        s = (z_plate - x_l[2]) / rise
+        point = x_l - s * length * p
+        bump = _logistic(s / softness) * _logistic((1.0 - s) / softness)
+        out.append(tunnel[ACTIVE] * bump * _soft_box_factor(point[0], tunnel[X1], tunnel[X2], alpha, beta)
+                   * _soft_box_factor(point[1], tunnel[Y1], tunnel[Y2], alpha, beta))
+    return ca.vertcat(*out)

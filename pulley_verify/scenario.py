@@ -76,6 +76,7 @@ class Weights:
     terminal_factor: float
     obstacle: float
     tunnel_mid_height: float
+    plate_crossing: float
 
 
 @dataclass(frozen=True)

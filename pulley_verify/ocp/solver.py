@@ -15,7 +15,7 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
-from pulley_verify.ocp.transcription import NR, NR_STATE, Transcription
+from pulley_verify.ocp.transcription import NR_STATE, Transcription
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
@@ -55,7 +55,7 @@ class GaussNewtonSqp:
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
         sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, NR, NR_STATE, self.ocp.bounds, tolerance=sv.qp_tolerance,
+        self.qp = GaussNewtonQp(self.N, self.ocp.nr, NR_STATE, self.ocp.bounds, tolerance=sv.qp_tolerance,
                                 max_iter=sv.qp_max_iter)
         self.iterate: Iterate | None = None
 

@@ -5,7 +5,7 @@ Every function is built once per (parameters, scenario structure) and evaluated 
 moving tunnel needs no rebuild.
 
 Stage residual r_k (37): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1), Ldot (1),
-u - u_des (5), sqrt(Q2) Lambda (11), mid-height pull (1)], each scaled by the square root of its weight, so that
+u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel)], each scaled by the square root of its weight, so that
 J1 + J2 = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2 and the Gauss-Newton Hessian J^T J is exact for the quadratic part of J1.
 """
 
@@ -23,7 +23,12 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
 NR_STATE = 20  #: residual entries on the state (the terminal residual has these only)
-NR = NR_STATE + S.NU + ob.CABLE_POINTS + 1  #: stage residual size
+
+
+def stage_residual_size(n_tunnels: int) -> int:
+    """Entries of the stage residual: state (20), input (5), potential (11 cable + 4 rim points), mid-height pull (1),
+    and one plate-crossing penalty per plate (2 per tunnel)."""
+    return NR_STATE + S.NU + ob.CABLE_POINTS + ob.RIM_POINTS + 1 + 2 * n_tunnels
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class Transcription:
         self.N, self.dt = h.N, h.dt
         self.n_tunnels = len(scenario.tunnels)
         self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS
+        self.nr = stage_residual_size(self.n_tunnels)
         self.extended = scenario.cost.mode == "extended"
         locked = scenario.plant.lock_pulley
         self.f = build_dynamics(params, locked_pulley=locked)
@@ -108,15 +114,25 @@ class Transcription:
         u_des = p[S.NX:S.NX + S.NU]
         input_weights = np.sqrt([wt.thrust, wt.moment, wt.moment, wt.moment, wt.pulley_torque])
         tunnels = self._tunnels(p)
-        potential = (ob.potential_vector_sym(x, tunnels, sc.potential.alpha, sc.potential.beta) if tunnels
-                     else ca.SX.zeros(ob.CABLE_POINTS))
+        if tunnels:
+            potential = ob.potential_vector_sym(x, tunnels, sc.potential.alpha, sc.potential.beta,
+                                                self.params.geometry.quadrotor_radius if self.extended else None)
+            if not self.extended:
+                potential = ca.vertcat(potential, ca.SX.zeros(ob.RIM_POINTS))
+        else:
+            potential = ca.SX.zeros(ob.CABLE_POINTS + ob.RIM_POINTS)
         mid = ca.SX(0)
+        crossings = []
         if self.extended:
             mid_z = x[S.X_L][2] - 0.5 * x[S.L] * x[S.P][2]
             for j, tunnel in enumerate(tunnels):
                 mid = mid + w[j] * (mid_z - 0.5 * (tunnel[ob.Z1] + tunnel[ob.Z2]))
+                crossings.append(ob.crossing_penalty_sym(x, tunnel, sc.potential.alpha, sc.potential.beta))
+        else:
+            crossings = [ca.SX.zeros(2) for _ in tunnels]
         return ca.vertcat(self._state_residual(x, p, w), input_weights * (u - u_des),
-                          np.sqrt(wt.obstacle) * potential, np.sqrt(wt.tunnel_mid_height) * mid)
+                          np.sqrt(wt.obstacle) * potential, np.sqrt(wt.tunnel_mid_height) * mid,
+                          np.sqrt(wt.plate_crossing) * ca.vertcat(*crossings, ca.SX.zeros(0)))
 
     def _build(self) -> None:
         N, nt = self.N, max(self.n_tunnels, 1)
@@ -161,8 +177,8 @@ class Transcription:
             "A": np.asarray(a).reshape(nx, N, nx).transpose(1, 0, 2),
             "B": np.asarray(b).reshape(nx, N, nu).transpose(1, 0, 2),
             "r": np.asarray(r).T,
-            "Jx": np.asarray(jx).reshape(NR, N, nx).transpose(1, 0, 2),
-            "Ju": np.asarray(ju).reshape(NR, N, nu).transpose(1, 0, 2),
+            "Jx": np.asarray(jx).reshape(self.nr, N, nx).transpose(1, 0, 2),
+            "Ju": np.asarray(ju).reshape(self.nr, N, nu).transpose(1, 0, 2),
             "r_N": np.asarray(r_n).ravel(),
             "Jx_N": np.asarray(jx_n),
         }
