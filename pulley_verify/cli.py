@@ -47,6 +47,28 @@ def _cmd_check_model(args: argparse.Namespace) -> int:
     return 0 if passed else 1
 
 
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from pulley_verify.mpc import plan
+    from pulley_verify.params import load_params
+    from pulley_verify.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    params = load_params(args.params)
+    if args.plant != "closed_form":
+        raise ConfigError("only the closed-form plant is available in this version", key="--plant", value=args.plant)
+    _, summary = plan(scenario, args.out, params, solver=args.solver, progress=not args.quiet)
+    clearance = summary["min_clearance_m"]
+    print(f"{scenario.name}: {summary['status']}; goal {'reached' if summary['reached'] else 'NOT reached'} "
+          f"(final error {summary['final_error_m']:.3f} m); "
+          + ("no obstacle" if clearance is None else
+             f"min clearance {clearance * 100:.1f} cm ({'collision-free' if clearance > 0 else 'COLLISION'})")
+          + f"; L in [{summary['cable_length_range_m'][0]:.2f}, {summary['cable_length_range_m'][1]:.2f}] m; "
+          f"solve time mean {summary['solve_time_ms']['mean']:.1f} ms, max {summary['solve_time_ms']['max']:.1f} ms; "
+          f"wrote {args.out}")
+    ok = summary["reached"] and summary["collision_free"] and summary["status"] == "completed"
+    return 0 if ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -56,6 +78,14 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", type=Path, help="write the errors and timings as JSON here")
     check.add_argument("--params", type=Path, help="parameter TOML (default: the packaged models/default.toml)")
     check.set_defaults(run=_cmd_check_model)
+    plan = sub.add_parser("plan", help="closed-loop RTI MPC run of a scenario")
+    plan.add_argument("scenario", type=Path, help="scenario TOML (e.g. ocp/fig4a.toml)")
+    plan.add_argument("--out", type=Path, required=True, help="run directory to write")
+    plan.add_argument("--plant", default="closed_form", help="plant model (default closed_form)")
+    plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
+    plan.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
+    plan.add_argument("--quiet", action="store_true", help="no progress bar")
+    plan.set_defaults(run=_cmd_plan)
     return parser
 
 

@@ -59,7 +59,9 @@ class Table:
         self._known.add(name)
         if name not in self.data:
             if required:
-                raise ConfigError("required key is missing", file=self.file, key=self.key(name))
+                close = difflib.get_close_matches(name, [k for k in self.data if isinstance(k, str)], n=1)
+                hint = f" (is {close[0]!r} a misspelling? did you mean {name!r}?)" if close else ""
+                raise ConfigError(f"required key is missing{hint}", file=self.file, key=self.key(name))
             return default
         return self.data[name]
 

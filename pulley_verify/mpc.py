@@ -62,7 +62,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     h = scenario.horizon
     plant = plant or ClosedFormPlant(params, h.dt, scenario.plant.step, locked_pulley=scenario.plant.lock_pulley)
     mpc = solver_object or SOLVERS[solver](params, scenario)
-    steps = int(round(scenario.duration / h.dt))
+    steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []

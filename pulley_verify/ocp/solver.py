@@ -196,7 +196,7 @@ class FullSqpSolver(GaussNewtonSqp):
                 return self.apply(it, result)
             mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
             gaps = np.sum(np.abs(lin["x_next"] - it.xs[1:]))
-            p_data, q, _, _ = self.last_qp_data
+            _p_data, q, _, _ = self.last_qp_data
             slope = float(q @ result.dz) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0

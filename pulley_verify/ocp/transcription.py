@@ -4,8 +4,9 @@ Every function is built once per (parameters, scenario structure) and evaluated 
 (`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
 moving tunnel needs no rebuild.
 
-Stage residual r_k (37): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1), Ldot (1),
-u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel)], each scaled by the square root of its weight, so that
+Stage residual r_k (41 + 2 per tunnel): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1),
+Ldot (1), u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel)],
+each scaled by the square root of its weight, so that
 J1 + J2 = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2 and the Gauss-Newton Hessian J^T J is exact for the quadratic part of J1.
 """
 
