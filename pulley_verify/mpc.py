@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,6 +170,3 @@ def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalPara
         write_json(out / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
     return traj, summary
 
-
-def load_summary(directory: str | Path) -> dict:
-    return json.loads((Path(directory) / "summary.json").read_text(encoding="utf-8"))

@@ -121,9 +121,6 @@ class GaussNewtonSqp:
         self.iterate = self.shift(self.iterate)
         return u0
 
-    def predicted(self) -> Iterate | None:
-        return self.iterate
-
 
 class RtiSolver(GaussNewtonSqp):
     """Real-time iteration: one Gauss-Newton QP and a full step per MPC step."""

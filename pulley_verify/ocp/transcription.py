@@ -59,6 +59,12 @@ class Transcription:
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
         self._build()
         self.bounds = self._bounds()
+        # node parameters of static tunnels are computed once, not per MPC step
+        self._moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in scenario.tunnels)
+        self._static_parameters = np.concatenate([self.x_des(), self.u_des(),
+                                                  ob.tunnel_parameters(scenario, params, 0.0)])
+        self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
+        self._static_columns.setflags(write=False)
 
     # --- parameters --------------------------------------------------------------------------------------------
     def x_des(self) -> np.ndarray:
@@ -69,17 +75,13 @@ class Transcription:
 
     def node_parameters(self, t: float) -> np.ndarray:
         """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s)."""
-        head = np.concatenate([self.x_des(), self.u_des()])
-        out = np.empty((self.n_p, self.N + 1))
-        out[:S.NX + S.NU] = head[:, None]
-        if self.n_tunnels:
-            moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in self.scenario.tunnels)
-            if moving:
-                for k in range(self.N + 1):
-                    out[S.NX + S.NU:, k] = ob.tunnel_parameters(self.scenario, self.params, t + k * self.dt)
-            else:
-                out[S.NX + S.NU:] = ob.tunnel_parameters(self.scenario, self.params, 0.0)[:, None]
-        return out
+        if self._moving:
+            out = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
+            base = S.NX + S.NU
+            for k in range(self.N + 1):
+                out[base:, k] = ob.tunnel_parameters(self.scenario, self.params, t + k * self.dt)
+            return out
+        return self._static_columns
 
     # --- symbolic functions ------------------------------------------------------------------------------------
     def _tunnels(self, p):
