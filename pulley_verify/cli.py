@@ -6,6 +6,7 @@ Exit status: 0 success, 1 a check failed, 2 bad input (one line naming the file,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -53,6 +54,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from pulley_verify.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    if args.qp_backend is not None:
+        scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=args.qp_backend))
     params = load_params(args.params)
     if args.plant != "closed_form":
         raise ConfigError("only the closed-form plant is available in this version", key="--plant", value=args.plant)
@@ -69,6 +72,32 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from pulley_verify.bench import bench, format_table
+    from pulley_verify.io import write_json
+    from pulley_verify.params import load_params
+    from pulley_verify.scenario import QP_BACKENDS, load_scenario
+
+    scenario = load_scenario(args.scenario)
+    if args.N is not None and args.N < 2:
+        raise ConfigError("must be >= 2", key="--N", value=args.N)
+    if args.dt is not None and not args.dt > 0:
+        raise ConfigError("must be > 0", key="--dt", value=args.dt)
+    if args.N is not None or args.dt is not None:
+        scenario = scenario.with_horizon(args.N, args.dt)
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    for backend in backends:
+        if backend not in QP_BACKENDS:
+            raise ConfigError(f"must be among {', '.join(QP_BACKENDS)}", key="--backends", value=backend)
+    report = bench(load_params(args.params), scenario, backends=backends, full_sqp=not args.no_full_sqp,
+                   progress=not args.quiet)
+    print(format_table(report))
+    if args.json:
+        write_json(args.json, report)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -83,9 +112,21 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--out", type=Path, required=True, help="run directory to write")
     plan.add_argument("--plant", default="closed_form", help="plant model (default closed_form)")
     plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
+    plan.add_argument("--qp-backend", choices=("hpipm", "clarabel"),
+                      help="QP solver (default: the scenario's solver.qp_backend, hpipm)")
     plan.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(run=_cmd_plan)
+    bench = sub.add_parser("bench", help="RTI (each QP backend) vs full SQP timing on one closed-loop run")
+    bench.add_argument("scenario", type=Path, help="scenario TOML (e.g. ocp/fig4a.toml)")
+    bench.add_argument("--json", type=Path, help="write the figures as JSON here")
+    bench.add_argument("--N", type=int, help="horizon intervals (default: the scenario's)")
+    bench.add_argument("--dt", type=float, help="interval length in s (default: the scenario's)")
+    bench.add_argument("--backends", default="clarabel,hpipm", help="QP backends of the RTI runs (default both)")
+    bench.add_argument("--no-full-sqp", action="store_true", help="skip the full-SQP run")
+    bench.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.set_defaults(run=_cmd_bench)
     return parser
 
 

@@ -38,6 +38,8 @@ class Trajectory:
     predicted_x: np.ndarray  #: (T - 1, N + 1, 20) the horizon planned at each step
     status: str = "completed"
     fault_messages: list[str] = field(default_factory=list)
+    #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
+    qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
     def save(self, path: str | Path) -> Path:
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -108,6 +110,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
+        qp_fallbacks=col("qp_fallbacks").astype(int),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)
@@ -142,6 +145,7 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> d
                           "median": float(np.median(solve_ms)) if len(solve_ms) else None,
                           "max": float(solve_ms.max()) if len(solve_ms) else None},
         "faults": int(traj.fault.sum()),
+        "qp_fallbacks": int(traj.qp_fallbacks.sum()),
         "fault_messages": traj.fault_messages[:20],
         "steps": len(u),
         "horizon": {"N": scenario.horizon.N, "dt": scenario.horizon.dt},

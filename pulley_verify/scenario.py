@@ -9,9 +9,13 @@ from typing import Any
 
 import numpy as np
 
+from pulley_verify.codegen import CODEGEN_MODES
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
 from pulley_verify.resources import data_dir
+
+#: QP solvers of an SQP iteration (`pulley_verify.ocp.qp`).
+QP_BACKENDS = ("clarabel", "hpipm")
 
 DEFAULTS_FILE = "defaults.toml"
 
@@ -109,6 +113,9 @@ class SolverSettings:
     qp_tolerance: float
     qp_max_iter: int
     goal_tolerance: float
+    qp_backend: str  #: "hpipm" (default) or "clarabel"
+    qp_fallback: str  #: backend tried when the first fails on a QP: "clarabel" (default), "hpipm" or "none"
+    codegen: str  #: "auto", "never" or "always": CasADi functions compiled to C
 
 
 @dataclass(frozen=True, eq=False)
@@ -272,7 +279,10 @@ def _build(root: Table, path: Path) -> Scenario:
     solver_values = SolverSettings(max_consecutive_faults=solver.integer("max_consecutive_faults", minimum=1),
                                    qp_tolerance=solver.number("qp_tolerance", positive=True),
                                    qp_max_iter=solver.integer("qp_max_iter", minimum=1),
-                                   goal_tolerance=solver.number("goal_tolerance", positive=True))
+                                   goal_tolerance=solver.number("goal_tolerance", positive=True),
+                                   qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
+                                   qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
+                                   codegen=solver.string("codegen", choices=CODEGEN_MODES))
     solver.finish()
     for table in (root, start, goal):
         table.finish()

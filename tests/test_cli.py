@@ -37,3 +37,36 @@ def test_bad_parameter_file_exits_2_with_one_line(tmp_path):
     assert "Traceback" not in result.stderr
     result = run_cli("check-model", "--n", "0")
     assert result.returncode == 2 and "--n = 0" in result.stderr
+
+
+def test_bench_times_rti_per_backend_and_the_full_sqp(tmp_path):
+    from pathlib import Path
+
+    scenario = tmp_path / "short.toml"
+    scenario.write_text((Path(__file__).parent / "scenarios" / "free_flight.toml").read_text().replace(
+        "duration = 10.0", "duration = 2.0"), encoding="utf-8")
+    out = tmp_path / "bench.json"
+    result = run_cli("bench", str(scenario), "--N", "10", "--dt", "0.1", "--json", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert "rti (clarabel)" in result.stdout and "rti (hpipm)" in result.stdout and "full_sqp" in result.stdout
+    data = json.loads(out.read_text())
+    assert data["N"] == 10 and data["dt"] == 0.1 and data["default_qp_backend"] == "hpipm"
+    for run in (data["rti"], data["full_sqp"], *data["rti_by_backend"].values()):
+        assert run["steps"] == 20
+        assert 0 < run["median_ms"] <= run["p99_ms"] <= run["max_ms"]
+        assert run["linearize_ms"] > 0 and run["qp_ms"] > 0 and run["build_s"] > 0
+    assert data["rti"]["sqp_iterations_max"] == 1 and data["full_sqp"]["sqp_iterations_mean"] > 1
+    assert data["full_sqp_over_rti_mean"] > 1
+    assert data["peak_memory_mb"] > 0 and data["machine"]["cores"] >= 1 and data["versions"]["casadi"]
+    assert data["paper_table_3"]["rti"]["mean_ms"] == 18.30
+
+
+def test_bench_rejects_bad_options_with_one_line(tmp_path):
+    from pathlib import Path
+
+    scenario = Path(__file__).parent / "scenarios" / "free_flight.toml"
+    for args, needle in ((("--N", "1"), "--N = 1"), (("--dt", "-0.1"), "--dt = -0.1"),
+                         (("--backends", "clarabel,osqp"), "--backends = 'osqp'")):
+        result = run_cli("bench", str(scenario), *args)
+        assert result.returncode == 2, result.stderr
+        assert needle in result.stderr and len(result.stderr.strip().splitlines()) == 1

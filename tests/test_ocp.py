@@ -45,7 +45,7 @@ def test_each_qp_solution_meets_its_kkt_conditions(params, scenario):
     for k in range(8):  # the first steps from hover, where the bounds on moment and tilt are active
         _u, stats = solver.step(x, k * scenario.horizon.dt)
         assert not stats.fault and stats.qp_status == "Solved"
-        qp_result = solver.qp.solve(*solver.last_qp_data)  # the same data again, for the multipliers
+        qp_result = solver.qp.solve(solver.last_qp_data)  # the same data again, for the multipliers
         stationarity, equality, sign, complementarity = kkt_residuals(solver.qp, solver.last_qp_data, qp_result)
         assert stationarity < tol and equality < tol and sign > -tol and complementarity < tol
         active_bounds += int(np.sum(qp_result.y[solver.qp.n_eq:] > 1e-3))

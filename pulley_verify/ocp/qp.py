@@ -1,9 +1,19 @@
-"""The Gauss-Newton QP of one SQP iteration, with a sparsity pattern fixed at set-up, solved by Clarabel in place.
+"""The Gauss-Newton QP of one SQP iteration: a sparsity pattern fixed at set-up, assembled by index gathers.
 
 Variables z = [du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N] (dx_0 = 0: the measured state is embedded in the
-linearization point). Objective 1/2 z' P z + q' z with P = blockdiag(J_k' J_k) + eps I and q = J_k' r_k.
-Constraints in Clarabel's form A z + s = b: the linearized shooting gaps (zero cone), then the input and state
-bounds (nonnegative cone).
+linearization point, so it is not a variable). Objective 1/2 z' P z + q' z with P = blockdiag(J_k' J_k) + eps I and
+q = J_k' r_k. Constraints in Clarabel's form A z + s = b: the linearized shooting gaps (zero cone), then the input and
+state bounds (nonnegative cone).
+
+The pattern holds only the *structural* nonzeros: those of the CasADi Jacobians (A_k, B_k, J_k) and of J_k' J_k,
+so the factorization sees the problem's real sparsity (at N = 24, P has 1.1k entries instead of the 7.7k of dense
+stage blocks, and the interior-point step costs about a quarter). Explicit zeros inside the pattern are kept so that
+solvers can be updated in place. Assembly is a few array gathers from precomputed index maps: no Python loop over
+the horizon.
+
+Backends (`QP_BACKENDS`): Clarabel (the default; sparse LDL of the whole KKT system, updated in place) and HPIPM
+(CasADi's bundled Riccati-based interior point, `pulley_verify.ocp.hpipm`). `pulley_verify.ocp.reference` is the same
+QP written in cvxpy, against which tests check both.
 """
 
 from __future__ import annotations
@@ -16,21 +26,38 @@ import scipy.sparse as sp
 
 from pulley_verify import state as S
 from pulley_verify.ocp.transcription import BoundsVectors
+from pulley_verify.scenario import QP_BACKENDS
 
 #: Levenberg-Marquardt regularization added to the Gauss-Newton Hessian's diagonal.
 HESSIAN_REGULARIZATION = 1e-8
+#: Clarabel statuses whose solution is used.
+CLARABEL_SOLVED = ("Solved", "AlmostSolved")
+
+
+@dataclass
+class QpData:
+    """One QP's numbers in the fixed pattern: P (upper triangle) and A as CSC data, q and b dense."""
+
+    P: np.ndarray
+    q: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+
+    def __iter__(self):  # (P, q, A, b), as backends take them
+        return iter((self.P, self.q, self.A, self.b))
 
 
 @dataclass
 class QpResult:
-    """One QP solve: the step, the multipliers, Clarabel's status and statistics."""
+    """One QP solve: the step, the multipliers, the solver's status and statistics."""
 
     dz: np.ndarray
-    y: np.ndarray  #: multipliers of A z + s = b (Clarabel's z)
+    y: np.ndarray  #: multipliers of A z + s = b (Clarabel's convention: stationarity P z + q + A' y = 0)
     status: str
     solved: bool
     iterations: int
-    solve_time: float  #: s, Clarabel's own timer
+    solve_time: float  #: s, the solver's own timer
+    backend: str = ""  #: the backend whose solution this is (the fallback's when the primary failed)
 
 
 class SparsityMap:
@@ -44,6 +71,7 @@ class SparsityMap:
             raise ValueError("duplicate entries in a QP sparsity pattern")
         self.to_csc = (matrix.data - 1).astype(np.int64)  # csc.data[j] = entry to_csc[j]
         self.indices, self.indptr, self.shape = matrix.indices.copy(), matrix.indptr.copy(), shape
+        self.nnz = rows.size
 
     def matrix_from_data(self, data: np.ndarray) -> sp.csc_matrix:
         """CSC matrix with the pattern's structure (explicit zeros kept) and data in CSC order."""
@@ -54,165 +82,217 @@ class SparsityMap:
 
 
 class GaussNewtonQp:
-    """Fixed-structure QP of a horizon of N intervals, and a Clarabel solver updated in place each solve."""
+    """Fixed-structure QP of a horizon of N intervals, assembled from a linearization and solved by a backend.
 
-    def __init__(self, N: int, nr: int, nr_terminal: int, bounds: BoundsVectors, *, tolerance: float = 1e-7,
-                 max_iter: int = 100) -> None:
+    ``patterns`` holds boolean arrays of the structural nonzeros of the per-interval Jacobians: "A" (20, 20),
+    "B" (20, 5), "Jx" (nr, 20), "Ju" (nr, 5) and "Jx_N" (nr_N, 20) (`Transcription.patterns`); dense patterns
+    (all True) are always valid, only slower.
+    """
+
+    def __init__(self, N: int, patterns: dict[str, np.ndarray], bounds: BoundsVectors, *, backend: str = "clarabel",
+                 fallback: str = "none", tolerance: float = 1e-7, max_iter: int = 100) -> None:
         nx, nu = S.NX, S.NU
-        self.N, self.nr = N, nr
-        self.bounds = bounds
+        self.N, self.bounds, self.patterns = N, bounds, {k: np.asarray(v, dtype=bool) for k, v in patterns.items()}
         self.nz = nu + (N - 1) * (nx + nu) + nx
         # offsets of u_k and x_k in z (x_0 is not a variable)
         self.u_offset = np.array([0] + [nu + (k - 1) * (nx + nu) + nx for k in range(1, N)])
         self.x_offset = np.array([-1] + [nu + (k - 1) * (nx + nu) for k in range(1, N + 1)])
         self._build_hessian_pattern()
         self._build_constraint_pattern()
-        self.settings = clarabel.DefaultSettings()
-        self.settings.verbose = False
-        self.settings.presolve_enable = False
-        self.settings.input_sparse_dropzeros = False
-        self.settings.max_iter = max_iter
-        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
-            setattr(self.settings, name, tolerance)
-        self._solver: clarabel.DefaultSolver | None = None
-        self.cones = [clarabel.ZeroConeT(self.n_eq), clarabel.NonnegativeConeT(self.n_ineq)]
+        self.tolerance, self.max_iter = tolerance, max_iter
+        self.backend_name = backend
+        self.backend = make_backend(backend, self)
+        self.fallback = None if fallback in ("none", backend) else make_backend(fallback, self)
 
     # --- patterns ----------------------------------------------------------------------------------------------
+    def stage_hessian_pattern(self) -> np.ndarray:
+        """(25, 25) structural pattern of J_k' J_k + eps I over [dx_k, du_k]."""
+        jac = np.concatenate([self.patterns["Jx"], self.patterns["Ju"]], axis=1).astype(np.int64)
+        return ((jac.T @ jac) > 0) | np.eye(S.NX + S.NU, dtype=bool)
+
+    def terminal_hessian_pattern(self) -> np.ndarray:
+        jac = self.patterns["Jx_N"].astype(np.int64)
+        return ((jac.T @ jac) > 0) | np.eye(S.NX, dtype=bool)
+
     def _build_hessian_pattern(self) -> None:
+        """Upper-triangular entries of P and, for each, its flat index into [hess (N,25,25), hess_N (20,20)]."""
         nx, nu, N = S.NX, S.NU, self.N
-        blocks = [(0, nu)] + [(self.x_offset[k], nx + nu) for k in range(1, N)] + [(self.x_offset[N], nx)]
-        rows, cols = [], []
-        for start, size in blocks:
-            r, c = np.triu_indices(size)
-            rows.append(start + r)
-            cols.append(start + c)
-        self._hess_blocks = blocks
-        self.P_map = SparsityMap(np.concatenate(rows), np.concatenate(cols), (self.nz, self.nz))
+        stage = np.triu(self.stage_hessian_pattern())
+        terminal = np.triu(self.terminal_hessian_pattern())
+        block = (nx + nu) ** 2
+        rows, cols, source = [], [], []
+        for k in range(N):
+            local = stage.copy()
+            if k == 0:
+                local[:nx, :] = False
+                local[:, :nx] = False
+            i, j = np.nonzero(local)
+            offset = np.where(i < nx, self.x_offset[k] + i, self.u_offset[k] + i - nx)
+            offset_j = np.where(j < nx, self.x_offset[k] + j, self.u_offset[k] + j - nx)
+            rows.append(offset)
+            cols.append(offset_j)
+            source.append(k * block + i * (nx + nu) + j)
+        i, j = np.nonzero(terminal)
+        rows.append(self.x_offset[N] + i)
+        cols.append(self.x_offset[N] + j)
+        source.append(N * block + i * nx + j)
+        rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
+        self.P_map = SparsityMap(rows, cols, (self.nz, self.nz))
+        self._p_source = self.P_map.data(source)
+        self._p_diagonal = (rows == cols)[self.P_map.to_csc]
+        # gradient: q[z index] = grad source
+        q_source = np.empty(self.nz, dtype=np.int64)
+        for k in range(N):
+            q_source[self.u_offset[k]:self.u_offset[k] + nu] = k * (nx + nu) + nx + np.arange(nu)
+            if k >= 1:
+                q_source[self.x_offset[k]:self.x_offset[k] + nx] = k * (nx + nu) + np.arange(nx)
+        q_source[self.x_offset[N]:] = N * (nx + nu) + np.arange(nx)
+        self._q_source = q_source
 
     def _build_constraint_pattern(self) -> None:
+        """Entries of A with their flat index into [A (N,20,20), B (N,20,5), -1, +1]."""
         nx, nu, N, b = S.NX, S.NU, self.N, self.bounds
-        rows, cols, const = [], [], []
-        # dynamics rows k*nx..: A_k dx_k + B_k du_k - dx_{k+1}
-        self._a_entries = []  # (k, slice into entry array) for A_k, B_k blocks
-        count = 0
+        a_pat, b_pat = self.patterns["A"], self.patterns["B"]
+        size_a, size_b = N * nx * nx, N * nx * nu
+        minus_one, plus_one = size_a + size_b, size_a + size_b + 1
+        self._a_variable_size = size_a + size_b
+        rows, cols, source = [], [], []
+        ia, ja = np.nonzero(a_pat)
+        ib, jb = np.nonzero(b_pat)
         for k in range(N):
             r0 = k * nx
-            if k >= 1:
-                rr, cc = np.meshgrid(np.arange(nx), np.arange(nx), indexing="ij")
-                rows.append(r0 + rr.ravel())
-                cols.append(self.x_offset[k] + cc.ravel())
-                const.append(np.full(nx * nx, np.nan))
-                count += nx * nx
-            rr, cc = np.meshgrid(np.arange(nx), np.arange(nu), indexing="ij")
-            rows.append(r0 + rr.ravel())
-            cols.append(self.u_offset[k] + cc.ravel())
-            const.append(np.full(nx * nu, np.nan))
-            count += nx * nu
-            rows.append(r0 + np.arange(nx))
+            if k >= 1:  # A_k dx_k
+                rows.append(r0 + ia)
+                cols.append(self.x_offset[k] + ja)
+                source.append(k * nx * nx + ia * nx + ja)
+            rows.append(r0 + ib)  # B_k du_k
+            cols.append(self.u_offset[k] + jb)
+            source.append(size_a + k * nx * nu + ib * nu + jb)
+            rows.append(r0 + np.arange(nx))  # - dx_{k+1}
             cols.append(self.x_offset[k + 1] + np.arange(nx))
-            const.append(-np.ones(nx))
-            count += nx
+            source.append(np.full(nx, minus_one))
         self.n_eq = N * nx
-        row = self.n_eq
-        ineq_rows_u = []
-        for k in range(N):
-            for i in range(nu):
-                for sign in (1.0, -1.0):
-                    rows.append(np.array([row]))
-                    cols.append(np.array([self.u_offset[k] + i]))
-                    const.append(np.array([sign]))
-                    ineq_rows_u.append((k, i, sign))
-                    row += 1
-        ineq_rows_x = []
-        for k in range(1, N + 1):
-            for j, i in enumerate(b.x_index):
-                for sign in (1.0, -1.0):
-                    rows.append(np.array([row]))
-                    cols.append(np.array([self.x_offset[k] + i]))
-                    const.append(np.array([sign]))
-                    ineq_rows_x.append((k, j, sign))
-                    row += 1
-        self.n_ineq = row - self.n_eq
-        self.A_entries = np.concatenate(const)
-        self._a_free = np.isnan(self.A_entries)
-        self.A_map = SparsityMap(np.concatenate(rows), np.concatenate(cols), (row, self.nz))
-        self._ineq_u = np.array(ineq_rows_u)
-        self._ineq_x = np.array(ineq_rows_x)
+        # bounds: +-1 rows, ordered (k, i, sign) for inputs, then (k, j, sign) for states
+        k_u, i_u, s_u = (a.ravel() for a in np.meshgrid(np.arange(N), np.arange(nu), [1.0, -1.0], indexing="ij"))
+        k_x, j_x, s_x = (a.ravel() for a in np.meshgrid(np.arange(1, N + 1), np.arange(b.x_index.size), [1.0, -1.0],
+                                                         indexing="ij"))
+        n_u, n_x = k_u.size, k_x.size
+        ineq_rows = self.n_eq + np.arange(n_u + n_x)
+        rows.append(ineq_rows)
+        #: variable and sign of each bound row (+z_j <= b: upper bound, -z_j <= b: lower bound)
+        self.bound_variable = np.concatenate([self.u_offset[k_u] + i_u, self.x_offset[k_x] + b.x_index[j_x]])
+        cols.append(self.bound_variable)
+        signs = np.concatenate([s_u, s_x])
+        self.bound_sign = signs
+        source.append(np.where(signs > 0, plus_one, minus_one))
+        self.n_ineq = n_u + n_x
+        rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
+        self.A_map = SparsityMap(rows, cols, (self.n_eq + self.n_ineq, self.nz))
+        self._a_source = self.A_map.data(source)
+        # b of the bounds: sign > 0: high - current; sign < 0: current - low, i.e. constant - sign * current,
+        # with current gathered from [us.ravel(), xs.ravel()]
+        self._b_constant = np.concatenate([np.where(s_u > 0, b.u_high[i_u], -b.u_low[i_u]),
+                                           np.where(s_x > 0, b.x_high[j_x], -b.x_low[j_x])])
+        self._b_sign = signs
+        self._b_source = np.concatenate([k_u * nu + i_u, N * nu + k_x * nx + b.x_index[j_x]])
 
     # --- assembly ----------------------------------------------------------------------------------------------
-    def assemble(self, lin: dict[str, np.ndarray], xs: np.ndarray, us: np.ndarray):
-        """P, q, A, b data of the QP at the linearization ``lin`` around (xs, us)."""
-        nx, nu, N = S.NX, S.NU, self.N
-        jac = np.concatenate([lin["Jx"], lin["Ju"]], axis=2)  # (N, nr, nx + nu)
-        hess = np.einsum("kri,krj->kij", jac, jac)
-        grad = np.einsum("kri,kr->ki", jac, lin["r"])
-        hess_n = lin["Jx_N"].T @ lin["Jx_N"]
-        grad_n = lin["Jx_N"].T @ lin["r_N"]
-        p_entries, q = [], np.zeros(self.nz)
-        iu, ju = np.triu_indices(nu)
-        p_entries.append(hess[0, nx:, nx:][iu, ju])
-        q[0:nu] = grad[0, nx:]
-        iz, jz = np.triu_indices(nx + nu)
-        p_entries.append(hess[1:, iz, jz].ravel())
-        for k in range(1, N):
-            q[self.x_offset[k]:self.x_offset[k] + nx + nu] = grad[k]
-        ix, jx = np.triu_indices(nx)
-        p_entries.append(hess_n[ix, jx])
-        q[self.x_offset[N]:] = grad_n
-        p_values = np.concatenate(p_entries)
-        p_values[self._diag_positions()] += HESSIAN_REGULARIZATION
-        a_values = self.A_entries.copy()
-        blocks = []
-        for k in range(N):
-            if k >= 1:
-                blocks.append(lin["A"][k].ravel())
-            blocks.append(lin["B"][k].ravel())
-        a_values[self._a_free] = np.concatenate(blocks)
-        b = np.empty(self.n_eq + self.n_ineq)
-        b[:self.n_eq] = (xs[1:] - lin["x_next"]).ravel()
-        bounds = self.bounds
-        k, i, sign = self._ineq_u[:, 0].astype(int), self._ineq_u[:, 1].astype(int), self._ineq_u[:, 2]
-        current = us[k, i]
-        b_u = np.where(sign > 0, bounds.u_high[i] - current, current - bounds.u_low[i])
-        k, j, sign = self._ineq_x[:, 0].astype(int), self._ineq_x[:, 1].astype(int), self._ineq_x[:, 2]
-        current = xs[k, bounds.x_index[j]]
-        b_x = np.where(sign > 0, bounds.x_high[j] - current, current - bounds.x_low[j])
-        b[self.n_eq:] = np.concatenate([b_u, b_x])
-        return self.P_map.data(p_values), q, self.A_map.data(a_values), b
-
-    def _diag_positions(self) -> np.ndarray:
-        if not hasattr(self, "_diag"):
-            positions, offset = [], 0
-            for _, size in self._hess_blocks:
-                r, c = np.triu_indices(size)
-                positions.append(offset + np.flatnonzero(r == c))
-                offset += r.size
-            self._diag = np.concatenate(positions)
-        return self._diag
+    def assemble(self, lin: dict[str, np.ndarray], xs: np.ndarray, us: np.ndarray) -> QpData:
+        """P, q, A, b of the QP at the linearization ``lin`` around (xs (N + 1, 20), us (N, 5))."""
+        jac = np.concatenate([lin["Jx"], lin["Ju"]], axis=2)  # (N, nr, 25)
+        jac_t = jac.transpose(0, 2, 1)
+        hess = jac_t @ jac
+        grad = (jac_t @ lin["r"][:, :, None])[:, :, 0]
+        jac_n = lin["Jx_N"]
+        p_source = np.concatenate([hess.ravel(), (jac_n.T @ jac_n).ravel()])
+        p_data = p_source[self._p_source]
+        p_data[self._p_diagonal] += HESSIAN_REGULARIZATION
+        q = np.concatenate([grad.ravel(), jac_n.T @ lin["r_N"]])[self._q_source]
+        a_source = np.concatenate([lin["A"].ravel(), lin["B"].ravel(), (-1.0, 1.0)])
+        a_data = a_source[self._a_source]
+        current = np.concatenate([us.ravel(), xs.ravel()])[self._b_source]
+        b = np.concatenate([(xs[1:] - lin["x_next"]).ravel(), self._b_constant - self._b_sign * current])
+        return QpData(p_data, q, a_data, b)
 
     # --- solve -------------------------------------------------------------------------------------------------
-    def solve(self, p_data: np.ndarray, q: np.ndarray, a_data: np.ndarray, b: np.ndarray) -> QpResult:
-        """Solve with Clarabel: the first call builds the solver, later calls update its data in place."""
-        if self._solver is None:
-            self._solver = clarabel.DefaultSolver(self.P_map.matrix_from_data(p_data), q,
-                                                  self.A_map.matrix_from_data(a_data), b, self.cones, self.settings)
-        else:
-            self._solver.update(P=p_data, q=q, A=a_data, b=b)
-        solution = self._solver.solve()
-        status = str(solution.status)
-        solved = status in ("Solved", "AlmostSolved")
-        dz = np.asarray(solution.x)
-        if not np.all(np.isfinite(dz)):
-            solved = False
-        return QpResult(dz=dz, y=np.asarray(solution.z), status=status, solved=solved,
-                        iterations=int(solution.iterations), solve_time=float(solution.solve_time))
+    def solve(self, data: QpData) -> QpResult:
+        """Solve one QP with this QP's backend; if it fails and a fallback backend is set, with the fallback."""
+        result = self.backend.solve(data)
+        result.backend = self.backend.name
+        if result.solved or self.fallback is None:
+            return result
+        second = self.fallback.solve(data)
+        second.backend = self.fallback.name
+        second.status = f"{self.backend.name} {result.status}; {self.fallback.name} {second.status}"
+        second.iterations += result.iterations
+        return second
 
     def split(self, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dxs (N + 1, 20) with dx_0 = 0, dus (N, 5)) of a QP step."""
         nx, nu, N = S.NX, S.NU, self.N
         dxs, dus = np.zeros((N + 1, nx)), np.empty((N, nu))
-        for k in range(N):
-            dus[k] = dz[self.u_offset[k]:self.u_offset[k] + nu]
-        for k in range(1, N + 1):
-            dxs[k] = dz[self.x_offset[k]:self.x_offset[k] + nx]
+        dus[0] = dz[:nu]
+        stages = dz[nu:nu + (N - 1) * (nx + nu)].reshape(N - 1, nx + nu)
+        dxs[1:N] = stages[:, :nx]
+        dus[1:] = stages[:, nx:]
+        dxs[N] = dz[-nx:]
         return dxs, dus
+
+    def hessian(self, data: QpData) -> sp.csc_matrix:
+        """The full symmetric P of ``data`` (for checks, not for the loop)."""
+        upper = self.P_map.matrix_from_data(data.P)
+        return (upper + sp.triu(upper, k=1).T).tocsc()
+
+
+class ClarabelBackend:
+    """Clarabel on the whole sparse KKT system; built at the first solve, then updated in place.
+
+    Settings: presolve and the dropping of explicit zeros are off (required for in-place updates of a fixed
+    pattern); iterative refinement is off, which at these tolerances changes the solution by less than the tolerance
+    and saves about a quarter of the time.
+    """
+
+    name = "clarabel"
+
+    def __init__(self, qp: GaussNewtonQp) -> None:
+        self.qp = qp
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.presolve_enable = False
+        settings.input_sparse_dropzeros = False
+        settings.iterative_refinement_enable = False
+        settings.max_iter = qp.max_iter
+        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+            setattr(settings, name, qp.tolerance)
+        self.settings = settings
+        self.cones = [clarabel.ZeroConeT(qp.n_eq), clarabel.NonnegativeConeT(qp.n_ineq)]
+        # built now, on placeholder numbers in the final pattern (identity P, the constant +-1 entries of A), so
+        # the ordering and symbolic factorization happen at set-up, not in the first MPC step
+        placeholder = QpData(P=qp._p_diagonal.astype(float), q=np.zeros(qp.nz),
+                             A=np.concatenate([np.zeros(qp._a_variable_size), (-1.0, 1.0)])[qp._a_source],
+                             b=np.zeros(qp.n_eq + qp.n_ineq))
+        self._solver = clarabel.DefaultSolver(qp.P_map.matrix_from_data(placeholder.P), placeholder.q,
+                                              qp.A_map.matrix_from_data(placeholder.A), placeholder.b, self.cones,
+                                              settings)
+
+    def solve(self, data: QpData) -> QpResult:
+        # Python lists cross into Clarabel faster than numpy arrays (0.3 vs 0.56 ms for P and A at N = 24)
+        self._solver.update(P=data.P.tolist(), q=data.q, A=data.A.tolist(), b=data.b)
+        solution = self._solver.solve()
+        status = str(solution.status)
+        dz = np.asarray(solution.x)
+        solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(dz)))
+        return QpResult(dz=dz, y=np.asarray(solution.z), status=status, solved=solved,
+                        iterations=int(solution.iterations), solve_time=float(solution.solve_time))
+
+
+def make_backend(name: str, qp: GaussNewtonQp):
+    """The QP backend called ``name`` for ``qp`` (see `QP_BACKENDS`)."""
+    if name == "clarabel":
+        return ClarabelBackend(qp)
+    if name == "hpipm":
+        from pulley_verify.ocp.hpipm import HpipmBackend  # imports qp: a cycle if imported at the top
+
+        return HpipmBackend(qp)
+    raise ValueError(f"unknown QP backend {name!r}; choose one of {QP_BACKENDS}")
+

@@ -15,7 +15,7 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
-from pulley_verify.ocp.transcription import NR_STATE, Transcription
+from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
@@ -31,6 +31,7 @@ class StepStats:
     qp_iterations: int = 0
     sqp_iterations: int = 0
     qp_status: str = ""
+    qp_fallbacks: int = 0  #: QPs of this step solved by the fallback backend after the primary failed
     fault: str = ""  #: empty when the step produced a usable solution
     kkt_residual: float = float("nan")
 
@@ -55,8 +56,8 @@ class GaussNewtonSqp:
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
         sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, self.ocp.nr, NR_STATE, self.ocp.bounds, tolerance=sv.qp_tolerance,
-                                max_iter=sv.qp_max_iter)
+        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
+                                fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
         self.iterate: Iterate | None = None
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
@@ -72,7 +73,7 @@ class GaussNewtonSqp:
         t1 = time.perf_counter()
         data = self.qp.assemble(lin, it.xs, it.us)
         t2 = time.perf_counter()
-        result = self.qp.solve(*data)
+        result = self.qp.solve(data)
         t3 = time.perf_counter()
         stats.linearize += t1 - t0
         stats.assemble += t2 - t1
@@ -80,6 +81,8 @@ class GaussNewtonSqp:
         stats.qp_iterations += result.iterations
         stats.sqp_iterations += 1
         stats.qp_status = result.status
+        if result.backend != self.qp.backend_name:
+            stats.qp_fallbacks += 1
         self.last_qp_data = data
         return result, ws, lin
 
@@ -193,8 +196,7 @@ class FullSqpSolver(GaussNewtonSqp):
                 return self.apply(it, result)
             mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
             gaps = np.sum(np.abs(lin["x_next"] - it.xs[1:]))
-            _p_data, q, _, _ = self.last_qp_data
-            slope = float(q @ result.dz) - mu * gaps
+            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0
             while alpha > 1e-6:

@@ -19,6 +19,7 @@ import numpy as np
 
 from pulley_verify import obstacles as ob
 from pulley_verify import state as S
+from pulley_verify.codegen import BufferedCall, compile_functions
 from pulley_verify.dynamics import build_dynamics, hover_input, paper_hover_input, rk4_step_function
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
@@ -138,63 +139,90 @@ class Transcription:
                           np.sqrt(wt.plate_crossing) * ca.vertcat(*crossings, ca.SX.zeros(0)))
 
     def _build(self) -> None:
+        """Build each per-node function once, compile them to C (cached), and map them over the horizon."""
         N, nt = self.N, max(self.n_tunnels, 1)
         sc = self.scenario
         x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
         p, w = ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt)
         x_next = self.F(x, u)
-        self.dynamics_linearization = ca.Function(
-            "dynamics_linearization", [x, u], [x_next, ca.jacobian(x_next, x), ca.jacobian(x_next, u)],
-            ["x", "u"], ["x_next", "A", "B"]).map(N)
+        a, b = ca.jacobian(x_next, x), ca.jacobian(x_next, u)
+        dynamics = ca.Function("dynamics_linearization", [x, u], [x_next, a, b], ["x", "u"], ["x_next", "A", "B"])
+        shoot = ca.Function("shoot", [x, u], [x_next], ["x", "u"], ["x_next"])
         r = self._stage_residual(x, u, p, w)
-        self.stage = ca.Function("stage_residual", [x, u, p, w], [r], ["x", "u", "p", "w"], ["r"])
-        self.stage_linearization = ca.Function(
-            "stage_linearization", [x, u, p, w], [r, ca.jacobian(r, x), ca.jacobian(r, u)],
-            ["x", "u", "p", "w"], ["r", "Jx", "Ju"]).map(N)
+        jx, ju = ca.jacobian(r, x), ca.jacobian(r, u)
+        stage = ca.Function("stage_residual", [x, u, p, w], [r], ["x", "u", "p", "w"], ["r"])
+        stage_lin = ca.Function("stage_linearization", [x, u, p, w], [r, jx, ju], ["x", "u", "p", "w"],
+                                ["r", "Jx", "Ju"])
         r_terminal = np.sqrt(sc.weights.terminal_factor) * self._state_residual(x, p, w)
-        self.terminal = ca.Function("terminal_residual", [x, p, w], [r_terminal], ["x", "p", "w"], ["r"])
-        self.terminal_linearization = ca.Function(
-            "terminal_linearization", [x, p, w], [r_terminal, ca.jacobian(r_terminal, x)], ["x", "p", "w"],
-            ["r", "Jx"])
+        jx_terminal = ca.jacobian(r_terminal, x)
+        terminal = ca.Function("terminal_residual", [x, p, w], [r_terminal], ["x", "p", "w"], ["r"])
+        terminal_lin = ca.Function("terminal_linearization", [x, p, w], [r_terminal, jx_terminal],
+                                   ["x", "p", "w"], ["r", "Jx"])
         windows = [ob.window_sym(x[S.X_L], t, sc.cost.window_softness, sc.cost.window_lateral_margin,
                                  sc.cost.window_lag) for t in self._tunnels(p)] if self.extended else []
         while len(windows) < nt:
             windows.append(ca.SX(0))
-        self.window = ca.Function("window", [x, p], [ca.vertcat(*windows)], ["x", "p"], ["w"]).map(N + 1)
-        self.shoot = self.F.map(N)
-        self.stage_map = self.stage.map(N)
+        window = ca.Function("window", [x, p], [ca.vertcat(*windows)], ["x", "p"], ["w"])
+        #: structural nonzeros of the per-interval Jacobians (exact zeros elsewhere, at every point)
+        self.patterns = {
+            "A": _pattern(a), "B": _pattern(b), "Jx": _pattern(jx), "Ju": _pattern(ju), "Jx_N": _pattern(jx_terminal),
+        }
+        mode = sc.solver.codegen
+        self.codegen = [compile_functions("dynamics", [dynamics, shoot], mode),
+                        compile_functions("cost", [stage, stage_lin, terminal, terminal_lin, window], mode)]
+        fn = {name: f for group in self.codegen for name, f in group.functions.items()}
+        self.dynamics_linearization = fn["dynamics_linearization"].map(N)
+        self.shoot = fn["shoot"].map(N)
+        self.stage = fn["stage_residual"]
+        self.stage_map = fn["stage_residual"].map(N)
+        self.stage_linearization = fn["stage_linearization"].map(N)
+        self.terminal = fn["terminal_residual"]
+        self.terminal_linearization = fn["terminal_linearization"]
+        self.window = fn["window"].map(N + 1)
+        self._calls = {name: BufferedCall(getattr(self, name)) for name in (
+            "dynamics_linearization", "shoot", "stage_map", "stage_linearization", "terminal",
+            "terminal_linearization", "window")}
+
+    @property
+    def compiled(self) -> bool:
+        """True when every function runs as compiled C."""
+        return all(group.compiled for group in self.codegen)
+
+    def build_report(self) -> dict:
+        """What building cost: code generation and compilation per group, cache hits, fallbacks."""
+        return {group.group: group.to_dict() for group in self.codegen}
 
     # --- numeric evaluation ------------------------------------------------------------------------------------
     def windows(self, xs: np.ndarray, ps: np.ndarray) -> np.ndarray:
         """Window values (n_windows, N + 1) at the node states ``xs`` (N + 1, 20), frozen for the Jacobians."""
-        return np.asarray(self.window(xs.T, ps))
+        return self._calls["window"](xs.T, ps)[0]
 
     def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> dict[str, np.ndarray]:
         """All intervals at once: x_next, A, B (dynamics) and r, Jx, Ju (stage), r_N, Jx_N (terminal)."""
         N, nx, nu = self.N, S.NX, S.NU
-        x_next, a, b = self.dynamics_linearization(xs[:N].T, us.T)
-        r, jx, ju = self.stage_linearization(xs[:N].T, us.T, ps[:, :N], ws[:, :N])
-        r_n, jx_n = self.terminal_linearization(xs[N], ps[:, N], ws[:, N])
+        x_next, a, b = self._calls["dynamics_linearization"](xs[:N].T, us.T)
+        r, jx, ju = self._calls["stage_linearization"](xs[:N].T, us.T, ps[:, :N], ws[:, :N])
+        r_n, jx_n = self._calls["terminal_linearization"](xs[N], ps[:, N], ws[:, N])
         return {
-            "x_next": np.asarray(x_next).T,
-            "A": np.asarray(a).reshape(nx, N, nx).transpose(1, 0, 2),
-            "B": np.asarray(b).reshape(nx, N, nu).transpose(1, 0, 2),
-            "r": np.asarray(r).T,
-            "Jx": np.asarray(jx).reshape(self.nr, N, nx).transpose(1, 0, 2),
-            "Ju": np.asarray(ju).reshape(self.nr, N, nu).transpose(1, 0, 2),
-            "r_N": np.asarray(r_n).ravel(),
-            "Jx_N": np.asarray(jx_n),
+            "x_next": x_next.T,
+            "A": a.reshape(nx, N, nx).transpose(1, 0, 2),
+            "B": b.reshape(nx, N, nu).transpose(1, 0, 2),
+            "r": r.T,
+            "Jx": jx.reshape(self.nr, N, nx).transpose(1, 0, 2),
+            "Ju": ju.reshape(self.nr, N, nu).transpose(1, 0, 2),
+            "r_N": r_n.ravel(),
+            "Jx_N": jx_n,
         }
 
     def cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> float:
         """J1 + J2 = sum 1/2 |r_k|^2 + 1/2 |r_N|^2 (with the windows ``ws`` frozen)."""
-        r = np.asarray(self.stage_map(xs[:self.N].T, us.T, ps[:, :self.N], ws[:, :self.N]))
-        r_n = np.asarray(self.terminal(xs[self.N], ps[:, self.N], ws[:, self.N])).ravel()
+        r = self._calls["stage_map"](xs[:self.N].T, us.T, ps[:, :self.N], ws[:, :self.N])[0]
+        r_n = self._calls["terminal"](xs[self.N], ps[:, self.N], ws[:, self.N])[0].ravel()
         return 0.5 * float(np.sum(r * r) + r_n @ r_n)
 
     def defects(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         """Shooting gaps F(x_k, u_k) - x_{k+1} (N, 20)."""
-        return np.asarray(self.shoot(xs[:self.N].T, us.T)).T - xs[1:]
+        return self._calls["shoot"](xs[:self.N].T, us.T)[0].T - xs[1:]
 
     def _bounds(self) -> BoundsVectors:
         b = self.scenario.bounds
@@ -206,3 +234,12 @@ class Transcription:
         x_low = np.array([length_low, -b.tilt, -b.tilt])
         x_high = np.array([length_high, b.tilt, b.tilt])
         return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)
+
+
+def _pattern(expression: ca.SX) -> np.ndarray:
+    """Boolean (rows, cols) array of the structural nonzeros of a CasADi matrix expression."""
+    sparsity = expression.sparsity()
+    mask = np.zeros(sparsity.shape, dtype=bool)
+    rows, cols = sparsity.get_triplet()
+    mask[np.asarray(rows, dtype=int), np.asarray(cols, dtype=int)] = True
+    return mask
