@@ -68,6 +68,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           + f"; L in [{summary['cable_length_range_m'][0]:.2f}, {summary['cable_length_range_m'][1]:.2f}] m; "
           f"solve time mean {summary['solve_time_ms']['mean']:.1f} ms, max {summary['solve_time_ms']['max']:.1f} ms; "
           f"wrote {args.out}")
+    if summary["status"] == "interrupted":
+        return 130
     ok = summary["reached"] and summary["collision_free"] and summary["status"] == "completed"
     return 0 if ok else 1
 

@@ -10,7 +10,9 @@ import numpy as np
 from tqdm import tqdm
 
 from pulley_verify import state as S
+from pulley_verify.errors import ConfigError
 from pulley_verify.geometry import BODIES, clearances
+from pulley_verify.interrupt import DeferredInterrupt
 from pulley_verify.io import read_npz, write_json, write_npz, write_text
 from pulley_verify.ocp.solver import SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
@@ -57,9 +59,29 @@ class Trajectory:
         return cls(**kwargs, status=str(data.get("status", "completed")), fault_messages=messages)
 
 
+def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
+    """Raise `ConfigError` when the start (at t = 0) or the goal (at the end) hanging state touches a plate."""
+    for key, position, length, t in (
+            ("start.load_position", scenario.start_load_position, scenario.start_cable_length, 0.0),
+            ("goal.load_position", scenario.goal_load_position, scenario.goal_cable_length, scenario.duration)):
+        if not scenario.tunnels:
+            return
+        x = S.hanging_state(position, length)[None, :]
+        clear = clearances(x, list(scenario.tunnels), params, np.array([t]))
+        touching = [name for name in BODIES if np.isfinite(clear[name][0]) and clear[name][0] <= 0.0]
+        if touching:
+            raise ConfigError(f"the system hanging there (cable {length} m) intersects a plate "
+                              f"({', '.join(touching)}, at t = {t:g} s)", file=scenario.source, key=key,
+                              value=position.tolist())
+
+
 def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", progress: bool = False,
             plant=None, solver_object=None) -> Trajectory:
-    """Fly ``scenario`` in closed loop with the named solver; the plant defaults to the closed-form model."""
+    """Fly ``scenario`` in closed loop with the named solver; the plant defaults to the closed-form model.
+
+    Raises `ConfigError` before anything runs when the start or goal intersects a plate.
+    """
+    check_endpoints_clear(scenario, params)
     h = scenario.horizon
     plant = plant or ClosedFormPlant(params, h.dt, scenario.plant.step, locked_pulley=scenario.plant.lock_pulley)
     mpc = solver_object or SOLVERS[solver](params, scenario)
@@ -70,8 +92,11 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     predicted = []
     consecutive, status, messages = 0, "completed", []
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
-    try:
+    with DeferredInterrupt() as interrupt:
         for k in range(steps):
+            if interrupt.requested:
+                status = "interrupted"
+                break
             t = k * h.dt
             u, stats = mpc.step(x, t)
             stats_list.append(stats)
@@ -96,10 +121,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
             if consecutive >= scenario.solver.max_consecutive_faults:
                 status = f"stopped: {consecutive} consecutive solver faults"
                 break
-    except KeyboardInterrupt:
-        status = "interrupted"
-    finally:
-        bar.close()
+    bar.close()
     n = len(us)
 
     def col(name):
@@ -169,8 +191,15 @@ def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalPara
     summary = summarize(traj, params, scenario)
     if out is not None:
         out = Path(out)
-        write_text(out / "scenario.toml", scenario.to_toml())
-        traj.save(out / "trajectory.npz")
-        write_json(out / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
+        with DeferredInterrupt():  # a Ctrl-C while writing lets the writes finish
+            _write_run(out, scenario, traj, summary, params, solver)
     return traj, summary
+
+
+def _write_run(out: Path, scenario: Scenario, traj: Trajectory, summary: dict, params: PhysicalParams,
+               solver: str) -> None:
+    """The run directory: scenario.toml, trajectory.npz, then summary.json (each written atomically)."""
+    write_text(out / "scenario.toml", scenario.to_toml())
+    traj.save(out / "trajectory.npz")
+    write_json(out / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
 

@@ -71,11 +71,14 @@ class GaussNewtonSqp:
         ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
         t1 = time.perf_counter()
+        stats.linearize += t1 - t0
+        bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
+        if bad or not np.all(np.isfinite(ws)):
+            raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
         t2 = time.perf_counter()
         result = self.qp.solve(data)
         t3 = time.perf_counter()
-        stats.linearize += t1 - t0
         stats.assemble += t2 - t1
         stats.qp += t3 - t2
         stats.qp_iterations += result.iterations

@@ -66,6 +66,12 @@ class Transcription:
                                                   ob.tunnel_parameters(scenario, params, 0.0)])
         self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
         self._static_columns.setflags(write=False)
+        self._parameter_velocity = np.zeros(self.n_p)  # d(parameters)/dt of moving tunnels
+        for j, tunnel in enumerate(scenario.tunnels):
+            base = S.NX + S.NU + j * ob.TUNNEL_PARAMS
+            vx, vy, vz = tunnel.velocity
+            for index, speed in ((ob.X1, vx), (ob.X2, vx), (ob.Y1, vy), (ob.Y2, vy), (ob.Z1, vz), (ob.Z2, vz)):
+                self._parameter_velocity[base + index] = speed
 
     # --- parameters --------------------------------------------------------------------------------------------
     def x_des(self) -> np.ndarray:
@@ -75,14 +81,16 @@ class Transcription:
         return hover_input(self.params) if self.extended else paper_hover_input(self.params)
 
     def node_parameters(self, t: float) -> np.ndarray:
-        """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s)."""
-        if self._moving:
-            out = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
-            base = S.NX + S.NU
-            for k in range(self.N + 1):
-                out[base:, k] = ob.tunnel_parameters(self.scenario, self.params, t + k * self.dt)
-            return out
-        return self._static_columns
+        """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s), each at its own time.
+
+        A moving tunnel is a pure translation, so only its coordinates change with time: they are the parameters at
+        t = 0 plus velocity * (node time), one vectorized update (`ob.tunnel_parameters` at each node's time gives
+        the same numbers; a test checks it).
+        """
+        if not self._moving:
+            return self._static_columns
+        times = t + self.dt * np.arange(self.N + 1)
+        return self._static_parameters[:, None] + self._parameter_velocity[:, None] * times[None, :]
 
     # --- symbolic functions ------------------------------------------------------------------------------------
     def _tunnels(self, p):
