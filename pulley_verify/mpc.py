@@ -18,6 +18,7 @@ from pulley_verify.ocp.solver import SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import ClosedFormPlant
 from pulley_verify.scenario import Scenario
+from pulley_verify.sensor import Sensor
 
 
 @dataclass
@@ -91,6 +92,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     stats_list: list[StepStats] = []
     predicted = []
     consecutive, status, messages = 0, "completed", []
+    sensor = Sensor(scenario.measurement)
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
     with DeferredInterrupt() as interrupt:
         for k in range(steps):
@@ -98,7 +100,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
                 status = "interrupted"
                 break
             t = k * h.dt
-            u, stats = mpc.step(x, t)
+            u, stats = mpc.step(sensor(x), t)
             stats_list.append(stats)
             sol = getattr(mpc, "solution", None)
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))

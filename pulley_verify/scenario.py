@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +108,29 @@ class PlantSettings:
 
 
 @dataclass(frozen=True)
+class Measurement:
+    """What the MPC measures: the true state plus seeded Gaussian noise (standard deviations), some steps late."""
+
+    position_noise: float  #: m, on x_L
+    velocity_noise: float  #: m/s, on v_L
+    angle_noise: float  #: rad, on Phi and on the cable direction p (a small rotation)
+    rate_noise: float  #: rad/s, on omega and Omega
+    length_noise: float  #: m, on L
+    length_rate_noise: float  #: m/s, on Ldot
+    delay_steps: int  #: the MPC at step k sees the state of step k - delay_steps
+    seed: int
+
+    @property
+    def exact(self) -> bool:
+        return self.delay_steps == 0 and not any((self.position_noise, self.velocity_noise, self.angle_noise,
+                                                  self.rate_noise, self.length_noise, self.length_rate_noise))
+
+
+#: No noise, no delay.
+EXACT_MEASUREMENT = Measurement(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, delay_steps=0, seed=0)
+
+
+@dataclass(frozen=True)
 class SolverSettings:
     max_consecutive_faults: int
     qp_tolerance: float
@@ -136,6 +159,7 @@ class Scenario:
     bounds: Bounds
     plant: PlantSettings
     solver: SolverSettings
+    measurement: Measurement = field(default_factory=lambda: EXACT_MEASUREMENT)
     source: str = "<python>"
 
     def replace(self, **changes) -> Scenario:
@@ -152,7 +176,7 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         sections = {}
-        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver"):
+        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver", "measurement"):
             sections[name] = dataclasses.asdict(getattr(self, name))
         return {
             "duration": self.duration,
@@ -284,6 +308,13 @@ def _build(root: Table, path: Path) -> Scenario:
                                    qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
                                    codegen=solver.string("codegen", choices=CODEGEN_MODES))
     solver.finish()
+    measurement = root.table("measurement")
+    measurement_values = Measurement(
+        **{name: measurement.number(name, nonnegative=True) for name in (
+            "position_noise", "velocity_noise", "angle_noise", "rate_noise", "length_noise", "length_rate_noise")},
+        delay_steps=measurement.integer("delay_steps", minimum=0, maximum=100),
+        seed=measurement.integer("seed", minimum=0))
+    measurement.finish()
     for table in (root, start, goal):
         table.finish()
     low, high = bounds_values.cable_length
@@ -297,7 +328,7 @@ def _build(root: Table, path: Path) -> Scenario:
                     start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
                     tunnels=tuple(tunnels), horizon=horizon_values, cost=cost_values, weights=weights,
                     potential=potential_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
-                    source=str(path))
+                    measurement=measurement_values, source=str(path))
 
 
 def paper_scenarios() -> list[Path]:

@@ -65,6 +65,8 @@ SCENARIO_CASES = [
      "goal.cable_length = 0.1: outside the cable-length bounds"),
     ("start in a plate", _edit(FIG4A, "load_position = [0.0, 0.0, 1.0]", "load_position = [3.0, 0.0, 1.0]"),
      "start.load_position = [3.0, 0.0, 1.0]: the system hanging there"),
+    ("negative noise", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[measurement]\nangle_noise = -0.01"),
+     "measurement.angle_noise = -0.01"),
     ("goal in a plate", _edit(FIG4A, "load_position = [6.0, 0.0, 1.0]", "load_position = [3.0, 0.2, 1.25]"),
      "goal.load_position = [3.0, 0.2, 1.25]: the system hanging there"),
 ]
@@ -241,3 +243,32 @@ def test_a_moving_tunnel_is_passed_by_the_same_built_solver(params):
     for k in (0, 7, ocp.N):
         expected = ob.tunnel_parameters(scenario, params, t + k * ocp.dt)
         np.testing.assert_allclose(columns[S.NX + S.NU:, k], expected, rtol=0, atol=1e-12)
+
+
+# --- disturbances ----------------------------------------------------------------------------------------------
+
+def test_the_sensor_adds_seeded_noise_keeps_p_unit_and_delays_whole_steps():
+    from pulley_verify.scenario import Measurement
+    from pulley_verify.sensor import Sensor
+
+    noisy = Measurement(0.01, 0.02, 0.01, 0.02, 0.005, 0.01, delay_steps=0, seed=7)
+    x = S.hanging_state(np.array([1.0, 2.0, 3.0]), 0.8)
+    a, b = Sensor(noisy)(x), Sensor(noisy)(x)
+    assert np.array_equal(a, b) and not np.array_equal(a, x)
+    assert abs(np.linalg.norm(a[S.P]) - 1.0) < 1e-12 and abs(a[S.OMEGA] @ a[S.P]) < 1e-12
+    delayed = Sensor(Measurement(0, 0, 0, 0, 0, 0, delay_steps=2, seed=0))
+    states = [S.hanging_state(np.array([k, 0.0, 1.0]), 1.0) for k in range(5)]
+    seen = [delayed(s)[0] for s in states]
+    assert seen == [0.0, 0.0, 0.0, 1.0, 2.0]
+
+
+def test_fig4a_is_passed_with_measurement_noise(params):
+    from pulley_verify.scenario import Measurement
+
+    base = load_scenario(data_dir("ocp") / "fig4a.toml")
+    # the documented level (README, Reliability)
+    noise = Measurement(position_noise=0.005, velocity_noise=0.01, angle_noise=0.005, rate_noise=0.01,
+                        length_noise=0.002, length_rate_noise=0.005, delay_steps=0, seed=1)
+    scenario = base.replace(measurement=noise)
+    summary = summarize(run_mpc(params, scenario), params, scenario)
+    assert summary["reached"] and summary["collision_free"] and summary["min_clearance_m"] > 0.005
