@@ -65,12 +65,15 @@ def machine() -> dict:
 
 
 def versions() -> dict:
-    import casadi
-    import clarabel
-    import pydrake
+    from importlib.metadata import PackageNotFoundError, version
 
-    return {"casadi": casadi.__version__, "clarabel": clarabel.__version__, "numpy": np.__version__,
-            "drake": getattr(pydrake, "__version__", "unknown")}
+    def of(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "not installed"
+
+    return {name: of(name) for name in ("casadi", "clarabel", "numpy", "drake", "pin", "cvxpy-base", "scipy")}
 
 
 def timed_run(params: PhysicalParams, scenario: Scenario, solver: str, *, progress: bool = False) -> dict:

@@ -100,6 +100,29 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    from pulley_verify.params import load_params
+    from pulley_verify.report.build import build_report
+    from pulley_verify.resources import data_dir
+    from pulley_verify.scenario import load_scenario, paper_scenarios
+
+    params = load_params(args.params)
+    scenarios = [Path(p) for p in args.scenarios] if args.scenarios else paper_scenarios()
+    for path in scenarios:
+        load_scenario(path)  # every input validated before anything runs
+    bench_scenario = None if args.no_bench else data_dir("ocp") / "fig4a.toml"
+    data = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
+                        progress=not args.quiet)
+    failed = [name for name, entry in data["scenarios"].items()
+              if not (entry["summary"]["reached"] and entry["summary"]["collision_free"])]
+    print(f"wrote {args.out / 'index.html'}: {len(data['scenarios'])} scenarios"
+          + (f"; not passed: {', '.join(failed)}" if failed else "; all reached, collision-free")
+          + ("; interrupted" if data["interrupted"] else ""))
+    if data["interrupted"]:
+        return 130
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -129,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(run=_cmd_bench)
+    report = sub.add_parser("report", help="every paper scenario planned, verified, plotted and replayed; Table 3")
+    report.add_argument("--out", type=Path, default=Path("reports"), help="output directory (default reports/)")
+    report.add_argument("--scenarios", nargs="+", help="scenario TOMLs (default: the paper's, ocp/fig4*, fig5*)")
+    report.add_argument("--no-bench", action="store_true", help="skip the timing benchmark (Table 3)")
+    report.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
+    report.add_argument("--quiet", action="store_true", help="no progress bar")
+    report.set_defaults(run=_cmd_report)
     return parser
 
 

@@ -1,0 +1,158 @@
+"""`pulley-verify report`: every paper scenario planned, verified, plotted and replayed; Table 3; model consistency.
+
+Layout of ``out`` (default ``reports/``):
+
+    index.html                 the report (open it in a browser; no network needed)
+    report.json                every figure of the tables, machine-readable
+    fig4_overview.png, fig5_overview.png
+    <scenario>.png             the run in the style of the paper's Fig. 4 / 5
+    <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
+    runs/<scenario>/           the `plan` run directory (trajectory.npz, summary.json, scenario.toml, verify.json)
+
+Each scenario's files are written atomically as it completes; a Ctrl-C stops after the current scenario and still
+writes index.html and report.json for what is done. Runs are deterministic (no randomness but the seeded
+model-consistency states).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+from pydrake.geometry import Meshcat
+from tqdm import tqdm
+
+from pulley_verify.bench import PAPER_TABLE_3, bench, machine, versions
+from pulley_verify.consistency import check_model
+from pulley_verify.interrupt import DeferredInterrupt
+from pulley_verify.io import write_json, write_text
+from pulley_verify.mpc import plan
+from pulley_verify.params import PhysicalParams
+from pulley_verify.report import html as H
+from pulley_verify.report.figures import overview_figure, run_figure, save_figure
+from pulley_verify.report.replay import write_replay
+from pulley_verify.scenario import load_scenario, paper_scenarios
+
+
+def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Path] | None = None,
+                 bench_scenario: Path | None = None, consistency_states: int = 300, progress: bool = True) -> dict:
+    """Build the report in ``out``; returns what report.json holds."""
+    out = Path(out)
+    scenario_paths = list(scenarios) if scenarios is not None else paper_scenarios()
+    started = time.time()
+    data: dict = {"scenarios": {}, "machine": machine(), "versions": versions(), "params": params.to_dict(),
+                  "interrupted": False}
+    with DeferredInterrupt() as interrupt:
+        steps = tqdm(total=len(scenario_paths) + 2, desc="report", unit="part", disable=not progress)
+        consistency = check_model(params, n=consistency_states, seed=0)
+        data["model_consistency"] = {**consistency.to_dict(), "max_rel_err": consistency.max_rel_err()}
+        steps.update(1)
+        runs = {}
+        meshcat = Meshcat()  # one local server for every replay
+        for path in scenario_paths:
+            if interrupt.requested:
+                data["interrupted"] = True
+                break
+            scenario = load_scenario(path)
+            steps.set_postfix_str(scenario.name)
+            run_dir = out / "runs" / scenario.name
+            traj, summary = plan(scenario, run_dir, params)
+            save_figure(run_figure(traj, scenario, params, summary), out / f"{scenario.name}.png")
+            write_replay(out / f"{scenario.name}_replay.html", traj.t_fine, traj.x_fine, scenario, params,
+                         meshcat=meshcat)
+            runs[scenario.name] = (traj, scenario)
+            data["scenarios"][scenario.name] = {"summary": summary, "figure": f"{scenario.name}.png",
+                                                "replay": f"{scenario.name}_replay.html",
+                                                "run_dir": f"runs/{scenario.name}", "source": str(path)}
+            steps.update(1)
+        for prefix, title in (("fig4", "Fig. 4: tunnels of decreasing height"),
+                              ("fig5", "Fig. 5: tunnels of increasing length")):
+            selected = [(traj, sc, _label(sc)) for name, (traj, sc) in sorted(runs.items()) if name.startswith(prefix)]
+            if selected:
+                save_figure(overview_figure(selected, params, title), out / f"{prefix}_overview.png")
+                data[f"{prefix}_overview"] = f"{prefix}_overview.png"
+        if not interrupt.requested and bench_scenario is not None:
+            steps.set_postfix_str("bench")
+            data["bench"] = bench(params, load_scenario(bench_scenario))
+        steps.update(1)
+        steps.close()
+        data["elapsed_s"] = time.time() - started
+        write_json(out / "report.json", data)
+        write_text(out / "index.html", render_index(data))
+    return data
+
+
+def _label(scenario) -> str:
+    if not scenario.tunnels:
+        return scenario.name
+    tunnel = scenario.tunnels[0]
+    return f"{scenario.name}: gap {tunnel.gap:.2f} m, length {tunnel.length:.1f} m"
+
+
+def _cm(value) -> str:
+    return "&ndash;" if value is None else f"{value * 100:.1f}"
+
+
+def render_index(data: dict) -> str:
+    """index.html from report.json's data."""
+    m, v = data["machine"], data["versions"]
+    intro = (f"<p>Oh, Byun and Lee, <i>Real-Time Trajectory Generation of a Quadrotor UAV with Load Suspended "
+             f"from a Pulley</i>, regenerated by <code>pulley-verify report</code>. Machine: {H.esc(m['cpu'])}, "
+             f"{m['cores']} cores, {H.esc(m['platform'])}, Python {H.esc(m['python'])}; CasADi {v['casadi']}, "
+             f"Clarabel {v['clarabel']}, Drake {v['drake']}. Built in {data.get('elapsed_s', 0):.0f} s"
+             + ("; <b>interrupted</b>: only the scenarios below were run" if data.get("interrupted") else "")
+             + ".</p>")
+    sections = []
+    rows = []
+    for name, entry in data["scenarios"].items():
+        s = entry["summary"]
+        per_body = s["min_clearance_per_body_m"]
+        rows.append([H.Raw(f'<a href="{H.esc(entry["replay"])}">{H.esc(name)}</a>'), H.verdict(s["reached"]),
+                     f"{s['final_error_m']:.3f}", H.verdict(s["collision_free"]), H.Raw(_cm(s["min_clearance_m"])),
+                     H.Raw(_cm(per_body.get("load"))), H.Raw(_cm(per_body.get("cable"))),
+                     H.Raw(_cm(per_body.get("quadrotor"))),
+                     f"{s['cable_length_range_m'][0]:.2f}-{s['cable_length_range_m'][1]:.2f}",
+                     f"{s['max_tilt_rad'] * 57.29578:.1f}",
+                     f"{s['input_ranges']['f'][0]:.1f}-{s['input_ranges']['f'][1]:.1f}",
+                     f"{s['input_ranges']['tau'][0]:.2f}-{s['input_ranges']['tau'][1]:.2f}",
+                     f"{s['solve_time_ms']['mean']:.1f} / {s['solve_time_ms']['max']:.1f}", s["faults"]])
+    sections.append(("Scenario results", H.table(
+        ["scenario (replay)", "reached", "final error (m)", "collision-free", "min clearance (cm)", "load (cm)",
+         "cable (cm)", "quadrotor (cm)", "L range (m)", "max tilt (deg)", "f range (N)", "tau range (N m)",
+         "solve mean / max (ms)", "faults"], rows)
+        + "<p class='small'>Clearances from exact geometry at every 1 ms plant sample (closed-form plant). "
+          "Each scenario name links to its 3-D replay.</p>"))
+    if "bench" in data:
+        b = data["bench"]
+        rti, sqp = b["rti"], b.get("full_sqp")
+        rows = [["RTI (" + b["default_qp_backend"] + ")", PAPER_TABLE_3["rti"]["mean_ms"],
+                 PAPER_TABLE_3["rti"]["max_ms"], f"{rti['mean_ms']:.2f}", f"{rti['max_ms']:.2f}"]]
+        for backend, run in b["rti_by_backend"].items():
+            if backend != b["default_qp_backend"]:
+                rows.append([f"RTI ({backend})", "", "", f"{run['mean_ms']:.2f}", f"{run['max_ms']:.2f}"])
+        if sqp:
+            rows.append(["without RTI (full SQP)", PAPER_TABLE_3["full_sqp"]["mean_ms"],
+                         PAPER_TABLE_3["full_sqp"]["max_ms"], f"{sqp['mean_ms']:.1f}", f"{sqp['max_ms']:.1f}"])
+        sections.append(("Table 3: computation time per MPC step (ms)", H.table(
+            ["solver", "paper mean", "paper max", "this machine mean", "this machine max"], rows)
+            + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
+              "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7.</p>"))
+    mc = data["model_consistency"]
+    pairs = [key for key in mc if "_vs_" in key]
+    rows = [[pair.replace("_vs_", " vs "), f"{mc[pair]['overall']['max_abs_err']:.1e}",
+             f"{mc[pair]['overall']['max_rel_err']:.1e}"] for pair in pairs]
+    sections.append(("Model consistency (check-model)", H.table(["pair", "max abs error", "max rel error"], rows)
+                     + f"<p class='small'>{mc.get('n')} seeded random states; largest relative error "
+                       f"{mc['max_rel_err']:.1e}.</p>"))
+    figures = []
+    for key in ("fig4_overview", "fig5_overview"):
+        if key in data:
+            figures.append(f'<img src="{H.esc(data[key])}" alt="{H.esc(key)}">')
+    for name, entry in data["scenarios"].items():
+        figures.append(f'<h3>{H.esc(name)}</h3><img src="{H.esc(entry["figure"])}" alt="{H.esc(name)}">'
+                       f'<p><a href="{H.esc(entry["replay"])}">3-D replay</a> &middot; '
+                       f'<a href="{H.esc(entry["run_dir"])}/summary.json">summary.json</a></p>')
+    sections.append(("Figures", "".join(figures)))
+    return H.page("pulley-verify report", sections, intro + f"<p class='small'>Python {platform.python_version()}"
+                  "</p>")

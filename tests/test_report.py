@@ -1,0 +1,90 @@
+"""`pulley-verify report`: the files it promises, offline pages, and (headless Chromium) pages that render.
+
+Chromium (Debian's `chromium`) is installed by `.ci/run`; on a machine without it the rendering test is skipped,
+except under CI (``CI`` set), where its absence is a failure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from pulley_verify.cli import main
+from pulley_verify.resources import data_dir
+
+TESTS = Path(__file__).resolve().parent / "scenarios"
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+FETCHED = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?\s*(?:https?:)?//|https://""")
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    code = main(["report", "--out", str(out), "--no-bench", "--quiet", "--scenarios",
+                 str(data_dir("ocp") / "fig4a.toml"), str(data_dir("ocp") / "fig5a.toml"),
+                 str(TESTS / "moving_tunnel.toml")])
+    assert code == 0
+    return out
+
+
+def test_the_report_writes_its_pages_figures_replays_and_runs(report_dir):
+    data = json.loads((report_dir / "report.json").read_text())
+    assert set(data["scenarios"]) == {"fig4a", "fig5a", "moving_tunnel"} and not data["interrupted"]
+    for name, entry in data["scenarios"].items():
+        assert (report_dir / f"{name}.png").stat().st_size > 20_000
+        assert (report_dir / f"{name}_replay.html").stat().st_size > 1_000_000
+        assert (report_dir / "runs" / name / "trajectory.npz").exists()
+        assert entry["summary"]["reached"] and entry["summary"]["collision_free"]
+    assert (report_dir / "fig4_overview.png").exists() and (report_dir / "fig5_overview.png").exists()
+    assert data["model_consistency"]["max_rel_err"] < 1e-9
+    index = (report_dir / "index.html").read_text()
+    for name in data["scenarios"]:
+        assert f'href="{name}_replay.html"' in index and f'src="{name}.png"' in index
+
+
+def test_no_page_references_a_network_resource(report_dir):
+    for page in [report_dir / "index.html", *report_dir.glob("*_replay.html")]:
+        match = FETCHED.search(page.read_text())
+        assert match is None, f"{page.name} references the network: {match.group(0)!r}"
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _screenshot(page: Path, png: Path, size: str, profile: Path) -> np.ndarray:
+    browser = _chromium()
+    subprocess.run([browser, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={size}",
+                    "--virtual-time-budget=6000", f"--screenshot={png}", page.as_uri()],
+                   capture_output=True, timeout=180, check=True)
+    return mpimg.imread(png)[..., :3]
+
+
+def test_pages_render_in_headless_chromium(report_dir, tmp_path):
+    if _chromium() is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI must have chromium (.ci/run installs Debian's chromium)")
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    index = _screenshot(report_dir / "index.html", tmp_path / "index.png", "1280,2400", tmp_path / "profile")
+    assert index.std() > 0.05  # text, tables and figures, not a blank page
+    # the figures were loaded: the load's orange path colour appears in the page's pixels
+    orange = (index[..., 0] > 0.7) & (index[..., 1] > 0.25) & (index[..., 1] < 0.45) & (index[..., 2] < 0.25)
+    assert orange.sum() > 200
+    replay = _screenshot(report_dir / "fig4a_replay.html", tmp_path / "replay.png", "1280,800", tmp_path / "profile")
+    # the 3-D scene is drawn: the quadrotor's blue disc and the load's orange sphere are on screen
+    blue = (replay[..., 2] > 0.45) & (replay[..., 0] < 0.25) & (replay[..., 1] < 0.45)
+    orange = (replay[..., 0] > 0.6) & (replay[..., 1] < 0.45) & (replay[..., 2] < 0.3)
+    assert blue.sum() > 30 and orange.sum() > 5, (blue.sum(), orange.sum())
