@@ -173,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pulley-verify: interrupted; completed outputs are intact", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout closed early (e.g. piped into head): outputs are written, nothing to say
+        sys.stderr.close()
+        return 141
 
 
 if __name__ == "__main__":
