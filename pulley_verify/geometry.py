@@ -1,8 +1,10 @@
 """Exact clearances between the system's bodies and tunnel plates (numpy), for summaries and tests.
 
-Bodies: the load a sphere, the cable a segment (its radius subtracted), the quadrotor a disc (cylinder of the
-rotor span) tilted with the body. Plates are zero-thickness horizontal rectangles unless a thickness is given.
-Drake's `SceneGraph` (pulley_verify.verify) is the independent judge; this module is the fast reference.
+Bodies: the load a sphere and the cable a segment (its radius subtracted), both exact; the quadrotor a disc (cylinder
+of the rotor span) tilted with the body, sampled at 144 points of its rim and faces, so its clearance can come out
+too large (by up to about 1 cm measured at random poses, where a plate's edge faces the inside of a face). Plates are
+zero-thickness horizontal rectangles unless a thickness is given. Drake's `SceneGraph`
+(`pulley_verify.multibody.scene`, used by `pulley-verify verify`) is the independent judge; this is the fast reference.
 """
 
 from __future__ import annotations
@@ -25,21 +27,31 @@ def _point_rectangle_distance(points: np.ndarray, x: tuple, y: tuple, z: float, 
 
 
 def _segment_rectangle_distance(a: np.ndarray, b: np.ndarray, x: tuple, y: tuple, z: float,
-                                half_thickness: float, samples: int = 41) -> np.ndarray:
-    """Distance (T,) from segments a->b (T, 3) to a plate; 0 when a segment pierces it."""
-    s = np.linspace(0.0, 1.0, samples)
-    best = np.full(a.shape[0], np.inf)
-    for si in s:
-        best = np.minimum(best, _point_rectangle_distance(a + si * (b - a), x, y, z, half_thickness))
-    # a segment crossing the plate's plane inside its footprint pierces it
-    da, db = a[:, 2] - z, b[:, 2] - z
-    crossing = da * db < 0
-    if np.any(crossing):
-        frac = np.where(crossing, da / np.where(crossing, da - db, 1.0), 0.0)
-        hit = a + frac[:, None] * (b - a)
-        inside = (crossing & (hit[:, 0] >= x[0]) & (hit[:, 0] <= x[1]) & (hit[:, 1] >= y[0]) & (hit[:, 1] <= y[1]))
-        best = np.where(inside, 0.0, best)
-    return best
+                                half_thickness: float, iterations: int = 64) -> np.ndarray:
+    """Distance (T,) from segments a->b (T, 3) to a plate; 0 when a segment pierces it.
+
+    The distance of the point a + s (b - a) to the (convex) plate is convex in s, so a golden-section search on
+    [0, 1] finds its minimum: after 64 steps the bracket is 0.618^64 ~ 4e-14 of the segment, the distance exact to
+    round-off (1-Lipschitz in the point).
+    """
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    count = a.shape[0]
+    lo, hi = np.zeros(count), np.ones(count)
+
+    def at(s):
+        return _point_rectangle_distance(a + s[:, None] * (b - a), x, y, z, half_thickness)
+
+    s1, s2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    f1, f2 = at(s1), at(s2)
+    for _ in range(iterations):
+        left = f1 <= f2  # the minimum lies in [lo, s2]
+        hi = np.where(left, s2, hi)
+        lo = np.where(left, lo, s1)
+        s_new = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
+        f_new = at(s_new)
+        s2, f2, s1, f1 = (np.where(left, s1, s_new), np.where(left, f1, f_new),
+                          np.where(left, s_new, s2), np.where(left, f_new, f2))
+    return np.minimum.reduce([f1, f2, at(np.zeros(count)), at(np.ones(count))])
 
 
 def clearances(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams, times: np.ndarray | None = None,
