@@ -14,7 +14,7 @@ from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.io import read_npz, write_json, write_npz, write_text
 from pulley_verify.ocp.solver import SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
-from pulley_verify.plant import ClosedFormPlant
+from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.scenario import Scenario
 
 
@@ -57,9 +57,9 @@ class Trajectory:
 
 def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", progress: bool = False,
             plant=None, solver_object=None) -> Trajectory:
-    """Fly ``scenario`` in closed loop with the named solver; the plant defaults to the closed-form model."""
+    """Fly ``scenario`` in closed loop with the named solver; the plant defaults to ``scenario.plant``."""
     h = scenario.horizon
-    plant = plant or ClosedFormPlant(params, h.dt, scenario.plant.step, locked_pulley=scenario.plant.lock_pulley)
+    plant = plant or make_plant(params, scenario)
     mpc = solver_object or SOLVERS[solver](params, scenario)
     steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
@@ -158,11 +158,14 @@ def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) 
 
 
 def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalParams | None = None, *,
-         solver: str = "rti", progress: bool = False) -> tuple[Trajectory, dict]:
-    """Closed-loop run of ``scenario``; with ``out`` writes trajectory.npz, summary.json and scenario.toml there."""
+         solver: str = "rti", progress: bool = False, plant=None) -> tuple[Trajectory, dict]:
+    """Closed-loop run of ``scenario``; with ``out`` writes trajectory.npz, summary.json and scenario.toml there.
+
+    The plant defaults to the one ``scenario.plant`` names (`pulley_verify.plant.make_plant`)."""
     params = params or load_params()
-    traj = run_mpc(params, scenario, solver=solver, progress=progress)
-    summary = summarize(traj, params, scenario)
+    plant = plant or make_plant(params, scenario)
+    traj = run_mpc(params, scenario, solver=solver, progress=progress, plant=plant)
+    summary = {**summarize(traj, params, scenario), "plant": describe_plant(plant)}
     if out is not None:
         out = Path(out)
         write_text(out / "scenario.toml", scenario.to_toml())

@@ -1,4 +1,5 @@
-"""Plants the MPC flies: the closed-form model integrated finely with zero-order-hold inputs."""
+"""Plants the MPC flies: the closed-form model integrated finely with zero-order-hold inputs, or a Drake plant
+(`pulley_verify.multibody.drake_plant`), chosen by `make_plant`."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pulley_verify import state as S
 from pulley_verify.dynamics import build_dynamics, rk4_step_function
 from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams
+from pulley_verify.scenario import Scenario
 
 
 class ClosedFormPlant:
@@ -28,6 +30,10 @@ class ClosedFormPlant:
         states = np.asarray(self._accumulate(x, np.tile(np.asarray(u, dtype=float)[:, None], (1, self.substeps))))
         return states.T
 
+    def describe(self) -> dict:
+        """JSON-ready description of the plant."""
+        return {"name": self.name, "step_s": self.step, "m_L": self.params.m_L, "I_p": self.params.I_p}
+
     def renormalize(self, x: np.ndarray) -> np.ndarray:
         """The state with p projected back to the unit sphere and omega normal to it (integration drift)."""
         x = x.copy()
@@ -35,3 +41,38 @@ class ClosedFormPlant:
         x[S.P] = p
         x[S.OMEGA] -= (x[S.OMEGA] @ p) * p
         return x
+
+
+def describe_plant(plant) -> dict:
+    """JSON-ready description of a plant: its ``describe()`` if it has one, else its name."""
+    describe = getattr(plant, "describe", None)
+    return describe() if callable(describe) else {"name": str(getattr(plant, "name", type(plant).__name__))}
+
+
+def plant_params(params: PhysicalParams, scenario: Scenario) -> PhysicalParams:
+    """The plant's parameters: the model's with m_L and I_p scaled by ``[plant]`` load_mass_factor and
+    pulley_inertia_factor (parametric mismatch; the MPC keeps ``params``)."""
+    settings = scenario.plant
+    if settings.load_mass_factor == 1.0 and settings.pulley_inertia_factor == 1.0:
+        return params
+    return params.replace(m_L=params.m_L * settings.load_mass_factor, I_p=params.I_p * settings.pulley_inertia_factor)
+
+
+def make_plant(params: PhysicalParams, scenario: Scenario):
+    """The plant named by ``scenario.plant.model`` ("closed_form", "drake", "drake-hifi"), at its step, with the
+    parametric mismatch of `plant_params`. Each has ``advance(x, u)``, ``renormalize(x)``, ``step``, ``substeps``
+    and ``name``."""
+    settings, dt = scenario.plant, scenario.horizon.dt
+    physical = plant_params(params, scenario)
+    if settings.model == "closed_form":
+        return ClosedFormPlant(physical, dt, settings.step, locked_pulley=settings.lock_pulley)
+    if settings.lock_pulley:
+        raise ConfigError("a locked pulley is only available with the closed_form plant", key="plant.model",
+                          value=settings.model)
+    from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
+
+    if settings.model == "drake":
+        return DrakePlant(physical, dt, settings.step)
+    if settings.model == "drake-hifi":
+        return HifiPlant(physical, dt, settings.step)
+    raise ConfigError("unknown plant model", key="plant.model", value=settings.model)

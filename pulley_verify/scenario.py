@@ -96,11 +96,17 @@ class Bounds:
     tilt: float
 
 
+#: Plant models a scenario can name in ``[plant] model`` (see `pulley_verify.plant.make_plant`).
+PLANT_MODELS = ("closed_form", "drake", "drake-hifi")
+
+
 @dataclass(frozen=True)
 class PlantSettings:
-    model: str
-    step: float
+    model: str  #: one of `PLANT_MODELS`
+    step: float  #: s, the plant's integration (or, for "drake-hifi", time) step
     lock_pulley: bool
+    load_mass_factor: float = 1.0  #: the plant's m_L = this x the model's (parametric mismatch)
+    pulley_inertia_factor: float = 1.0  #: the plant's I_p = this x the model's
 
 
 @dataclass(frozen=True)
@@ -138,6 +144,27 @@ class Scenario:
         """A copy with another horizon (as `bench --N --dt`)."""
         return self.replace(horizon=dataclasses.replace(self.horizon, N=N or self.horizon.N,
                                                         dt=dt or self.horizon.dt))
+
+    def with_plant(self, model: str | None = None, load_mass_factor: float | None = None,
+                   pulley_inertia_factor: float | None = None) -> Scenario:
+        """A copy with the ``[plant]`` model and mismatch factors replaced where given (as `plan --plant` does)."""
+        changes = {}
+        if model is not None:
+            if model not in PLANT_MODELS:
+                raise ConfigError(f"must be one of {', '.join(PLANT_MODELS)}", key="--plant", value=model)
+            changes["model"] = model
+        for key, value in (("load_mass_factor", load_mass_factor), ("pulley_inertia_factor", pulley_inertia_factor)):
+            if value is not None:
+                if not value > 0:
+                    raise ConfigError("must be > 0", key="--" + key.replace("_", "-"), value=value)
+                changes[key] = float(value)
+        if not changes:
+            return self
+        plant = dataclasses.replace(self.plant, **changes)
+        if plant.lock_pulley and plant.model != "closed_form":
+            raise ConfigError("a locked pulley is only available with the closed_form plant", key="--plant",
+                              value=plant.model)
+        return self.replace(plant=plant)
 
     def to_toml(self) -> str:
         """The scenario with every default filled in, as TOML text (a run directory's ``scenario.toml``)."""
@@ -264,9 +291,11 @@ def _build(root: Table, path: Path) -> Scenario:
         raise ConfigError("the lower thrust bound must be >= 0 (rotors push)", file=path, key="bounds.thrust",
                           value=list(bounds_values.thrust))
     plant = root.table("plant")
-    plant_values = PlantSettings(model=plant.string("model", choices=("closed_form",)),
+    plant_values = PlantSettings(model=plant.string("model", choices=PLANT_MODELS),
                                  step=plant.number("step", positive=True, maximum=0.1),
-                                 lock_pulley=plant.boolean("lock_pulley", False))
+                                 lock_pulley=plant.boolean("lock_pulley", False),
+                                 load_mass_factor=plant.number("load_mass_factor", 1.0, positive=True),
+                                 pulley_inertia_factor=plant.number("pulley_inertia_factor", 1.0, positive=True))
     plant.finish()
     solver = root.table("solver")
     solver_values = SolverSettings(max_consecutive_faults=solver.integer("max_consecutive_faults", minimum=1),
@@ -280,6 +309,9 @@ def _build(root: Table, path: Path) -> Scenario:
     for key, value in (("start.cable_length", start_length), ("goal.cable_length", goal_length)):
         if not low <= value <= high:
             raise ConfigError(f"outside the cable-length bounds [{low}, {high}]", file=path, key=key, value=value)
+    if plant_values.lock_pulley and plant_values.model != "closed_form":
+        raise ConfigError("a locked pulley is only available with the closed_form plant", file=path,
+                          key="plant.model", value=plant_values.model)
     if plant_values.step > horizon_values.dt:
         raise ConfigError(f"must not exceed horizon.dt = {horizon_values.dt}", file=path, key="plant.step",
                           value=plant_values.step)

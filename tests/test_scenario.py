@@ -74,3 +74,15 @@ def test_missing_required_keys(tmp_path):
         load_scenario(write(tmp_path, BASE.split("[[tunnels]]")[0]))
     with pytest.raises(ConfigError, match="goal: required key is missing"):
         load_scenario(write(tmp_path, BASE.replace("[goal]", "[goals]")))
+
+
+def test_plant_section_names_a_drake_plant_and_the_mismatch(tmp_path):
+    s = load_scenario(write(tmp_path, BASE + '\n[plant]\nmodel = "drake-hifi"\nload_mass_factor = 1.2\n'))
+    assert s.plant.model == "drake-hifi" and s.plant.load_mass_factor == 1.2 and s.plant.pulley_inertia_factor == 1.0
+    for text, fragment in (('model = "mujoco"', "must be one of closed_form, drake, drake-hifi"),
+                           ("pulley_inertia_factor = 0.0", "plant.pulley_inertia_factor = 0.0: must be > 0"),
+                           ('model = "drake"\nlock_pulley = true', "plant.model = 'drake': a locked pulley")):
+        path = write(tmp_path, BASE + "\n[plant]\n" + text + "\n")
+        with pytest.raises(ConfigError) as info:
+            load_scenario(path)
+        assert fragment in str(info.value) and str(path) in str(info.value)

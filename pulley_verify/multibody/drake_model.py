@@ -34,11 +34,13 @@ def build_plant(params: PhysicalParams, plant: MultibodyPlant | None = None) -> 
 class DrakeModel:
     """A finalized continuous Drake plant of one parameter set, with maps to and from the paper's state."""
 
-    def __init__(self, params: PhysicalParams) -> None:
+    def __init__(self, params: PhysicalParams, plant: MultibodyPlant | None = None) -> None:
+        """``plant``: a finalized plant holding this system (default: a new continuous one of ``params``)."""
         self.params = params
-        self.plant = build_plant(params)
-        self.plant.Finalize()
-        plant = self.plant
+        if plant is None:
+            plant = build_plant(params)
+            plant.Finalize()
+        self.plant = plant
         self.quadrotor = plant.GetBodyByName(rd.QUADROTOR_LINK)
         self.load = plant.GetBodyByName(rd.LOAD_LINK)
         self.roll = plant.GetJointByName(rd.ROLL_JOINT)

@@ -1,0 +1,117 @@
+"""Drake plants the closed-loop MPC can fly, with the interface of `pulley_verify.plant.ClosedFormPlant`.
+
+`advance(x, u)` writes the paper's state x into the plant, holds u (zero-order hold) for one MPC interval dt and
+returns the states at every ``step`` (s) of it; one `Simulator` and one context are built once and reused, only the
+state, the time (reset to 0) and the fixed input value change per interval. So the MPC is a discrete controller with
+period dt around a Drake plant.
+
+- `DrakePlant` ("drake"): the continuous `MultibodyPlant` of `DrakeModel` (the paper's model, built independently)
+  under an error-controlled RK5 (`runge_kutta5`, target accuracy ``accuracy``);
+- `HifiPlant` ("drake-hifi"): the discrete plant of `HifiModel` (rotating pulley, coupler constraint, SAP), its
+  time step the plant step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from pulley_verify import state as S
+from pulley_verify.errors import ConfigError
+from pulley_verify.multibody.drake_model import DrakeModel
+from pulley_verify.multibody.drake_simulation import PaperInputAdapter
+from pulley_verify.multibody.hifi_model import HifiModel
+from pulley_verify.params import PhysicalParams
+
+#: Default target accuracy of the continuous plant's RK5 (Drake's relative error measure per step).
+DRAKE_ACCURACY = 1e-12
+
+
+def _substeps(dt: float, step: float) -> int:
+    substeps = round(dt / step)
+    if substeps < 1 or abs(substeps * step - dt) > 1e-9 * dt:
+        raise ConfigError(f"must divide horizon.dt = {dt} into whole steps", key="plant.step", value=step)
+    return substeps
+
+
+class _SimulatedPlant:
+    """A `DrakeModel` (or subclass) in a diagram with a `PaperInputAdapter`; u is the diagram's input port 0."""
+
+    name = "drake"
+
+    def __init__(self, model: DrakeModel, dt: float, step: float) -> None:
+        self.model, self.params, self.dt, self.step = model, model.params, float(dt), float(step)
+        self.substeps = _substeps(dt, step)
+        builder = DiagramBuilder()
+        plant = builder.AddSystem(model.plant)
+        adapter = builder.AddSystem(PaperInputAdapter(model))
+        builder.ExportInput(adapter.u_port, "u")
+        builder.Connect(plant.get_body_poses_output_port(), adapter.poses_port)
+        builder.Connect(adapter.GetOutputPort("spatial_forces"), plant.get_applied_spatial_force_input_port())
+        builder.Connect(adapter.GetOutputPort("actuation"), plant.get_actuation_input_port())
+        self.diagram = builder.Build()
+        self.simulator = Simulator(self.diagram)
+        self.context = self.simulator.get_mutable_context()
+        self.plant_context = model.plant.GetMyMutableContextFromRoot(self.context)
+        self._u_port = self.diagram.get_input_port(0)
+
+    def _start(self, x: np.ndarray, u: np.ndarray) -> None:
+        self.context.SetTime(0.0)
+        self.model.set_state(self.plant_context, np.asarray(x, dtype=float))
+        self._u_port.FixValue(self.context, np.asarray(u, dtype=float))
+        self.simulator.Initialize()
+
+    def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States (substeps, 20) at step, 2 step, ..., dt after ``x`` under constant ``u``."""
+        self._start(x, u)
+        out = np.empty((self.substeps, S.NX))
+        for i in range(self.substeps):
+            self.simulator.AdvanceTo((i + 1) * self.step)
+            out[i] = self.model.paper_state(self.plant_context)
+        return out
+
+    def advance_to(self, x: np.ndarray, u: np.ndarray, duration: float) -> np.ndarray:
+        """The state (20,) ``duration`` (s) after ``x`` under constant ``u``, without stops in between."""
+        self._start(x, u)
+        self.simulator.AdvanceTo(float(duration))
+        return self.model.paper_state(self.plant_context)
+
+    def renormalize(self, x: np.ndarray) -> np.ndarray:
+        """The state with p projected to the unit sphere and omega normal to it (a no-op up to round-off here)."""
+        x = x.copy()
+        p = x[S.P] / np.linalg.norm(x[S.P])
+        x[S.P] = p
+        x[S.OMEGA] -= (x[S.OMEGA] @ p) * p
+        return x
+
+    def describe(self) -> dict:
+        """JSON-ready description of the plant."""
+        return {"name": self.name, "step_s": self.step, "m_L": self.params.m_L, "I_p": self.params.I_p}
+
+
+class DrakePlant(_SimulatedPlant):
+    """The continuous Drake plant (the paper's model), RK5 with error control at ``accuracy``."""
+
+    name = "drake"
+
+    def __init__(self, params: PhysicalParams, dt: float, step: float, *, accuracy: float = DRAKE_ACCURACY) -> None:
+        super().__init__(DrakeModel(params), dt, step)
+        self.accuracy = float(accuracy)
+        integrator = ResetIntegratorFromFlags(self.simulator, "runge_kutta5", float(dt))
+        integrator.set_target_accuracy(self.accuracy)
+
+    def describe(self) -> dict:
+        return {**super().describe(), "integrator": "runge_kutta5", "accuracy": self.accuracy}
+
+
+class HifiPlant(_SimulatedPlant):
+    """The discrete plant with a rotating pulley (`HifiModel`), time step = ``step``."""
+
+    name = "drake-hifi"
+
+    def __init__(self, params: PhysicalParams, dt: float, step: float, **model_options) -> None:
+        super().__init__(HifiModel(params, time_step=step, **model_options), dt, step)
+
+    def describe(self) -> dict:
+        return {**super().describe(), "discrete_solver": "sap", "rotor_mass_kg": self.model.rotor_mass}

@@ -1,0 +1,95 @@
+"""Drake as the closed loop's plant: the continuous plant reproduces the closed-form one, the high-fidelity plant
+(rotating pulley, coupler constraint) behaves as exact physics says it must."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pulley_verify import state as S
+from pulley_verify.dynamics import hover_input, paper_hover_input
+from pulley_verify.errors import ConfigError
+from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
+from pulley_verify.plant import ClosedFormPlant, make_plant
+from pulley_verify.scenario import load_scenario
+
+DT, STEP = 0.06, 0.001
+SHORT = """duration = 1.2
+[start]
+load_position = [0.0, 0.0, 1.0]
+cable_length = 1.0
+[goal]
+load_position = [1.0, 0.0, 1.2]
+cable_length = 0.8
+[[tunnels]]
+x = [2.0, 4.0]
+y = [-0.5, 0.5]
+z = [1.2, 1.8]
+"""
+
+
+@pytest.fixture(scope="module")
+def short_scenario(tmp_path_factory):
+    path = tmp_path_factory.mktemp("scenarios") / "short.toml"
+    path.write_text(SHORT, encoding="utf-8")
+    return load_scenario(path)
+
+
+def moving_state():
+    x = S.hanging_state([0.0, 0.0, 1.0], 0.8)
+    a, b = 0.2, -0.3
+    x[S.P] = [np.sin(b), -np.sin(a) * np.cos(b), -np.cos(a) * np.cos(b)]
+    x[S.PHI] = [0.1, -0.2, 0.4]
+    x[S.V_L] = [0.5, -0.2, 0.3]
+    x[S.OMEGA] = np.cross(x[S.P], [0.4, -0.3, 0.2])
+    x[S.OMEGA_B] = [0.3, -0.5, 0.2]
+    x[S.LDOT] = -0.3
+    return x
+
+
+def test_drake_plant_reproduces_the_closed_form_plant(params):
+    x, u = moving_state(), hover_input(params) + np.array([2.0, 0.05, -0.04, 0.02, 0.03])
+    closed = ClosedFormPlant(params, DT, STEP).advance(x, u)
+    drake_plant = DrakePlant(params, DT, STEP)
+    drake = drake_plant.advance(x, u)
+    assert drake.shape == closed.shape == (60, S.NX)
+    np.testing.assert_allclose(drake, closed, rtol=0, atol=1e-9)
+    # the same simulator again, from another state: nothing carried over
+    np.testing.assert_allclose(drake_plant.advance(closed[-1], u), ClosedFormPlant(params, DT, STEP).advance(
+        closed[-1], u), rtol=0, atol=1e-9)
+
+
+def test_hifi_plant_hangs_still_with_no_moment_and_pitches_with_the_papers(params):
+    plant = HifiPlant(params, DT, STEP)
+    x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
+    still = plant.advance(x, paper_hover_input(params))  # M = 0: the motor's reaction is internal
+    # (SAP's near-rigid coupler lets L' settle by about 3e-6 m/s in the first step after the state is written)
+    assert np.abs(still - x).max() < 1e-5
+    assert plant.model.coupler_violation(plant.plant_context) < 1e-6
+    pitched = plant.advance(x, hover_input(params))  # the paper's equilibrium, M = tau e_p
+    # an uncancelled pitch moment tau e_p = -m_L g r e_p: Omega_y' = tau / I_yy (rotor and load barely resist)
+    expected = -params.m_L * params.g * params.r / params.I_Q[1, 1] * DT
+    assert pitched[-1, S.OMEGA_B.start + 1] == pytest.approx(expected, rel=0.05)
+
+
+def test_hifi_plant_keeps_the_pulley_tied_to_the_cable(params):
+    plant = HifiPlant(params, DT, STEP)
+    states = plant.advance(moving_state(), hover_input(params) + np.array([1.0, 0.02, 0.03, -0.01, 0.05]))
+    model, context = plant.model, plant.plant_context
+    assert model.coupler_violation(context) < 1e-6
+    assert model.shaft.get_angular_rate(context) * params.r == pytest.approx(states[-1, S.LDOT], abs=1e-6)
+    assert np.all(np.isfinite(states))
+
+
+def test_make_plant_honours_the_scenario_and_the_mismatch_factors(params, short_scenario):
+    scenario = short_scenario.with_plant("drake-hifi", load_mass_factor=1.3, pulley_inertia_factor=2.0)
+    plant = make_plant(params, scenario)
+    assert plant.name == "drake-hifi" and plant.substeps == 60
+    assert plant.params.m_L == pytest.approx(1.3 * params.m_L) and plant.params.I_p == pytest.approx(2 * params.I_p)
+    assert make_plant(params, short_scenario).name == "closed_form"
+    with pytest.raises(ConfigError, match="--load-mass-factor"):
+        short_scenario.with_plant(load_mass_factor=0.0)
+    locked = short_scenario.replace(plant=short_scenario.plant.__class__(model="closed_form", step=STEP,
+                                                                          lock_pulley=True))
+    with pytest.raises(ConfigError, match="locked pulley"):
+        locked.with_plant("drake")
