@@ -48,15 +48,14 @@ def _cmd_check_model(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from pulley_verify.mpc import plan
     from pulley_verify.params import load_params
     from pulley_verify.scenario import load_scenario
+    from pulley_verify.verify.closed_loop import plan_with_reference
 
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario).with_plant(args.plant, args.load_mass_factor, args.pulley_inertia_factor)
     params = load_params(args.params)
-    if args.plant != "closed_form":
-        raise ConfigError("only the closed-form plant is available in this version", key="--plant", value=args.plant)
-    _, summary = plan(scenario, args.out, params, solver=args.solver, progress=not args.quiet)
+    _, summary = plan_with_reference(scenario, args.out, params, solver=args.solver, progress=not args.quiet,
+                                     reference=not args.no_reference)
     clearance = summary["min_clearance_m"]
     print(f"{scenario.name}: {summary['status']}; goal {'reached' if summary['reached'] else 'NOT reached'} "
           f"(final error {summary['final_error_m']:.3f} m); "
@@ -65,11 +64,47 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           + f"; L in [{summary['cable_length_range_m'][0]:.2f}, {summary['cable_length_range_m'][1]:.2f}] m; "
           f"solve time mean {summary['solve_time_ms']['mean']:.1f} ms, max {summary['solve_time_ms']['max']:.1f} ms; "
           f"wrote {args.out}")
+    if "divergence_from_closed_form" in summary:
+        d = summary["divergence_from_closed_form"]
+        print(f"plant {scenario.plant.model} vs closed_form: max |x_L difference| {d['max_load_position_m']:.3g} m "
+              f"(t = {d['t_max_load_position_s']:.2f} s), max attitude difference {d['max_attitude_rad']:.3g} rad, "
+              f"max |L difference| {d['max_cable_length_m']:.3g} m")
     ok = summary["reached"] and summary["collision_free"] and summary["status"] == "completed"
     return 0 if ok else 1
 
 
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from pulley_verify.io import write_json
+    from pulley_verify.params import load_params
+    from pulley_verify.verify import verify_run
+
+    if args.subsamples < 4:
+        raise ConfigError("must be >= 4", key="--subsamples", value=args.subsamples)
+    if not args.tolerance > 0:
+        raise ConfigError("must be > 0", key="--tolerance", value=args.tolerance)
+    params = load_params(args.params) if args.params else None
+    report = verify_run(args.directory, params=params, subsamples=args.subsamples, defect_tolerance=args.tolerance,
+                        progress=not args.quiet)
+    path = write_json(args.json or args.directory / "verify.json", report)
+    clear, defect = report["min_clearance_m"], report["max_step_defect"]
+    contact = report["first_contact"]
+    print(f"{report['scenario']}: "
+          + ("no obstacle, " if clear is None else f"min clearance {clear * 100:.2f} cm (analytic "
+             f"{report['min_clearance_analytic_m'] * 100:.2f} cm), ")
+          + ("collision-free" if report["collision_free"] else
+             f"COLLISION at t = {contact['t_s']:.3f} s ({contact['body']} / tunnel {contact['tunnel']} "
+             f"{contact['plate']} plate)")
+          + "; " + ("step replay skipped" if defect is None else f"max step defect {defect:.1e} (tolerance "
+                    f"{report['step_defect_tolerance']:g}{'' if report['step_consistent'] else ', INCONSISTENT'})")
+          + f"; min tension {report['min_tension_N']:.2f} N"
+          + ("" if report["taut"] else f", SLACK for {report['slack_duration_s']:.3f} s")
+          + f"; {'PASS' if report['passed'] else 'FAIL'} in {report['timing_s']['total']:.1f} s; wrote {path}")
+    return 0 if report["passed"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from pulley_verify.scenario import PLANT_MODELS
+
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     check = sub.add_parser("check-model", help="closed form vs Drake vs Pinocchio at random states")
@@ -81,11 +116,25 @@ def build_parser() -> argparse.ArgumentParser:
     plan = sub.add_parser("plan", help="closed-loop RTI MPC run of a scenario")
     plan.add_argument("scenario", type=Path, help="scenario TOML (e.g. ocp/fig4a.toml)")
     plan.add_argument("--out", type=Path, required=True, help="run directory to write")
-    plan.add_argument("--plant", default="closed_form", help="plant model (default closed_form)")
+    plan.add_argument("--plant", choices=PLANT_MODELS,
+                      help="plant model (default: the scenario's [plant] model, closed_form)")
+    plan.add_argument("--load-mass-factor", type=float, help="plant's load mass / the model's (default 1)")
+    plan.add_argument("--pulley-inertia-factor", type=float, help="plant's pulley inertia / the model's (default 1)")
+    plan.add_argument("--no-reference", action="store_true",
+                      help="on another plant, skip the closed-form run that the divergence is measured against")
     plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
     plan.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")
     plan.set_defaults(run=_cmd_plan)
+    verify = sub.add_parser("verify", help="replay of a run in Drake: collisions, step consistency, cable tension")
+    verify.add_argument("directory", type=Path, metavar="DIR", help="run directory written by plan")
+    verify.add_argument("--json", type=Path, help="write the report here (default RUN/verify.json)")
+    verify.add_argument("--subsamples", type=int, default=5,
+                        help="fine samples posed between recorded states (default 5, at least 4)")
+    verify.add_argument("--tolerance", type=float, default=1e-6, help="largest step defect accepted (default 1e-6)")
+    verify.add_argument("--params", type=Path, help="parameter TOML (default: the run's, from summary.json)")
+    verify.add_argument("--quiet", action="store_true", help="no progress bar")
+    verify.set_defaults(run=_cmd_verify)
     return parser
 
 

@@ -138,3 +138,30 @@ def load_params(path: str | Path | None = None) -> PhysicalParams:
         return PhysicalParams(**values, geometry=CollisionGeometry(**geometry_values), source=str(path))
     except ConfigError as exc:
         raise ConfigError(exc.reason, file=path, key=keys.get(exc.key, exc.key), value=exc.value) from None
+
+
+def params_from_dict(data: dict, file: str | Path | None = None) -> PhysicalParams:
+    """The parameters of a `PhysicalParams.to_dict` view (e.g. a run's summary.json), validated.
+
+    Raises `ConfigError` naming ``file`` and the missing or bad key.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError("expected a table of parameters", file=file, key="params", value=type(data).__name__)
+    names = ("m_Q", "m_L", "I_Q", "I_p", "r", "e_p")
+    for name in names:
+        if name not in data:
+            raise ConfigError("required key is missing", file=file, key=f"params.{name}")
+    geometry = data.get("geometry", {})
+    known = {f.name for f in dataclasses.fields(CollisionGeometry)}
+    if not isinstance(geometry, dict) or set(geometry) - known:
+        raise ConfigError(f"expected a table with keys among {sorted(known)}", file=file, key="params.geometry",
+                          value=geometry)
+    try:
+        return PhysicalParams(m_Q=data["m_Q"], m_L=data["m_L"], I_Q=np.asarray(data["I_Q"], dtype=float),
+                              I_p=data["I_p"], r=data["r"], e_p=np.asarray(data["e_p"], dtype=float),
+                              g=data.get("g", 9.81), geometry=CollisionGeometry(**geometry),
+                              source=str(data.get("source", file or "<dict>")))
+    except ConfigError as exc:
+        raise ConfigError(exc.reason, file=file, key=f"params.{exc.key}", value=exc.value) from None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"malformed parameters: {exc}", file=file, key="params") from None

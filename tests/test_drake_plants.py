@@ -1,7 +1,12 @@
 """Drake as the closed loop's plant: the continuous plant reproduces the closed-form one, the high-fidelity plant
-(rotating pulley, coupler constraint) behaves as exact physics says it must."""
+(rotating pulley, coupler constraint) behaves as exact physics says it must, and `plan --plant` measures both
+against the closed-form run."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -12,6 +17,7 @@ from pulley_verify.errors import ConfigError
 from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
 from pulley_verify.plant import ClosedFormPlant, make_plant
 from pulley_verify.scenario import load_scenario
+from pulley_verify.verify.closed_loop import plan_with_reference
 
 DT, STEP = 0.06, 0.001
 SHORT = """duration = 1.2
@@ -93,3 +99,33 @@ def test_make_plant_honours_the_scenario_and_the_mismatch_factors(params, short_
                                                                           lock_pulley=True))
     with pytest.raises(ConfigError, match="locked pulley"):
         locked.with_plant("drake")
+
+
+@pytest.mark.slow
+def test_closed_loops_on_drake_plants_are_measured_against_the_closed_form_run(params, short_scenario):
+    _, drake = plan_with_reference(short_scenario.with_plant("drake"), None, params)
+    gap = drake["divergence_from_closed_form"]
+    assert gap["samples"] == 21 and gap["max_state_inf"] < 1e-8  # same model, same MPC: integration error only
+    assert drake["plant"]["name"] == "drake"
+    _, hifi = plan_with_reference(short_scenario.with_plant("drake-hifi"), None, params)
+    gap = hifi["divergence_from_closed_form"]
+    # the uncancelled pitch moment m_L g r shows within the first second
+    assert gap["max_attitude_rad"] > 1e-2 and np.isfinite(gap["max_state_inf"])
+
+
+@pytest.mark.slow
+def test_plan_cli_on_the_drake_plant_writes_the_divergence(tmp_path, short_scenario):
+    out = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "pulley_verify", "plan", short_scenario.source, "--out", str(out),
+                             "--plant", "drake", "--load-mass-factor", "1.2", "--quiet"], capture_output=True,
+                            text=True, timeout=600, check=False)
+    assert "plant drake vs closed_form" in result.stdout, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["plant"]["name"] == "drake" and summary["plant"]["m_L"] == pytest.approx(0.6)
+    assert summary["divergence_from_closed_form"]["max_load_position_m"] > 1e-4  # a 20 % heavier load shows
+    copy = load_scenario(out / "scenario.toml")
+    assert copy.plant.model == "drake" and copy.plant.load_mass_factor == 1.2
+    result = subprocess.run([sys.executable, "-m", "pulley_verify", "plan", short_scenario.source, "--out",
+                             str(tmp_path / "bad"), "--plant", "bogus"], capture_output=True, text=True, timeout=60,
+                            check=False)
+    assert result.returncode == 2

@@ -1,0 +1,77 @@
+"""Step consistency: do a run's inputs explain its states? Each interval replayed in Drake from the recorded state.
+
+From every recorded x[k], Drake's continuous plant of the paper's model (`DrakePlant`, RK5 at target accuracy
+1e-12) under u[k] held for one interval gives x_D; the defect of the interval is |x_D - x[k+1]|_inf over the 20
+states (m, rad, m/s, rad/s mixed; Euler-angle differences wrapped to (-pi, pi]). One Simulator and context serve
+every interval.
+
+Measured on the paper's runs (closed-form plant, RK4 at 1 ms): defects up to about 1e-10, the integration error of
+the two integrators. `STEP_DEFECT_TOLERANCE` (1e-6) leaves four orders above that and is still four below what a
+10 % error in one input produces in one 60 ms interval. A run flown on another plant (drake-hifi, or a parametric
+mismatch) shows that plant's mismatch with the model here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from pulley_verify import state as S
+from pulley_verify.params import PhysicalParams
+
+#: Largest step defect (inf norm of the state difference over one interval) a consistent run may show.
+STEP_DEFECT_TOLERANCE = 1e-6
+
+
+@dataclass
+class ConsistencyReport:
+    """Per-interval defects of a replay (inf norm), their per-block maxima and the tolerance they are judged by."""
+
+    times: np.ndarray  #: (T - 1,) s, start of each interval
+    defects: np.ndarray  #: (T - 1,) inf norm of x_D - x[k + 1]
+    block_max: dict[str, float]  #: per state block (`pulley_verify.state.STATE_BLOCKS`), the largest |difference|
+    tolerance: float
+    replay_plant: str
+
+    @property
+    def max_defect(self) -> float:
+        return float(self.defects.max()) if len(self.defects) else 0.0
+
+    @property
+    def consistent(self) -> bool:
+        return self.max_defect <= self.tolerance
+
+    def to_dict(self) -> dict:
+        k = int(self.defects.argmax()) if len(self.defects) else None
+        return {"max_step_defect": self.max_defect, "step_defect_tolerance": self.tolerance,
+                "step_consistent": self.consistent,
+                "median_step_defect": float(np.median(self.defects)) if len(self.defects) else 0.0,
+                "worst_step": None if k is None else {"k": k, "t_s": float(self.times[k])},
+                "step_defect_per_block": self.block_max, "replay_plant": self.replay_plant,
+                "inconsistent_steps": int(np.sum(self.defects > self.tolerance))}
+
+
+def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a - b for paper states (.., 20), with the Euler-angle entries wrapped to (-pi, pi]."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    d[..., S.PHI] = -(np.mod(-d[..., S.PHI] + np.pi, 2.0 * np.pi) - np.pi)
+    return d
+
+
+def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,
+                   tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False) -> ConsistencyReport:
+    """Replay every interval of (t, x, u) in ``plant`` (default: `DrakePlant` of ``params``) and measure defects."""
+    if plant is None:
+        from pulley_verify.multibody.drake_plant import DrakePlant
+
+        dt = float(t[1] - t[0])
+        plant = DrakePlant(params, dt, dt)
+    diffs = np.empty((len(u), S.NX))
+    for k in tqdm(range(len(u)), desc="replay", unit="step", disable=not progress, leave=False):
+        diffs[k] = state_difference(plant.advance_to(x[k], u[k], float(t[k + 1] - t[k])), x[k + 1])
+    block_max = {name: float(np.abs(diffs[:, sl]).max()) if len(diffs) else 0.0
+                 for name, sl in S.STATE_BLOCKS.items()}
+    return ConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
+                             block_max=block_max, tolerance=tolerance, replay_plant=plant.name)
