@@ -129,3 +129,18 @@ def test_plan_cli_on_the_drake_plant_writes_the_divergence(tmp_path, short_scena
                              str(tmp_path / "bad"), "--plant", "bogus"], capture_output=True, text=True, timeout=60,
                             check=False)
     assert result.returncode == 2
+
+
+@pytest.mark.slow
+def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_scenario, tmp_path):
+    from pulley_verify.mpc import run_mpc
+    from pulley_verify.multibody.mpc_system import fly_diagram
+    from pulley_verify.verify import load_run, save_run
+
+    recorded, stats = fly_diagram(params, short_scenario)
+    interface = run_mpc(params, short_scenario, plant=DrakePlant(params, DT, STEP))
+    assert recorded.u.shape == interface.u.shape == (20, S.NU) and len(stats) == 20
+    np.testing.assert_allclose(recorded.u, interface.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(recorded.x_fine, interface.x_fine, rtol=0, atol=1e-9)
+    run = load_run(save_run(tmp_path / "diagram", recorded, short_scenario, params))  # a run verify can read
+    assert run.substeps == 60

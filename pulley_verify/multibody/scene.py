@@ -159,10 +159,6 @@ class Scene:
             poses.set_value(frame, RigidTransform(np.asarray(tunnel.velocity) * t))
         self._pose_port.FixValue(self.context, poses)
 
-    def cable_is_covered(self, length: float) -> bool:
-        """Whether the chain covers a cable of ``length`` (m) exactly (no gap, no overhang)."""
-        return self.cable_segment <= length <= self.cable_segment * self.cable_capsules + 1e-12
-
     # --- queries ------------------------------------------------------------------------------------------------
     def query_object(self):
         return self._query_port.Eval(self.context)

@@ -5,10 +5,10 @@ From every recorded x[k], Drake's continuous plant of the paper's model (`DrakeP
 states (m, rad, m/s, rad/s mixed; Euler-angle differences wrapped to (-pi, pi]). One Simulator and context serve
 every interval.
 
-Measured on the paper's runs (closed-form plant, RK4 at 1 ms): defects up to about 1e-10, the integration error of
-the two integrators. `STEP_DEFECT_TOLERANCE` (1e-6) leaves four orders above that and is still four below what a
-10 % error in one input produces in one 60 ms interval. A run flown on another plant (drake-hifi, or a parametric
-mismatch) shows that plant's mismatch with the model here.
+Measured on the paper's seven runs (closed-form plant, RK4 at 1 ms): defects of 0.7e-10 to 3e-10, the integration
+error of the two integrators. `STEP_DEFECT_TOLERANCE` (1e-6) leaves four orders above that and is over three below
+what a 1 % thrust error produces (at least 6e-3 in every 60 ms interval of fig4a; 10 %: 0.06). A run flown on
+another plant (drake-hifi, or a parametric mismatch) shows that plant's mismatch with the model here.
 """
 
 from __future__ import annotations
