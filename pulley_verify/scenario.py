@@ -62,6 +62,8 @@ class CostSettings:
     window_lateral_margin: float
     clearance_margin: float
     potential_at_margin: float
+    min_tension: float  #: N: below this cable tension the tension penalty rises ("extended")
+    tension_softness: float  #: N: width of the penalty's softplus
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,7 @@ class Weights:
     obstacle: float
     tunnel_mid_height: float
     plate_crossing: float
+    tension: float
 
 
 @dataclass(frozen=True)
@@ -300,6 +303,8 @@ def _build(root: Table, path: Path) -> Scenario:
                                **{f.name: cost.number(f.name, nonnegative=True)
                                   for f in dataclasses.fields(CostSettings) if f.name != "mode"})
     cost.finish()
+    if cost_values.tension_softness <= 0:
+        raise ConfigError("must be > 0", file=path, key="cost.tension_softness", value=cost_values.tension_softness)
     if cost_values.huber_delta <= 0 or cost_values.window_softness <= 0:
         raise ConfigError("must be > 0", file=path, key="cost.huber_delta / cost.window_softness",
                           value=(cost_values.huber_delta, cost_values.window_softness))

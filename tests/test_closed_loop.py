@@ -16,11 +16,15 @@ from pulley_verify.io import read_npz
 from pulley_verify.mpc import plan
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario, paper_scenarios
+from pulley_verify.verify.tension import tension_along
 
 TESTS = Path(__file__).resolve().parent / "scenarios"
 #: Clearance (m) every body must keep from every plate, at every 1 ms plant sample.
 CLEARANCE_MARGIN = 0.005
-CASES = [*paper_scenarios(), TESTS / "offset_tunnel.toml", TESTS / "two_tunnels.toml", TESTS / "free_flight.toml"]
+#: Cable tension (N) the closed loop keeps at every 1 ms sample ([cost] min_tension = 2 N is a soft target).
+MIN_TENSION = 0.5
+CASES = [*paper_scenarios(), TESTS / "offset_tunnel.toml", TESTS / "two_tunnels.toml", TESTS / "free_flight.toml",
+         TESTS / "moving_tunnel.toml"]
 
 
 @pytest.mark.slow
@@ -37,6 +41,10 @@ def test_scenario_is_passed_with_the_default_weights(params, path):
     assert summary["inputs_within_bounds"]
     low, high = scenario.bounds.cable_length
     assert low - 1e-3 <= traj.x_fine[:, S.L].min() and traj.x_fine[:, S.L].max() <= high + 1e-3
+    # the cable stays taut (the model's assumption) at every fine sample, with margin
+    substeps = round(scenario.horizon.dt / scenario.plant.step)
+    tension = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, substeps, params).tension
+    assert tension.min() > MIN_TENSION, tension.min()
 
 
 @pytest.mark.slow

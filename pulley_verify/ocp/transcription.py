@@ -4,8 +4,9 @@ Every function is built once per (parameters, scenario structure) and evaluated 
 (`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
 moving tunnel needs no rebuild.
 
-Stage residual r_k (41 + 2 per tunnel): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1),
-Ldot (1), u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel)],
+Stage residual r_k (42 + 2 per tunnel): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1),
+Ldot (1), u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel),
+tension penalty (1)],
 each scaled by the square root of its weight, so that
 J1 + J2 = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2 and the Gauss-Newton Hessian J^T J is exact for the quadratic part of J1.
 """
@@ -20,7 +21,7 @@ import numpy as np
 from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
-from pulley_verify.dynamics import build_dynamics, hover_input, paper_hover_input, rk4_step_function
+from pulley_verify.dynamics import build_dynamics, build_tension, hover_input, paper_hover_input, rk4_step_function
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
@@ -29,8 +30,8 @@ NR_STATE = 20  #: residual entries on the state (the terminal residual has these
 
 def stage_residual_size(n_tunnels: int) -> int:
     """Entries of the stage residual: state (20), input (5), potential (11 cable + 4 rim points), mid-height pull (1),
-    and one plate-crossing penalty per plate (2 per tunnel)."""
-    return NR_STATE + S.NU + ob.CABLE_POINTS + ob.RIM_POINTS + 1 + 2 * n_tunnels
+    one plate-crossing penalty per plate (2 per tunnel), and the tension penalty (1)."""
+    return NR_STATE + S.NU + ob.CABLE_POINTS + ob.RIM_POINTS + 1 + 2 * n_tunnels + 1
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,7 @@ class Transcription:
         self.extended = scenario.cost.mode == "extended"
         locked = scenario.plant.lock_pulley
         self.f = build_dynamics(params, locked_pulley=locked)
+        self.tension = build_tension(params, locked_pulley=locked)
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
         self._build()
         self.bounds = self._bounds()
@@ -142,9 +144,17 @@ class Transcription:
                 crossings.append(ob.crossing_penalty_sym(x, tunnel, sc.potential.alpha, sc.potential.beta))
         else:
             crossings = [ca.SX.zeros(2) for _ in tunnels]
+        if self.extended:
+            # the cable must stay taut: softplus((T_min - T) / s) * s, zero to machine precision at hover
+            softness = sc.cost.tension_softness
+            shortfall = (sc.cost.min_tension - self.tension(x, u)) / softness
+            slack = softness * ca.if_else(shortfall > 30, shortfall, ca.log1p(ca.exp(shortfall)))
+        else:
+            slack = ca.SX(0)
         return ca.vertcat(self._state_residual(x, p, w), input_weights * (u - u_des),
                           np.sqrt(wt.obstacle) * potential, np.sqrt(wt.tunnel_mid_height) * mid,
-                          np.sqrt(wt.plate_crossing) * ca.vertcat(*crossings, ca.SX.zeros(0)))
+                          np.sqrt(wt.plate_crossing) * ca.vertcat(*crossings, ca.SX.zeros(0)),
+                          np.sqrt(wt.tension) * slack)
 
     def _build(self) -> None:
         """Build each per-node function once, compile them to C (cached), and map them over the horizon."""
