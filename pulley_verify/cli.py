@@ -115,12 +115,17 @@ def _cmd_report(args: argparse.Namespace) -> int:
     for path in scenarios:
         load_scenario(path)  # every input validated before anything runs
     bench_scenario = None if args.no_bench else data_dir("ocp") / "fig4a.toml"
+    plants = () if args.plants == "none" else tuple(p.strip() for p in args.plants.split(",") if p.strip())
+    for plant in plants:
+        if plant not in ("drake", "drake-hifi"):
+            raise ConfigError("must be drake, drake-hifi or none", key="--plants", value=plant)
     data = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
-                        progress=not args.quiet)
+                        progress=not args.quiet, plants=plants)
     failed = [name for name, entry in data["scenarios"].items()
-              if not (entry["summary"]["reached"] and entry["summary"]["collision_free"])]
+              if not (entry["summary"]["reached"] and entry["summary"]["collision_free"]
+                      and entry["verify"]["passed"])]
     print(f"wrote {args.out / 'index.html'}: {len(data['scenarios'])} scenarios"
-          + (f"; not passed: {', '.join(failed)}" if failed else "; all reached, collision-free")
+          + (f"; not passed: {', '.join(failed)}" if failed else "; all reached, collision-free, verified")
           + ("; interrupted" if data["interrupted"] else ""))
     if data["interrupted"]:
         return 130
@@ -196,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", type=Path, default=Path("reports"), help="output directory (default reports/)")
     report.add_argument("--scenarios", nargs="+", help="scenario TOMLs (default: the paper's, ocp/fig4*, fig5*)")
     report.add_argument("--no-bench", action="store_true", help="skip the timing benchmark (Table 3)")
+    report.add_argument("--plants", default="drake,drake-hifi",
+                        help="Drake plants each scenario is also flown on (default drake,drake-hifi; none)")
     report.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     report.add_argument("--quiet", action="store_true", help="no progress bar")
     report.set_defaults(run=_cmd_report)

@@ -30,7 +30,7 @@ FETCHED = re.compile(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:)?//|url\(\s*["']?
 @pytest.fixture(scope="module")
 def report_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    code = main(["report", "--out", str(out), "--no-bench", "--quiet", "--scenarios",
+    code = main(["report", "--out", str(out), "--no-bench", "--quiet", "--plants", "drake-hifi", "--scenarios",
                  str(data_dir("ocp") / "fig4a.toml"), str(data_dir("ocp") / "fig5a.toml"),
                  str(TESTS / "moving_tunnel.toml")])
     assert code == 0
@@ -45,11 +45,17 @@ def test_the_report_writes_its_pages_figures_replays_and_runs(report_dir):
         assert (report_dir / f"{name}_replay.html").stat().st_size > 1_000_000
         assert (report_dir / "runs" / name / "trajectory.npz").exists()
         assert entry["summary"]["reached"] and entry["summary"]["collision_free"]
+        assert entry["verify"]["passed"] and entry["verify"]["max_step_defect"] < 1e-8
+        assert (report_dir / "runs" / name / "verify.json").exists()
+        hifi = entry["plants"]["drake-hifi"]  # the paper's (5) on the exact plant: a measured mismatch
+        assert hifi["verify"]["collision_free"] and hifi["divergence_from_closed_form"]["max_load_position_m"] > 0.01
+        assert (report_dir / hifi["run_dir"] / "trajectory.npz").exists()
     assert (report_dir / "fig4_overview.png").exists() and (report_dir / "fig5_overview.png").exists()
     assert data["model_consistency"]["max_rel_err"] < 1e-9
     index = (report_dir / "index.html").read_text()
     for name in data["scenarios"]:
         assert f'href="{name}_replay.html"' in index and f'src="{name}.png"' in index
+    assert "Verification in Drake" in index and "drake-hifi" in index
 
 
 def test_no_page_references_a_network_resource(report_dir):

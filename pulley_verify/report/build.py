@@ -16,7 +16,6 @@ model-consistency states).
 
 from __future__ import annotations
 
-import platform
 import time
 from pathlib import Path
 
@@ -33,10 +32,40 @@ from pulley_verify.report import html as H
 from pulley_verify.report.figures import overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
 from pulley_verify.scenario import load_scenario, paper_scenarios
+from pulley_verify.verify import verify_run
+from pulley_verify.verify.divergence import divergence
+
+#: Drake plants each scenario is also flown on (`plan --plant`), compared with the closed-form plant's run.
+REPORT_PLANTS = ("drake", "drake-hifi")
+
+
+def verify_and_compare(scenario, run_dir: Path, traj, params: PhysicalParams, plants: tuple[str, ...]) -> dict:
+    """`verify` of the run in ``run_dir`` (written there), and the same scenario flown on each Drake plant:
+    divergence from the closed-form run, outcome, and its own collisions judged by Drake geometry."""
+    verification = verify_run(run_dir, params=params)
+    write_json(run_dir / "verify.json", verification)
+    result = {"verify": _verify_digest(verification), "plants": {}}
+    for model in plants:
+        plant_dir = run_dir.parent / f"{run_dir.name}_{model}"
+        plant_traj, plant_summary = plan(scenario.with_plant(model), plant_dir, params)
+        plant_verification = verify_run(plant_dir, params=params)
+        write_json(plant_dir / "verify.json", plant_verification)
+        result["plants"][model] = {
+            "divergence_from_closed_form": divergence(plant_traj.t, plant_traj.x, traj.t, traj.x),
+            "reached": plant_summary["reached"], "final_error_m": plant_summary["final_error_m"],
+            "verify": _verify_digest(plant_verification), "run_dir": f"runs/{plant_dir.name}"}
+    return result
+
+
+def _verify_digest(report: dict) -> dict:
+    keys = ("passed", "failures", "collision_free", "min_clearance_m", "min_clearance_analytic_m", "max_step_defect",
+            "step_defect_tolerance", "step_consistent", "min_tension_N", "taut", "slack_duration_s")
+    return {key: report.get(key) for key in keys}
 
 
 def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Path] | None = None,
-                 bench_scenario: Path | None = None, consistency_states: int = 300, progress: bool = True) -> dict:
+                 bench_scenario: Path | None = None, consistency_states: int = 300, progress: bool = True,
+                 plants: tuple[str, ...] = REPORT_PLANTS) -> dict:
     """Build the report in ``out``; returns what report.json holds."""
     out = Path(out)
     scenario_paths = list(scenarios) if scenarios is not None else paper_scenarios()
@@ -64,7 +93,8 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
             runs[scenario.name] = (traj, scenario)
             data["scenarios"][scenario.name] = {"summary": summary, "figure": f"{scenario.name}.png",
                                                 "replay": f"{scenario.name}_replay.html",
-                                                "run_dir": f"runs/{scenario.name}", "source": str(path)}
+                                                "run_dir": f"runs/{scenario.name}", "source": str(path),
+                                                **verify_and_compare(scenario, run_dir, traj, params, plants)}
             steps.update(1)
         for prefix, title in (("fig4", "Fig. 4: tunnels of decreasing height"),
                               ("fig5", "Fig. 5: tunnels of increasing length")):
@@ -123,6 +153,34 @@ def render_index(data: dict) -> str:
          "solve mean / max (ms)", "faults"], rows)
         + "<p class='small'>Clearances from exact geometry at every 1 ms plant sample (closed-form plant). "
           "Each scenario name links to its 3-D replay.</p>"))
+    rows = []
+    plant_names = sorted({model for entry in data["scenarios"].values() for model in entry.get("plants", {})})
+    for name, entry in data["scenarios"].items():
+        v = entry["verify"]
+        row = [name, H.verdict(v["passed"], "pass", "FAIL"), H.verdict(v["collision_free"]),
+               H.Raw(_cm(v["min_clearance_m"])), "–" if v["max_step_defect"] is None else f"{v['max_step_defect']:.1e}",
+               f"{v['min_tension_N']:.2f}"]
+        for model in plant_names:
+            plant = entry["plants"].get(model)
+            if plant is None:
+                row += ["", "", ""]
+                continue
+            row += [f"{plant['divergence_from_closed_form']['max_load_position_m']:.2g}",
+                    H.Raw(f"{H.verdict(plant['reached'])} ({plant['final_error_m']:.2f})"),
+                    H.Raw(f"{H.verdict(plant['verify']['collision_free'])} "
+                          f"({_cm(plant['verify']['min_clearance_m'])})")]
+        rows.append(row)
+    headers = ["scenario", "verify", "collision-free (Drake)", "min clearance (cm)", "max step defect",
+               "min tension (N)"]
+    for model in plant_names:
+        headers += [f"{model}: max |x_L diff| (m)", f"{model}: reached (final error m)",
+                    f"{model}: collision-free (cm)"]
+    sections.append(("Verification in Drake", H.table(headers, rows)
+                     + "<p class='small'>verify: Drake SceneGraph distances at every recorded state and 5 samples "
+                       "between, each step replayed on Drake's plant (tolerance 1e-6), tension at every 1 ms "
+                       "sample. drake: the closed loop on Drake's continuous plant of the same model; drake-hifi: "
+                       "on a discrete plant with the pulley a rotating body (coupler constraint), where the MPC's "
+                       "M = tau e_p of equation (5) is a real mismatch (no integral action).</p>"))
     if "bench" in data:
         b = data["bench"]
         rti, sqp = b["rti"], b.get("full_sqp")
@@ -154,5 +212,4 @@ def render_index(data: dict) -> str:
                        f'<p><a href="{H.esc(entry["replay"])}">3-D replay</a> &middot; '
                        f'<a href="{H.esc(entry["run_dir"])}/summary.json">summary.json</a></p>')
     sections.append(("Figures", "".join(figures)))
-    return H.page("pulley-verify report", sections, intro + f"<p class='small'>Python {platform.python_version()}"
-                  "</p>")
+    return H.page("pulley-verify report", sections, intro)
