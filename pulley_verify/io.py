@@ -56,6 +56,11 @@ def write_text(path: str | Path, text: str) -> Path:
     return _atomic_replace(Path(path), lambda h: h.write(text.encode("utf-8")))
 
 
+def write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write bytes (a PNG, ...) atomically."""
+    return _atomic_replace(Path(path), lambda h: h.write(data))
+
+
 def write_npz(path: str | Path, **arrays: np.ndarray) -> Path:
     """Write arrays to an uncompressed ``.npz`` atomically (numeric arrays only; loading needs no pickle)."""
     for name, array in arrays.items():

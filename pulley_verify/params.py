@@ -115,7 +115,13 @@ def load_params(path: str | Path | None = None) -> PhysicalParams:
     Raises `ConfigError` (a `ValueError`) naming the file, the key and the bad value.
     """
     path = default_params_path() if path is None else Path(path)
-    root = Table(read_toml(path), file=path)
+    return load_params_data(read_toml(path), file=path)
+
+
+def load_params_data(data: dict, *, file: str | Path = "<data>") -> PhysicalParams:
+    """Validate parameter data (a dict as parsed from a parameter TOML), exactly as `load_params` does."""
+    path = Path(file)
+    root = Table(data, file=path)
     quad, load, pulley = root.table("quadrotor", required=True), root.table("load", required=True), \
         root.table("pulley", required=True)
     env, geom = root.table("environment"), root.table("geometry")

@@ -239,10 +239,22 @@ def _section(root: Table, name: str, cls, reader) -> Any:
 def load_scenario(path: str | Path) -> Scenario:
     """Read, default-fill and validate a scenario TOML; `ConfigError` names the file, key and bad value."""
     path = Path(path)
-    data = read_toml(path)
-    defaults = read_toml(data_dir("ocp") / DEFAULTS_FILE)
-    root = Table(_merge(defaults, data, path), file=path)
-    return _build(root, path)
+    return load_scenario_data(read_toml(path), file=path)
+
+
+def with_defaults(data: dict[str, Any], *, file: str | Path | None = None) -> dict[str, Any]:
+    """Scenario data (as parsed from TOML) with every table of ``ocp/defaults.toml`` filled in; not validated."""
+    return _merge(read_toml(data_dir("ocp") / DEFAULTS_FILE), data, file)
+
+
+def load_scenario_data(data: dict[str, Any], *, file: str | Path = "<data>", name: str | None = None) -> Scenario:
+    """Default-fill and validate scenario data (a dict as parsed from TOML), exactly as `load_scenario` does.
+
+    ``file`` is named in error messages and kept as the scenario's ``source``; ``name`` defaults to its stem.
+    """
+    path = Path(file)
+    scenario = _build(Table(with_defaults(data, file=path), file=path), path)
+    return scenario if name is None else scenario.replace(name=name)
 
 
 def _build(root: Table, path: Path) -> Scenario:
