@@ -100,6 +100,39 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from pulley_verify.sweep.plots import write_report
+    from pulley_verify.sweep.runner import run_sweep
+    from pulley_verify.sweep.spec import load_sweep, resolve_spec_path
+
+    spec = load_sweep(resolve_spec_path(args.spec))
+    cases = spec.cases()  # every case validated before anything runs or is written
+    if args.scheduler is not None and args.scheduler_file is not None:
+        raise ConfigError("give --scheduler or --scheduler-file, not both", key="--scheduler-file",
+                          value=str(args.scheduler_file))
+    print(f"sweep {spec.name}: {len(cases)} cases ({spec.source})", file=sys.stderr)
+    run = run_sweep(spec, args.out, scheduler=args.scheduler, scheduler_file=args.scheduler_file,
+                    workers=args.workers, progress=not args.quiet, retry_failed=args.retry_failed,
+                    keep_runs=args.keep_runs, cases=cases)
+    from pulley_verify.interrupt import DeferredInterrupt
+
+    with DeferredInterrupt():  # a Ctrl-C while the report is written lets it finish
+        summary = write_report(args.out, spec, cases, invocation=run.to_dict())
+    speed = f", {run.runs_per_minute:.1f} runs/min on {run.workers} worker(s)" if run.runs_per_minute else ""
+    counts = ", ".join(f"{n} {o.replace('_', ' ')}" for o, n in summary["outcomes"].items() if n)
+    print(f"{spec.name}: ran {run.ran} case(s) now, {run.done_before} done before{speed}; table has "
+          f"{summary['rows']} of {summary['cases']} cases ({counts or 'none'}); wrote {args.out}")
+    if run.interrupted:
+        print(f"pulley-verify: interrupted; {summary['missing']} case(s) left, rerun the same command to complete "
+              "the table", file=sys.stderr)
+        return 130
+    if summary["missing"]:
+        print(f"pulley-verify: {summary['missing']} case(s) came back without a result (scheduler or workers "
+              "lost); rerun to complete the table", file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -129,6 +162,20 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(run=_cmd_bench)
+    sweep = sub.add_parser("sweep", help="many closed-loop runs of a sweep file on Dask, into one results table")
+    sweep.add_argument("spec", type=Path, help="sweep TOML (e.g. ocp/sweeps/smoke.toml, or a packaged name: smoke)")
+    sweep.add_argument("--out", type=Path, required=True,
+                       help="folder of the results table, figures and summary (rerun to complete it)")
+    sweep.add_argument("--scheduler", help="address of a running Dask scheduler, tcp://host:port (default: a "
+                                           "local cluster)")
+    sweep.add_argument("--scheduler-file", type=Path, help="a Dask scheduler file instead of --scheduler")
+    sweep.add_argument("--workers", type=int, help="worker processes of the local cluster (default: cores, "
+                                                   "at most the number of cases)")
+    sweep.add_argument("--retry-failed", action="store_true", help="run again the cases whose outcome is failed")
+    sweep.add_argument("--keep-runs", choices=("none", "failed", "all"),
+                       help="run directories kept under DIR/runs/ (default: the sweep's keep_runs, failed)")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(run=_cmd_sweep)
     return parser
 
 

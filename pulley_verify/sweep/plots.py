@@ -1,0 +1,159 @@
+"""Figures of a sweep (Matplotlib, Agg, written atomically): the feasibility map, success rate against mismatch,
+noise and the other axes, and the distribution of solve times; plus `write_report`, which writes them with the
+summary (``summary.json``, ``summary.md``)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from pulley_verify.io import write_bytes, write_json, write_text
+from pulley_verify.sweep.evaluate import OUTCOMES
+from pulley_verify.sweep.spec import Case, SweepSpec
+from pulley_verify.sweep.summary import LABELS, axis_groups, current_rows, markdown, summarize_sweep
+from pulley_verify.sweep.table import TABLE_FILE, read_rows
+
+COLORS = {"passed": "#2e8b57", "collided": "#c0392b", "not_reached": "#e67e22", "failed": "#7f8c8d"}
+MISSING_COLOR = "#ffffff"
+DETOUR_COLOR = "#82c99b"  #: passed, but around or over the tunnel rather than between its plates
+#: Axes of the first tunnel that the feasibility map already shows.
+MAP_KEYS = ("tunnels[0].gap", "tunnels[0].length", "tunnels[0].z", "tunnels[0].x")
+
+
+def _figure(*args, **kwargs):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    return plt, *plt.subplots(*args, **kwargs)
+
+
+def _save(plt, fig, path: Path) -> Path:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return write_bytes(path, buffer.getvalue())
+
+
+def feasibility_figure(fmap: dict, path: Path, title: str) -> Path:
+    """Gap height (rows) x tunnel length (columns), each cell coloured by its (majority) outcome."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    gaps, lengths, cells = fmap["gap_m"], fmap["length_m"], fmap["cells"]
+    def code(cell: dict) -> int:
+        if cell["outcome"] is None:
+            return len(OUTCOMES)
+        if cell["outcome"] == "passed" and cell["detours"] == cell["passed"]:
+            return len(OUTCOMES) + 1
+        return OUTCOMES.index(cell["outcome"])
+
+    codes = np.array([[code(c) for c in row] for row in cells])
+    plt, fig, ax = _figure(figsize=(1.2 * len(lengths) + 2.5, 0.7 * len(gaps) + 1.8))
+    cmap = ListedColormap([COLORS[o] for o in OUTCOMES] + [MISSING_COLOR, DETOUR_COLOR])
+    ax.imshow(codes, cmap=cmap, vmin=-0.5, vmax=len(OUTCOMES) + 1.5, origin="lower", aspect="auto")
+    for i, row in enumerate(cells):
+        for j, cell in enumerate(row):
+            if cell["outcome"] is None:
+                text = "" if cell["cases"] == 0 else "missing"
+            elif cell["n"] > 1:
+                text = f"{cell['passed']}/{cell['n']}"
+                if cell["min_clearance_m"] is not None:
+                    text += f"\n{cell['min_clearance_m'] * 100:.1f} cm"
+            elif cell["min_clearance_m"] is not None and cell["outcome"] != "failed":
+                text = f"{cell['min_clearance_m'] * 100:.1f} cm" + ("\ndetour" if cell["detours"] else "")
+            else:
+                text = LABELS[cell["outcome"]]
+            ax.text(j, i, text, ha="center", va="center", fontsize=8, color="black" if text == "missing" else "white")
+    ax.set_xticks(np.arange(len(lengths) + 1) - 0.5, minor=True)
+    ax.set_yticks(np.arange(len(gaps) + 1) - 0.5, minor=True)
+    ax.grid(which="minor", color="white", lw=2)
+    ax.tick_params(which="minor", length=0)
+    ax.set_xticks(range(len(lengths)), [f"{v:g}" for v in lengths])
+    ax.set_yticks(range(len(gaps)), [f"{v:g}" for v in gaps])
+    ax.set_xlabel("tunnel length (m)")
+    ax.set_ylabel("gap height (m)")
+    ax.set_title(title, fontsize=10)
+    handles = [Patch(color=COLORS[o], label=o.replace("_", " ")) for o in OUTCOMES]
+    handles.insert(1, Patch(color=DETOUR_COLOR, label="passed by a detour\n(around or over)"))
+    ax.legend(handles=handles, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0), fontsize=8, title="cell: min clearance\nor passed/cases", title_fontsize=7)
+    return _save(plt, fig, path)
+
+
+def success_figure(summary: dict, keys: list[str], path: Path, title: str) -> Path:
+    """Success rate (passed / cases) against each of ``keys``, one panel each, with each level's case count."""
+    plt, fig, axes = _figure(1, len(keys), figsize=(4.0 * len(keys), 3.2), squeeze=False)
+    for ax, key in zip(axes[0], keys, strict=True):
+        levels = [lv for lv in summary["by_axis"][key] if lv["n"]]
+        numeric = all(isinstance(lv["value"], int | float) and not isinstance(lv["value"], bool) for lv in levels)
+        x = [lv["value"] for lv in levels] if numeric else list(range(len(levels)))
+        rates = [lv["rate"] for lv in levels]
+        ax.plot(x, rates, "o-", color=COLORS["passed"])
+        for xi, lv in zip(x, levels, strict=True):
+            ax.annotate(f"n={lv['n']}", (xi, lv["rate"]), textcoords="offset points", xytext=(0, 6), ha="center",
+                        fontsize=7)
+        if not numeric:
+            ax.set_xticks(x, [str(lv["value"]) for lv in levels], rotation=20, fontsize=7)
+        ax.set_ylim(-0.05, 1.15)
+        ax.set_xlabel(key)
+        ax.set_ylabel("success rate")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    return _save(plt, fig, path)
+
+
+def solve_time_figure(rows: list[dict], path: Path, dt_s: float, title: str) -> Path | None:
+    """Histograms of the per-case median, p95 and max solve time of an MPC step (ms), with the interval dt."""
+    columns = {name: np.array([r[f"solve_ms_{name}"] for r in rows if isinstance(r.get(f"solve_ms_{name}"), float)])
+               for name in ("median", "p95", "max")}
+    if not len(columns["median"]):
+        return None
+    plt, fig, ax = _figure(figsize=(6.0, 3.4))
+    every = np.concatenate(list(columns.values()))
+    low, high = max(every.min(), 1e-3), max(every.max(), dt_s * 1e3)
+    bins = np.geomspace(low * 0.9, high * 1.1, 30)
+    for name, color in (("median", "#2e86c1"), ("p95", "#e67e22"), ("max", "#c0392b")):
+        ax.hist(columns[name], bins=bins, alpha=0.55, color=color, label=f"per-case {name}")
+    ax.axvline(dt_s * 1e3, color="black", ls="--", lw=1, label=f"dt = {dt_s * 1e3:g} ms")
+    ax.set_xscale("log")
+    ax.set_xlabel("solve time of an MPC step (ms)")
+    ax.set_ylabel("cases")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(plt, fig, path)
+
+
+def write_report(out: str | Path, spec: SweepSpec, cases: list[Case], invocation: dict | None = None) -> dict:
+    """Read ``out/results.csv`` and write summary.json, summary.md and the figures; returns the summary."""
+    out = Path(out)
+    all_rows = read_rows(out / TABLE_FILE)
+    rows = current_rows(cases, all_rows)
+    summary = summarize_sweep(spec, cases, rows)
+    summary["stale_rows"] = len(all_rows) - len(rows)
+    figures = []
+    title = f"{spec.name}: {summary['rows']} of {summary['cases']} cases"
+    if summary["feasibility"]:
+        figures.append(feasibility_figure(summary["feasibility"], out / "feasibility.png",
+                                          f"{spec.name}: outcome by gap height and tunnel length"))
+    groups = axis_groups(spec.axes)
+    shown_in_map = set(MAP_KEYS) if summary["feasibility"] else set()
+    for group, name, what in (("mismatch", "success_vs_mismatch.png", "plant / model parameters"),
+                              ("noise", "success_vs_noise.png", "measurement noise and delay"),
+                              ("other", "success_vs_other.png", "other parameters")):
+        keys = [k for k in groups[group] if k not in shown_in_map]
+        if keys and rows:
+            figures.append(success_figure(summary, keys, out / name, f"{title}: success against {what}"))
+    solve = solve_time_figure(rows, out / "solve_times.png", cases[0].scenario.horizon.dt,
+                              f"{title}: solve time per MPC step")
+    if solve is not None:
+        figures.append(solve)
+    summary["figures"] = [p.name for p in figures]
+    if invocation is not None:
+        summary["invocation"] = invocation
+    write_json(out / "summary.json", summary)
+    write_text(out / "summary.md", markdown(summary))
+    return summary

@@ -1,0 +1,204 @@
+"""Numbers of a sweep from its results table: outcome counts, success rates per axis, the feasibility map (gap
+height x tunnel length of the first tunnel), solve-time statistics; as JSON and as a Markdown table."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Any
+
+import numpy as np
+
+from pulley_verify.sweep.evaluate import OUTCOMES
+from pulley_verify.sweep.spec import Case, SweepSpec
+
+#: More distinct values than this on a numeric axis are grouped into this many equal-width bins.
+MAX_LEVELS = 8
+#: Short labels of the outcomes (Markdown cells, figure annotations).
+LABELS = {"passed": "pass", "collided": "COLL", "not_reached": "stall", "failed": "FAIL"}
+
+
+def axis_groups(axes: list[str]) -> dict[str, list[str]]:
+    """Axes by what they vary: "mismatch" (plant. and params.), "noise" (measurement.), "other"."""
+    groups: dict[str, list[str]] = {"mismatch": [], "noise": [], "other": []}
+    for key in axes:
+        if key.startswith(("plant.", "params.")):
+            groups["mismatch"].append(key)
+        elif key.startswith("measurement."):
+            groups["noise"].append(key)
+        else:
+            groups["other"].append(key)
+    return groups
+
+
+def current_rows(cases: list[Case], rows: list[dict]) -> list[dict]:
+    """The rows of ``cases`` (a table may also hold rows of an earlier version of the sweep), in case order."""
+    by_id = {row["case_id"]: row for row in rows}
+    return [by_id[c.case_id] for c in cases if c.case_id in by_id]
+
+
+def _majority(outcomes: list[str]) -> str:
+    """The most frequent outcome; a tie goes to the worse one."""
+    counts = Counter(outcomes)
+    return max(OUTCOMES, key=lambda o: (counts[o], OUTCOMES.index(o)))
+
+
+def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
+    """The map gap height x length of the first tunnel, or None unless one of them takes two values or more.
+
+    Each cell: the majority outcome of its cases, how many passed of how many have rows, how many of those passed
+    by a detour (around or over the tunnel, not between its plates), the smallest clearance.
+    """
+    tunnel_cases = [c for c in cases if c.scenario.tunnels]
+    if not tunnel_cases:
+        return None
+    key = {c.case_id: (round(c.scenario.tunnels[0].gap, 9), round(c.scenario.tunnels[0].length, 9))
+           for c in tunnel_cases}
+    gaps = sorted({g for g, _ in key.values()})
+    lengths = sorted({length for _, length in key.values()})
+    if len(gaps) < 2 and len(lengths) < 2:
+        return None
+    cells = [[{"outcome": None, "passed": 0, "detours": 0, "n": 0, "cases": 0, "min_clearance_m": None}
+              for _ in lengths] for _ in gaps]
+    outcomes: dict[tuple[int, int], list[str]] = {}
+    by_id = {row["case_id"]: row for row in rows}
+    for case in tunnel_cases:
+        gap, length = key[case.case_id]
+        i, j = gaps.index(gap), lengths.index(length)
+        cell = cells[i][j]
+        cell["cases"] += 1
+        row = by_id.get(case.case_id)
+        if row is None:
+            continue
+        cell["n"] += 1
+        cell["passed"] += row["outcome"] == "passed"
+        cell["detours"] += row["outcome"] == "passed" and row.get("through_tunnels") is False
+        outcomes.setdefault((i, j), []).append(row["outcome"])
+        clearance = row.get("min_clearance_m")
+        if isinstance(clearance, float | int) and (cell["min_clearance_m"] is None
+                                                    or clearance < cell["min_clearance_m"]):
+            cell["min_clearance_m"] = float(clearance)
+    for (i, j), seen in outcomes.items():
+        cells[i][j]["outcome"] = _majority(seen)
+    return {"gap_m": gaps, "length_m": lengths, "cells": cells}
+
+
+def _numeric(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def levels(rows: list[dict], key: str) -> list[dict]:
+    """Success per value of ``key``: exact values, or `MAX_LEVELS` bins of a numeric axis with more values.
+
+    Each level: ``value`` (a number, the bin's centre for bins, or the value's text), ``low``/``high`` for bins,
+    ``n``, ``passed``, ``rate`` and the count of each outcome.
+    """
+    values = [row.get(key) for row in rows]
+    numeric = all(_numeric(v) for v in values)
+    distinct = sorted({v for v in values}, key=lambda v: v) if numeric else sorted({str(v) for v in values})
+    groups: list[tuple[dict, list[dict]]] = []
+    if numeric and len(distinct) > MAX_LEVELS:
+        edges = np.linspace(min(distinct), max(distinct), MAX_LEVELS + 1)
+        index = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, MAX_LEVELS - 1)
+        for b in range(MAX_LEVELS):
+            members = [row for row, k in zip(rows, index, strict=True) if k == b]
+            groups.append(({"value": float((edges[b] + edges[b + 1]) / 2), "low": float(edges[b]),
+                            "high": float(edges[b + 1])}, members))
+    else:
+        for level in distinct:
+            members = [row for row, v in zip(rows, values, strict=True) if (v if numeric else str(v)) == level]
+            groups.append(({"value": level}, members))
+    out = []
+    for head, members in groups:
+        counts = Counter(row["outcome"] for row in members)
+        n = len(members)
+        out.append({**head, "n": n, "passed": counts["passed"], "rate": counts["passed"] / n if n else None,
+                    **{o: counts[o] for o in OUTCOMES}})
+    return out
+
+
+def solve_time_stats(rows: list[dict]) -> dict:
+    """Over the cases with a closed loop: medians of the per-case mean and median, the largest p95 and max (ms)."""
+    def column(name: str) -> np.ndarray:
+        return np.array([row[name] for row in rows if _numeric(row.get(name))], dtype=float)
+
+    medians, means, p95, maxima = (column(n) for n in ("solve_ms_median", "solve_ms_mean", "solve_ms_p95",
+                                                       "solve_ms_max"))
+    if not len(medians):
+        return {"cases": 0}
+    over = sum(int(row.get("over_budget_steps") or 0) for row in rows)
+    steps = sum(int(row.get("steps") or 0) for row in rows)
+    return {"cases": len(medians), "median_of_case_medians_ms": float(np.median(medians)),
+            "median_of_case_means_ms": float(np.median(means)), "max_case_p95_ms": float(p95.max()),
+            "max_ms": float(maxima.max()), "steps": steps, "steps_over_dt": over}
+
+
+def summarize_sweep(spec: SweepSpec, cases: list[Case], rows: list[dict]) -> dict:
+    """The sweep's summary (JSON-ready)."""
+    rows = current_rows(cases, rows)
+    counts = Counter(row["outcome"] for row in rows)
+    checks = sorted({row.get("check") for row in rows if row.get("check")})
+    return {
+        "sweep": spec.name, "description": spec.description, "spec": str(spec.source), "base": str(spec.base),
+        "solver": spec.solver, "cases": len(cases), "rows": len(rows), "missing": len(cases) - len(rows),
+        "outcomes": {o: counts[o] for o in OUTCOMES},
+        "pass_rate": counts["passed"] / len(rows) if rows else None,
+        "check": checks,
+        "axes": spec.axes, "seeds": spec.seeds, "draws": spec.draws,
+        "solve_time": solve_time_stats(rows),
+        "feasibility": feasibility(cases, rows),
+        "by_axis": {key: levels(rows, key) for key in spec.axes},
+    }
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def markdown(summary: dict) -> str:
+    """The summary as Markdown: outcome counts, the feasibility map, success per axis level."""
+    lines = [f"# Sweep `{summary['sweep']}`", ""]
+    if summary["description"]:
+        lines += [summary["description"], ""]
+    rate = summary["pass_rate"]
+    lines += [f"{summary['rows']} of {summary['cases']} cases have a row"
+              + (f"; {summary['missing']} missing (rerun the sweep to complete it)" if summary["missing"] else "")
+              + (f"; pass rate {rate:.0%}" if rate is not None else "") + f". Check: {', '.join(summary['check'])}.",
+              "", "| outcome | cases |", "|---|---|"]
+    lines += [f"| {o} | {n} |" for o, n in summary["outcomes"].items()]
+    solve = summary["solve_time"]
+    if solve.get("cases"):
+        lines += ["", f"Solve time per MPC step: median of the case medians {solve['median_of_case_medians_ms']:.2f}"
+                      f" ms, largest case p95 {solve['max_case_p95_ms']:.2f} ms, max {solve['max_ms']:.1f} ms; "
+                      f"{solve['steps_over_dt']} of {solve['steps']} steps over the interval dt."]
+    fmap = summary["feasibility"]
+    if fmap:
+        lines += ["", "## Feasibility map (first tunnel)", "",
+                  "Rows: gap height (m); columns: tunnel length (m). `pass` (min clearance in cm), `detour` passed "
+                  "around or over the tunnel instead of between its plates, `COLL` collided, `stall` goal not "
+                  "reached, `FAIL` run failed; k/n passed where a cell holds several cases.", "",
+                  "| gap \\ length | " + " | ".join(_fmt(v) for v in fmap["length_m"]) + " |",
+                  "|---" * (len(fmap["length_m"]) + 1) + "|"]
+        for gap, cells in reversed(list(zip(fmap["gap_m"], fmap["cells"], strict=True))):
+            lines.append(f"| {_fmt(gap)} | " + " | ".join(_cell_text(c) for c in cells) + " |")
+    for key, rows in summary["by_axis"].items():
+        lines += ["", f"## Success against `{key}`", "", "| value | cases | passed | rate | collided | not reached | "
+                                                          "failed |", "|---|---|---|---|---|---|---|"]
+        for level in rows:
+            value = (f"[{level['low']:.4g}, {level['high']:.4g})" if "low" in level else _fmt(level["value"]))
+            rate_text = "" if level["rate"] is None else f"{level['rate']:.0%}"
+            lines.append(f"| {value} | {level['n']} | {level['passed']} | {rate_text} | {level['collided']} | "
+                         f"{level['not_reached']} | {level['failed']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _cell_text(cell: dict) -> str:
+    if cell["outcome"] is None:
+        return "-" if cell["cases"] == 0 else "(missing)"
+    detour = f", {cell['detours']} detour" if cell["detours"] else ""
+    if cell["n"] > 1:
+        return f"{LABELS[cell['outcome']]} {cell['passed']}/{cell['n']}{detour}"
+    if cell["outcome"] == "passed" and cell["min_clearance_m"] is not None:
+        return f"{'detour' if cell['detours'] else 'pass'} ({cell['min_clearance_m'] * 100:.1f})"
+    return LABELS[cell["outcome"]]
