@@ -105,6 +105,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from pulley_verify.interrupt import DeferredInterrupt
     from pulley_verify.sweep.plots import write_report
     from pulley_verify.sweep.runner import run_sweep
     from pulley_verify.sweep.spec import load_sweep, resolve_spec_path
@@ -118,8 +119,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     run = run_sweep(spec, args.out, scheduler=args.scheduler, scheduler_file=args.scheduler_file,
                     workers=args.workers, progress=not args.quiet, retry_failed=args.retry_failed,
                     keep_runs=args.keep_runs, cases=cases)
-    from pulley_verify.interrupt import DeferredInterrupt
-
     with DeferredInterrupt():  # a Ctrl-C while the report is written lets it finish
         summary = write_report(args.out, spec, cases, invocation=run.to_dict())
     speed = f", {run.runs_per_minute:.1f} runs/min on {run.workers} worker(s)" if run.runs_per_minute else ""

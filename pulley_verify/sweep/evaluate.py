@@ -4,29 +4,29 @@ from __future__ import annotations
 
 import os
 import socket
+import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from pathlib import Path
 
 import numpy as np
 
+from pulley_verify.errors import ConfigError
 from pulley_verify.sweep.spec import Case
 
 #: Outcomes of a case, best first.
 OUTCOMES = ("passed", "collided", "not_reached", "failed")
-#: How a case's collisions and clearances were judged.
-CHECK_NAME = "geometry"
 #: Longest failure reason kept in the table (characters).
 MAX_REASON = 300
 
 
 @dataclass
 class CaseResult:
-    """What a worker sends back: the row, and the run itself when the sweep keeps it."""
+    """What a worker sends back: the row, and the run directory's files when the sweep keeps the run."""
 
     row: dict
-    trajectory: object | None = None  #: a `pulley_verify.mpc.Trajectory`
-    summary: dict | None = None
+    files: dict[str, bytes] = field(default_factory=dict)  #: file name -> content (trajectory.npz, ...)
 
 
 def one_line(text: str, limit: int = MAX_REASON) -> str:
@@ -35,17 +35,18 @@ def one_line(text: str, limit: int = MAX_REASON) -> str:
     return flat if len(flat) <= limit else flat[: limit - 3] + "..."
 
 
-def outcome_of(summary: dict) -> tuple[str, str]:
-    """(outcome, reason) of a run's summary: a collision first, then a stopped run, then a missed goal."""
-    clearance = summary.get("min_clearance_m")
-    if not summary["collision_free"]:
-        per_body = summary.get("min_clearance_per_body_m") or {}
-        body = min((b for b, v in per_body.items() if v is not None), key=lambda b: per_body[b], default="?")
-        return "collided", f"{body} reaches a plate (min clearance {clearance * 100:.2f} cm)"
-    if summary["status"] != "completed":
-        return "failed", one_line(summary["status"])
-    if not summary["reached"]:
-        return "not_reached", f"final error {summary['final_error_m']:.3f} m"
+def outcome_of(result: dict, contact: str = "") -> tuple[str, str]:
+    """(outcome, reason) of a checked run (its summary and check): a collision first, then a stopped run, then a
+    missed goal."""
+    clearance = result.get("min_clearance_m")
+    if not result["collision_free"]:
+        where = contact or f"{result.get('closest_body') or 'a body'} reaches a plate"
+        depth = "" if clearance is None else f" (min clearance {clearance * 100:.2f} cm)"
+        return "collided", where + depth
+    if result["status"] != "completed":
+        return "failed", one_line(result["status"])
+    if not result["reached"]:
+        return "not_reached", f"final error {result['final_error_m']:.3f} m"
     return "passed", ""
 
 
@@ -78,47 +79,79 @@ def through_tunnels(t: np.ndarray, x: np.ndarray, scenario) -> bool | None:
     return True
 
 
-def check_run(trajectory, summary: dict, case: Case) -> dict:
-    """The case's verification: exact analytic clearances of every body at every plant sample
-    (`pulley_verify.mpc.summarize`, already in ``summary``)."""
+def verify_check(run_dir: Path) -> dict:
+    """The case's verification by `pulley_verify.verify.verify_run` (Drake geometry, step replay, tension) on its
+    run directory, as table columns."""
+    from pulley_verify.io import write_json
+    from pulley_verify.verify import verify_run
+
+    report = verify_run(run_dir)
+    write_json(run_dir / "verify.json", report)  # as `pulley-verify verify DIR` writes it
+    contact = report["first_contact"]
+    closest = report["closest"] or {}
+    return {"check": "verify", "collision_free": report["collision_free"], "min_clearance_m": report["min_clearance_m"],
+            "min_clearance_analytic_m": report["min_clearance_analytic_m"],
+            "closest_body": (contact or closest).get("body", ""),
+            "contact": "" if contact is None else (f"{contact['body']} / tunnel {contact['tunnel']} {contact['plate']} "
+                                                   f"plate at t = {contact['t_s']:.2f} s"),
+            "verify_passed": report["passed"], "verify_failures": "; ".join(report["failures"]),
+            "max_step_defect": report["max_step_defect"], "min_tension_N": report["min_tension_N"],
+            "taut": report["taut"]}
+
+
+def analytic_check(summary: dict) -> dict:
+    """The case's check by exact analytic clearances of every body at every plant sample (already in ``summary``,
+    `pulley_verify.mpc.summarize`)."""
     per_body = summary.get("min_clearance_per_body_m") or {}
     finite = {b: v for b, v in per_body.items() if v is not None}
-    return {"check": CHECK_NAME, "collision_free": summary["collision_free"],
-            "min_clearance_m": summary["min_clearance_m"],
+    return {"check": "analytic", "collision_free": summary["collision_free"],
+            "min_clearance_m": summary["min_clearance_m"], "min_clearance_analytic_m": summary["min_clearance_m"],
             "closest_body": min(finite, key=finite.get) if finite else ""}
+
+
+def _check(case: Case, run_dir: Path, summary: dict) -> dict:
+    if case.check == "analytic":
+        return analytic_check(summary)
+    try:
+        return verify_check(run_dir)
+    except ConfigError as exc:  # a run verify cannot read (a diverged one: non-finite states)
+        return {**analytic_check(summary), "check": "analytic", "verify_failures": one_line(f"not verified: {exc}")}
 
 
 def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
     """Fly ``case`` in closed loop, check it, and return its row; an exception becomes a "failed" row.
 
-    ``keep_runs`` ("none", "failed", "all") decides whether the trajectory and summary travel back too.
+    The run is written to a temporary run directory on the worker (what `verify` reads); ``keep_runs`` ("none",
+    "failed", "all") decides whether its files travel back with the row.
     """
     from pulley_verify.mpc import plan
 
     started = time.perf_counter()
     base = {"case_id": case.case_id, "case": case.index, **case.values,
             "worker": f"{socket.gethostname()}:{os.getpid()}"}
-    try:
-        trajectory, summary = plan(case.scenario, None, case.params, solver=case.solver)
-        check = check_run(trajectory, summary, case)
-        summary = {**summary, "collision_free": check["collision_free"], "min_clearance_m": check["min_clearance_m"]}
-        outcome, reason = outcome_of(summary)
-        row = {**base, "outcome": outcome, "reason": reason, "reached": summary["reached"],
-               "collision_free": check["collision_free"], "min_clearance_m": check["min_clearance_m"],
-               "closest_body": check["closest_body"],
-               "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario),
-               "final_error_m": summary["final_error_m"],
-               "status": one_line(summary["status"], 80), "steps": summary["steps"], "faults": summary["faults"],
-               "qp_fallbacks": summary["qp_fallbacks"],
-               "cable_length_min_m": summary["cable_length_range_m"][0], "max_tilt_rad": summary["max_tilt_rad"],
-               **_stats(trajectory.solve_time, case.scenario.horizon.dt), "check": check["check"]}
-    except Exception as exc:  # any failure of one case is that case's result, never the sweep's
-        trajectory = summary = None
-        row = {**base, "outcome": "failed", "reason": one_line(f"{type(exc).__name__}: {exc}"), "check": ""}
+    files: dict[str, bytes] = {}
+    with tempfile.TemporaryDirectory(prefix="pulley-verify-case-") as tmp:
+        run_dir = Path(tmp) / case.case_id
+        try:
+            trajectory, summary = plan(case.scenario, run_dir, case.params, solver=case.solver)
+            check = _check(case, run_dir, summary)
+            outcome, reason = outcome_of({**summary, **check}, check.get("contact", ""))
+            row = {**base, "outcome": outcome, "reason": reason, "reached": summary["reached"], **check,
+                   "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario),
+                   "final_error_m": summary["final_error_m"],
+                   "status": one_line(summary["status"], 80), "steps": summary["steps"], "faults": summary["faults"],
+                   "qp_fallbacks": summary["qp_fallbacks"],
+                   "cable_length_min_m": summary["cable_length_range_m"][0], "max_tilt_rad": summary["max_tilt_rad"],
+                   **_stats(trajectory.solve_time, case.scenario.horizon.dt)}
+        except Exception as exc:  # any failure of one case is that case's result, never the sweep's
+            row = {**base, "outcome": "failed", "reason": one_line(f"{type(exc).__name__}: {exc}"), "check": ""}
+        row.pop("contact", None)
+        keep = keep_runs == "all" or (keep_runs == "failed" and row["outcome"] != "passed")
+        if keep and run_dir.is_dir():
+            files = {p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file()}
     row["run_s"] = time.perf_counter() - started
     row["finished_utc"] = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    keep = keep_runs == "all" or (keep_runs == "failed" and row["outcome"] != "passed")
-    return CaseResult(row, trajectory if keep else None, summary if keep else None)
+    return CaseResult(row, files)
 
 
 def failed_row(case: Case, reason: str) -> dict:

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from pulley_verify.errors import ConfigError
 from pulley_verify.interrupt import DeferredInterrupt
-from pulley_verify.io import write_json, write_text
+from pulley_verify.io import write_bytes, write_text
 from pulley_verify.sweep.evaluate import OUTCOMES, CaseResult, failed_row, run_case
 from pulley_verify.sweep.spec import Case, SweepSpec
 from pulley_verify.sweep.table import TABLE_FILE, ResultsTable, read_rows, table_columns
@@ -136,12 +136,11 @@ def _close(client, cluster) -> None:
         cluster.close()
 
 
-def write_case_run(folder: Path, case: Case, result: CaseResult) -> None:
-    """A kept run as a run directory (scenario.toml, trajectory.npz, summary.json), as `plan --out` writes it."""
-    write_text(folder / "scenario.toml", case.scenario.to_toml())
-    result.trajectory.save(folder / "trajectory.npz")
-    write_json(folder / "summary.json", {**result.summary, "params": case.params.to_dict(), "solver": case.solver,
-                                         "case_id": case.case_id, "case_values": case.values})
+def write_case_run(folder: Path, result: CaseResult) -> None:
+    """A kept run's files (scenario.toml, trajectory.npz, summary.json, verify.json) as a run directory, each
+    written atomically; `pulley-verify verify` reads it as it reads `plan --out`."""
+    for name, data in result.files.items():
+        write_bytes(folder / name, data)
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | None = None, scheduler_file: Path | None = None,
@@ -216,8 +215,8 @@ def _execute(client, todo: list[Case], table: ResultsTable, out: Path, keep: str
                     run.lost += 1
                     continue
                 table.append(row)
-                if result is not None and result.trajectory is not None:
-                    write_case_run(out / "runs" / case.case_id, case, result)
+                if result is not None and result.files:
+                    write_case_run(out / "runs" / case.case_id, result)
                 run.ran += 1
                 counts[row["outcome"]] += 1
                 bar.set_postfix({k: v for k, v in counts.items() if v}, refresh=False)

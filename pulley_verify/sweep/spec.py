@@ -37,6 +37,9 @@ SWEEPS_DIR = "sweeps"
 #: Which closed-loop runs a sweep keeps as run directories (``DIR/runs/<case_id>/``).
 KEEP_RUNS = ("none", "failed", "all")
 SOLVERS = ("rti", "full_sqp")
+#: How a case is checked: "verify" (`pulley_verify.verify.verify_run`: Drake geometry, step replay, cable tension)
+#: or "analytic" (the exact clearances of `pulley_verify.mpc.summarize` only; faster).
+CHECKS = ("verify", "analytic")
 #: Random draws: name -> number of arguments (``choice`` takes a list of any length).
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "integers": 2, "choice": None}
 #: Derived tunnel keys: name -> (interval it maps onto, role in that interval, must be > 0).
@@ -84,6 +87,7 @@ class Case:
     scenario: Scenario
     params: PhysicalParams
     solver: str
+    check: str = "verify"  #: one of `CHECKS`
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,6 +100,7 @@ class SweepSpec:
     base: Path  #: the base scenario file
     params_file: Path  #: the parameter file (default: models/default.toml)
     solver: str
+    check: str  #: one of `CHECKS`
     seeds: int  #: noise realisations per case: measurement.seed = base seed + 0 .. seeds - 1
     keep_runs: str
     overrides: dict[str, Any]
@@ -153,8 +158,8 @@ class SweepSpec:
             raise ConfigError(exc.reason + (f" (in the case {where})" if where else ""), file=self.source,
                               key=exc.key, value=exc.value) from None
         shown = {**values, "seed": scenario.measurement.seed}
-        return Case(case_id=case_id(scenario, params, self.solver), index=index, values=shown, scenario=scenario,
-                    params=params, solver=self.solver)
+        return Case(case_id=case_id(scenario, params, self.solver, self.check), index=index, values=shown,
+                    scenario=scenario, params=params, solver=self.solver, check=self.check)
 
     def _error_for(self, where: str):
         def error(key: str, reason: str, value: Any = None) -> ConfigError:
@@ -163,11 +168,12 @@ class SweepSpec:
         return error
 
 
-def case_id(scenario: Scenario, params: PhysicalParams, solver: str) -> str:
-    """Stable id of a run: 16 hex digits of the SHA-256 of its full scenario (defaults filled), parameters, solver."""
+def case_id(scenario: Scenario, params: PhysicalParams, solver: str, check: str = "verify") -> str:
+    """Stable id of a case: 16 hex digits of the SHA-256 of its full scenario (defaults filled), parameters, solver
+    and check."""
     physical = {k: v for k, v in params.to_dict().items() if k != "source"}
-    text = json.dumps({"scenario": scenario.to_dict(), "params": physical, "solver": solver}, sort_keys=True,
-                      separators=(",", ":"))
+    text = json.dumps({"scenario": scenario.to_dict(), "params": physical, "solver": solver, "check": check},
+                      sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
@@ -245,6 +251,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
         raise root.error("params", "expected a parameter file name (override values under [overrides] as "
                                    "\"params.pulley.radius\" = ...)", params_name)
     solver = root.string("solver", "rti", choices=SOLVERS)
+    check = root.string("check", "verify", choices=CHECKS)
     seeds = root.integer("seeds", 1, minimum=1, maximum=10_000)
     keep_runs = root.string("keep_runs", "failed", choices=KEEP_RUNS)
     overrides_table = root.table("overrides")
@@ -289,8 +296,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     _check_conflicts(path, everything, seeds)
 
     spec = SweepSpec(name=path.stem, source=path, description=description, base=base, params_file=params_file,
-                     solver=solver, seeds=seeds, keep_runs=keep_runs, overrides=overrides, grid=grid, random=random,
-                     draws=draws if random else 0, random_seed=random_seed, base_data=base_data,
+                     solver=solver, check=check, seeds=seeds, keep_runs=keep_runs, overrides=overrides, grid=grid,
+                     random=random, draws=draws if random else 0, random_seed=random_seed, base_data=base_data,
                      params_data=params_data)
     if spec.size > MAX_CASES:
         raise ConfigError(f"expands to {spec.size} cases, more than {MAX_CASES}", file=path, key="grid")

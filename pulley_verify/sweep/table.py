@@ -23,10 +23,11 @@ from pulley_verify.io import write_text
 TABLE_FILE = "results.csv"
 LOCK_FILE = ".sweep.lock"
 #: Columns after the case's own parameters.
-RESULT_COLUMNS = ("outcome", "reason", "reached", "collision_free", "min_clearance_m", "closest_body",
-                  "through_tunnels", "final_error_m", "status", "steps", "faults", "qp_fallbacks", "cable_length_min_m",
-                  "max_tilt_rad", "solve_ms_mean", "solve_ms_median", "solve_ms_p95", "solve_ms_max",
-                  "over_budget_steps", "check", "run_s", "worker", "finished_utc")
+RESULT_COLUMNS = ("outcome", "reason", "reached", "collision_free", "min_clearance_m", "min_clearance_analytic_m",
+                  "closest_body", "through_tunnels", "final_error_m", "status", "steps", "faults", "qp_fallbacks",
+                  "cable_length_min_m", "max_tilt_rad", "solve_ms_mean", "solve_ms_median", "solve_ms_p95",
+                  "solve_ms_max", "over_budget_steps", "check", "verify_passed", "verify_failures", "max_step_defect",
+                  "min_tension_N", "taut", "run_s", "worker", "finished_utc")
 
 
 def table_columns(axes: list[str]) -> list[str]:
@@ -35,7 +36,8 @@ def table_columns(axes: list[str]) -> list[str]:
 
 
 def format_cell(value: Any) -> str:
-    """A value as a CSV cell: "" for None, true/false, shortest round-trip floats, JSON for lists."""
+    """A value as a CSV cell: "" for None, true/false, shortest round-trip floats, JSON for lists, text on one
+    line."""
     if value is None:
         return ""
     if isinstance(value, bool):
@@ -44,7 +46,7 @@ def format_cell(value: Any) -> str:
         return repr(value) if math.isfinite(value) else ""
     if isinstance(value, list | tuple | dict):
         return json.dumps(value)
-    return str(value)
+    return " ".join(str(value).splitlines())  # a row is one line of the file
 
 
 def parse_cell(text: str) -> Any:
