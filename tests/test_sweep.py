@@ -1,0 +1,270 @@
+"""Sweep files: strict validation (one-line errors, exit 2, nothing written), case expansion (derived tunnel keys,
+seeded draws, seeds, stable ids), the results table's repair, and the summary's numbers. No Dask here."""
+
+from __future__ import annotations
+
+import csv
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from pulley_verify.cli import main
+from pulley_verify.errors import ConfigError
+from pulley_verify.sweep.evaluate import outcome_of, through_tunnels
+from pulley_verify.sweep.spec import load_sweep, packaged_sweeps, parse_key, resolve_spec_path
+from pulley_verify.sweep.summary import feasibility, levels
+from pulley_verify.sweep.table import ResultsTable, read_rows, table_columns
+
+GOOD = """
+base = "fig4a.toml"
+[overrides]
+duration = 4.0
+[grid]
+"tunnels[0].gap" = [0.4, 0.6]
+"""
+
+
+def _write(tmp_path: Path, text: str, name: str = "spec.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text), encoding="utf-8")
+    return path
+
+
+# (name, sweep text, fragment of the one-line message)
+BAD_SPECS = [
+    ("not TOML", "base = \n", "not valid TOML"),
+    ("no base", "[grid]\nduration = [4.0]\n", "base: required key is missing"),
+    ("missing base file", 'base = "nowhere.toml"\n', "base = 'nowhere.toml': file not found"),
+    ("unknown top-level key", 'base = "fig4a.toml"\nseed = 3\n', "seed: unknown key"),
+    ("misspelt top-level key", 'base = "fig4a.toml"\nkeep_run = "all"\n', "did you mean 'keep_runs'"),
+    ("bad keep_runs", 'base = "fig4a.toml"\nkeep_runs = "some"\n', "keep_runs = 'some': must be one of"),
+    ("zero seeds", 'base = "fig4a.toml"\nseeds = 0\n', "seeds = 0: must be >= 1"),
+    ("grid not a list", 'base = "fig4a.toml"\n[grid]\nduration = 4.0\n', "grid.duration = 4.0: expected a non-empty"),
+    ("empty grid", 'base = "fig4a.toml"\n[grid]\nduration = []\n', "grid.duration = []: expected a non-empty"),
+    ("duplicate grid values", 'base = "fig4a.toml"\n[grid]\nduration = [4.0, 4.0]\n', "has duplicate values"),
+    ("unknown scenario key", 'base = "fig4a.toml"\n[grid]\nduraton = [4.0]\n', "did you mean 'duration'"),
+    ("unknown table", 'base = "fig4a.toml"\n[grid]\n"plnt.step" = [0.001]\n', "no 'plnt' in the base"),
+    ("unknown key in a table", 'base = "fig4a.toml"\n[grid]\n"plant.load_mass_factr" = [1.2]\n',
+     "plant.load_mass_factr: unknown key; did you mean 'load_mass_factor'"),
+    ("bad key syntax", 'base = "fig4a.toml"\n[grid]\n"tunnels[a].gap" = [0.4]\n', "bad key segment"),
+    ("tunnel index out of range", 'base = "fig4a.toml"\n[grid]\n"tunnels[1].gap" = [0.4]\n',
+     "index 1 out of range: the base has 1 tunnels"),
+    ("negative derived gap", 'base = "fig4a.toml"\n[grid]\n"tunnels[0].gap" = [0.4, -0.1]\n',
+     'grid.tunnels[0].gap = -0.1: must be > 0'),
+    ("derived gap not a number", 'base = "fig4a.toml"\n[grid]\n"tunnels[0].length" = ["long"]\n',
+     "grid.tunnels[0].length = 'long': expected a number"),
+    ("derived key and its interval", 'base = "fig4a.toml"\n[overrides]\n"tunnels[0].z" = [1.2, 1.8]\n'
+     '[grid]\n"tunnels[0].gap" = [0.4]\n', "grid.tunnels[0].gap: conflicts with overrides.tunnels[0].z"),
+    ("one key twice", 'base = "fig4a.toml"\n[overrides]\nduration = 4.0\n[grid]\nduration = [5.0]\n',
+     "grid.duration: already set by overrides.duration"),
+    ("value rejected by the scenario", 'base = "fig4a.toml"\n[grid]\n"horizon.N" = [20, 1]\n',
+     "horizon.N = 1: must be >= 2 (in the case horizon.N = 1)"),
+    ("wrong value type", 'base = "fig4a.toml"\n[grid]\n"plant.load_mass_factor" = ["heavy"]\n',
+     "plant.load_mass_factor = 'heavy': expected a number"),
+    ("mismatch factor zero", 'base = "fig4a.toml"\n[grid]\n"plant.load_mass_factor" = [0.0]\n',
+     "plant.load_mass_factor = 0.0: must be > 0"),
+    ("bad parameter override", 'base = "fig4a.toml"\n[grid]\n"params.pulley.radius" = [-0.02]\n',
+     "pulley.radius = -0.02: must be > 0"),
+    ("unknown parameter table", 'base = "fig4a.toml"\n[grid]\n"params.pully.radius" = [0.03]\n',
+     "did you mean 'pulley'"),
+    ("gap makes the start intersect", 'base = "fig4a.toml"\n[overrides]\n"tunnels[0].entrance" = -0.3\n',
+     "start.load_position = [0.0, 0.0, 1.0]: the system hanging there"),
+    ("unknown distribution", 'base = "fig4a.toml"\n[random]\ndraws = 2\n"measurement.position_noise" = '
+     '{ gaussian = [0.0, 1.0] }\n', "expected one distribution"),
+    ("inverted uniform", 'base = "fig4a.toml"\n[random]\ndraws = 2\n"measurement.position_noise" = '
+     '{ uniform = [0.01, 0.0] }\n', "must be an increasing interval"),
+    ("loguniform from zero", 'base = "fig4a.toml"\n[random]\ndraws = 2\n"plant.pulley_inertia_factor" = '
+     '{ loguniform = [0.0, 4.0] }\n', "needs low > 0"),
+    ("random keys without draws", 'base = "fig4a.toml"\n[random]\n"measurement.position_noise" = '
+     '{ uniform = [0.0, 0.01] }\n', "random.draws = 0: must be >= 1"),
+    ("draws without keys", 'base = "fig4a.toml"\n[random]\ndraws = 3\n', "random draws of no key"),
+    ("seeds and measurement.seed", 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"measurement.seed" = [1, 2]\n',
+     "conflicts with grid.measurement.seed"),
+    ("params as a table", 'base = "fig4a.toml"\n[params]\npulley = 1\n', "expected a parameter file name"),
+]
+
+
+@pytest.mark.parametrize(("name", "text", "fragment"), BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
+def test_bad_sweep_is_exit_2_one_line_nothing_written(capsys, tmp_path, name, text, fragment):
+    spec = _write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("pulley-verify: error: ") and str(spec) in err
+    assert fragment in err, err
+    assert not out.exists()
+
+
+def test_bad_command_line_options_are_exit_2_nothing_written(capsys, tmp_path, monkeypatch):
+    from pulley_verify.sweep import runner
+
+    monkeypatch.setattr(runner, "CONNECT_TIMEOUT_S", 2.0)  # a refused connection is retried until then
+    spec, out = _write(tmp_path, GOOD), tmp_path / "out"
+    for options, fragment in ((["--workers", "0"], "--workers = 0: must be >= 1"),
+                              (["--scheduler", "tcp://127.0.0.1:9", "--workers", "2"], "--workers = 2"),
+                              (["--scheduler-file", str(tmp_path / "none.json")], "file not found"),
+                              (["--scheduler", "tcp://127.0.0.1:1"], "cannot connect to a Dask scheduler")):
+        assert main(["sweep", str(spec), "--out", str(out), "--quiet", *options]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert fragment in err[-1] and err[-1].startswith("pulley-verify: error: ")
+        assert not out.exists()
+    assert main(["sweep", str(tmp_path / "missing.toml"), "--out", str(out)]) == 2
+    assert "file not found" in capsys.readouterr().err
+
+
+def test_the_packaged_sweeps_load_and_are_found_by_name():
+    names = {p.stem for p in packaged_sweeps()}
+    assert {"smoke", "feasibility", "robustness"} <= names
+    assert resolve_spec_path("smoke") == resolve_spec_path("smoke.toml")
+    smoke = load_sweep(resolve_spec_path("smoke"))
+    assert len(smoke.cases()) >= 8
+    feasibility_map = load_sweep(resolve_spec_path("feasibility"))
+    assert {"tunnels[0].gap", "tunnels[0].length"} <= set(feasibility_map.grid)
+    assert len(load_sweep(resolve_spec_path("robustness")).cases()) == 32
+
+
+def test_derived_tunnel_keys_map_onto_the_intervals(tmp_path):
+    spec = load_sweep(_write(tmp_path, """
+        base = "fig4a.toml"
+        [overrides]
+        "tunnels[0].lateral_offset" = 0.2
+        [grid]
+        "tunnels[0].gap" = [0.4]
+        "tunnels[0].length" = [3.0]
+        "tunnels[0].mid_height" = [1.6]
+        "tunnels[0].entrance" = [2.5]
+        "tunnels[0].width" = [0.8]
+        "start.load_position[1]" = [0.1]
+        "params.pulley.radius" = [0.03]
+    """))
+    (case,) = spec.cases()
+    tunnel = case.scenario.tunnels[0]
+    assert tunnel.z == (1.4, 1.8) and tunnel.x == (2.5, 5.5) and tunnel.y == (-0.2, 0.6)
+    assert case.scenario.start_load_position.tolist() == [0.0, 0.1, 1.0]
+    assert case.params.r == 0.03 and case.scenario.duration == 10.0
+    # what a case does not set keeps the base's value: the entrance for a length, the mid-height for a gap
+    (only_length,) = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\n[grid]\n"tunnels[0].length" = [1.0]\n'
+                                       '"tunnels[0].gap" = [0.3]\n', "b.toml")).cases()
+    assert only_length.scenario.tunnels[0].x == (2.0, 3.0) and only_length.scenario.tunnels[0].z == (1.35, 1.65)
+
+
+def test_cases_cross_grid_draws_and_seeds_with_stable_ids(tmp_path):
+    text = """
+        base = "fig4a.toml"
+        seeds = 2
+        [grid]
+        "tunnels[0].gap" = [0.4, 0.6]
+        [random]
+        draws = {draws}
+        seed = 3
+        "measurement.position_noise" = {{ uniform = [0.0, 0.01] }}
+        "measurement.delay_steps" = {{ integers = [0, 2] }}
+        "plant.load_mass_factor" = {{ choice = [1.0, 1.2] }}
+    """
+    cases = load_sweep(_write(tmp_path, text.format(draws=3))).cases()
+    assert len(cases) == 2 * 3 * 2 == len({c.case_id for c in cases})
+    assert [c.index for c in cases] == list(range(12))
+    assert {c.values["seed"] for c in cases} == {0, 1} == {c.scenario.measurement.seed for c in cases}
+    for case in cases:
+        assert 0.0 <= case.values["measurement.position_noise"] <= 0.01
+        assert case.values["measurement.delay_steps"] in (0, 1, 2)
+        assert case.scenario.plant.load_mass_factor == case.values["plant.load_mass_factor"]
+    again = load_sweep(_write(tmp_path, text.format(draws=3), "again.toml")).cases()
+    assert [c.case_id for c in again] == [c.case_id for c in cases]  # ids depend on the parameters only
+    more = load_sweep(_write(tmp_path, text.format(draws=5), "more.toml")).cases()
+    assert {c.case_id for c in cases} <= {c.case_id for c in more}  # more draws keep the earlier ones
+    # equal cases merge: a grid value equal to the base's gives the same id as the base itself
+    same = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\n[grid]\n"tunnels[0].gap" = [0.6]\n', "g.toml"))
+    plain = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\n[grid]\n"tunnels[0].z" = [[1.2, 1.8]]\n', "z.toml"))
+    assert same.cases()[0].case_id == plain.cases()[0].case_id
+
+
+def test_key_syntax():
+    assert parse_key("tunnels[0].z[1]") == ["tunnels", 0, "z", 1]
+    assert parse_key("measurement.position_noise") == ["measurement", "position_noise"]
+    with pytest.raises(ValueError, match="bad key segment"):
+        parse_key("tunnels.[0]")
+
+
+def _row(case_id: str, outcome: str = "passed", **extra) -> dict:
+    return {"case_id": case_id, "case": 0, "outcome": outcome, **extra}
+
+
+def test_table_appends_one_line_per_row_and_repairs_what_a_kill_leaves(tmp_path):
+    columns = table_columns(["tunnels[0].gap"])
+    with ResultsTable(tmp_path, columns) as table:
+        table.append(_row("a", **{"tunnels[0].gap": 0.4, "reason": "x,\ny"}))
+        table.append(_row("b", "collided", min_clearance_m=-0.01, reached=False))
+        with pytest.raises(ValueError, match="already in"):
+            table.append(_row("a"))
+        with pytest.raises(ConfigError, match="another sweep is writing"):
+            ResultsTable(tmp_path, columns).__enter__()
+    path = tmp_path / "results.csv"
+    rows = read_rows(path)
+    assert [r["case_id"] for r in rows] == ["a", "b"] and rows[1]["min_clearance_m"] == -0.01
+    assert rows[1]["reached"] is False and rows[0]["tunnels[0].gap"] == 0.4
+    # a kill in the middle of a write leaves a partial last line; a hand edit may duplicate a row
+    with path.open("a", encoding="utf-8") as handle:
+        handle.write(path.read_text(encoding="utf-8").splitlines()[1] + "\n" + "c,0,0.5,0,pass")
+    assert [r["case_id"] for r in read_rows(path)] == ["a", "b"]
+    with ResultsTable(tmp_path, columns) as table:
+        assert table.repaired and table.ids == {"a", "b"}
+        table.append(_row("c"))
+    lines = path.read_text(encoding="utf-8").splitlines()
+    assert len(lines) == 4 and [r["case_id"] for r in read_rows(path)] == ["a", "b", "c"]
+    # a sweep with another axis rewrites the header and keeps every row and column
+    with ResultsTable(tmp_path, table_columns(["tunnels[0].gap", "plant.load_mass_factor"])) as table:
+        assert "plant.load_mass_factor" in table.columns
+        assert table.drop({"b"}) == 1 and table.ids == {"a", "c"}
+    header = next(csv.reader([path.read_text(encoding="utf-8").splitlines()[0]]))
+    assert header[:4] == ["case_id", "case", "tunnels[0].gap", "plant.load_mass_factor"]
+    assert [r["case_id"] for r in read_rows(path)] == ["a", "c"]
+
+
+def test_outcomes_and_the_tunnel_pass_test(tmp_path):
+    base = {"collision_free": True, "status": "completed", "reached": True, "final_error_m": 0.01,
+            "min_clearance_m": 0.02}
+    assert outcome_of(base) == ("passed", "")
+    assert outcome_of({**base, "reached": False, "final_error_m": 0.3})[0] == "not_reached"
+    assert outcome_of({**base, "status": "stopped: 10 consecutive solver faults"}) == (
+        "failed", "stopped: 10 consecutive solver faults")
+    collided = outcome_of({**base, "collision_free": False, "min_clearance_m": -0.004, "reached": False},
+                          "load / tunnel 0 lower plate at t = 1.20 s")
+    assert collided == ("collided", "load / tunnel 0 lower plate at t = 1.20 s (min clearance -0.40 cm)")
+    import numpy as np
+
+    from pulley_verify import state as S
+    from pulley_verify.resources import data_dir
+    from pulley_verify.scenario import load_scenario
+
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")  # x in [2, 4], y in [-0.5, 0.5], z in [1.2, 1.8]
+    t = np.linspace(0.0, 6.0, 61)
+    x = np.zeros((61, S.NX))
+    x[:, 0] = t
+    for height, through in ((1.5, True), (1.9, False)):  # between the plates, or over the upper one
+        x[:, 2] = height
+        assert through_tunnels(t, x, scenario) is through
+    x[:, 2], x[:, 1] = 1.5, 0.7  # beside the tunnel
+    assert through_tunnels(t, x, scenario) is False
+
+
+def test_feasibility_cells_and_levels(tmp_path):
+    spec = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"tunnels[0].gap" = [0.4, 0.6]\n'
+                                       '"tunnels[0].length" = [1.0, 2.0]\n"measurement.position_noise" = [0.001]\n'))
+    cases = spec.cases()
+    outcomes = ["passed", "collided", "passed", "passed", "not_reached", "not_reached", "passed", "failed"]
+    rows = [{"case_id": c.case_id, "outcome": o, "min_clearance_m": 0.01 * (i - 1), "through_tunnels": i != 2,
+             **c.values} for i, (c, o) in enumerate(zip(cases, outcomes, strict=True))]
+    fmap = feasibility(cases, rows[:-1])
+    assert fmap["gap_m"] == [0.4, 0.6] and fmap["length_m"] == [1.0, 2.0]
+    first = fmap["cells"][0][0]  # gap 0.4, length 1: passed and collided -> the worse one on a tie
+    assert (first["outcome"], first["passed"], first["n"], first["min_clearance_m"]) == ("collided", 1, 2, -0.01)
+    assert fmap["cells"][0][1]["detours"] == 1
+    assert fmap["cells"][1][1]["n"] == 1 and fmap["cells"][1][1]["cases"] == 2  # one row missing
+    per_gap = levels(rows, "tunnels[0].gap")
+    assert [(lv["value"], lv["n"], lv["passed"]) for lv in per_gap] == [(0.4, 4, 3), (0.6, 4, 1)]
+    many = [{"outcome": "passed" if i % 3 else "failed", "k": i / 10} for i in range(40)]
+    binned = levels(many, "k")
+    assert len(binned) == 8 and sum(lv["n"] for lv in binned) == 40 and "low" in binned[0]
