@@ -12,12 +12,14 @@ import numpy as np
 from pulley_verify.io import write_bytes, write_json, write_text
 from pulley_verify.sweep.evaluate import OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
-from pulley_verify.sweep.summary import LABELS, axis_groups, current_rows, markdown, summarize_sweep
+from pulley_verify.sweep.summary import LABELS, MAX_LEVELS, axis_groups, current_rows, markdown, summarize_sweep
 from pulley_verify.sweep.table import TABLE_FILE, read_rows
 
 COLORS = {"passed": "#2e8b57", "collided": "#c0392b", "not_reached": "#e67e22", "failed": "#7f8c8d"}
 MISSING_COLOR = "#ffffff"
 DETOUR_COLOR = "#82c99b"  #: passed, but around or over the tunnel rather than between its plates
+#: Bars per panel at most (binned axes have `MAX_LEVELS`).
+MAX_BARS = MAX_LEVELS
 #: Axes of the first tunnel that the feasibility map already shows.
 MAP_KEYS = ("tunnels[0].gap", "tunnels[0].length", "tunnels[0].z", "tunnels[0].x")
 
@@ -85,23 +87,26 @@ def feasibility_figure(fmap: dict, path: Path, title: str) -> Path:
 
 
 def success_figure(summary: dict, keys: list[str], path: Path, title: str) -> Path:
-    """Success rate (passed / cases) against each of ``keys``, one panel each, with each level's case count."""
-    plt, fig, axes = _figure(1, len(keys), figsize=(4.0 * len(keys), 3.2), squeeze=False)
+    """Outcomes against each of ``keys``, one panel each: stacked fractions per value (or bin), case counts on top."""
+    plt, fig, axes = _figure(1, len(keys), figsize=(max(4.2, 0.55 * MAX_BARS) * len(keys), 3.4), squeeze=False)
     for ax, key in zip(axes[0], keys, strict=True):
-        levels = [lv for lv in summary["by_axis"][key] if lv["n"]]
-        numeric = all(isinstance(lv["value"], int | float) and not isinstance(lv["value"], bool) for lv in levels)
-        x = [lv["value"] for lv in levels] if numeric else list(range(len(levels)))
-        rates = [lv["rate"] for lv in levels]
-        ax.plot(x, rates, "o-", color=COLORS["passed"])
+        levels = summary["by_axis"][key]
+        x = np.arange(len(levels))
+        bottom = np.zeros(len(levels))
+        for outcome in OUTCOMES:
+            share = np.array([lv[outcome] / lv["n"] if lv["n"] else 0.0 for lv in levels])
+            ax.bar(x, share, bottom=bottom, color=COLORS[outcome], width=0.8, label=outcome.replace("_", " "))
+            bottom += share
         for xi, lv in zip(x, levels, strict=True):
-            ax.annotate(f"n={lv['n']}", (xi, lv["rate"]), textcoords="offset points", xytext=(0, 6), ha="center",
-                        fontsize=7)
-        if not numeric:
-            ax.set_xticks(x, [str(lv["value"]) for lv in levels], rotation=20, fontsize=7)
-        ax.set_ylim(-0.05, 1.15)
+            ax.text(xi, 1.02, f"n={lv['n']}", ha="center", va="bottom", fontsize=7)
+        labels = [f"{lv['low']:.3g}-{lv['high']:.3g}" if "low" in lv else
+                  (f"{lv['value']:g}" if isinstance(lv["value"], float) else str(lv["value"])) for lv in levels]
+        ax.set_xticks(x, labels, rotation=30 if any("-" in t or len(t) > 5 for t in labels) else 0, fontsize=7,
+                      ha="right" if any("-" in t for t in labels) else "center")
+        ax.set_ylim(0.0, 1.12)
         ax.set_xlabel(key)
-        ax.set_ylabel("success rate")
-        ax.grid(alpha=0.3)
+        ax.set_ylabel("fraction of cases")
+    axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.suptitle(title, fontsize=10)
     return _save(plt, fig, path)
 

@@ -159,6 +159,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | None = None,
     if not todo:
         run = SweepRun(total=len(cases), done_before=len(cases))
         with ResultsTable(out, table_columns(spec.axes)) as table:
+            write_text(out / "sweep.toml", spec.source.read_text(encoding="utf-8"))
             run.repaired = table.repaired
         return run
     client, cluster = connect(scheduler, scheduler_file, workers, len(todo))

@@ -98,6 +98,7 @@ class SweepSpec:
     source: Path
     description: str
     base: Path  #: the base scenario file
+    base_name: str  #: the base as the sweep file names it
     params_file: Path  #: the parameter file (default: models/default.toml)
     solver: str
     check: str  #: one of `CHECKS`
@@ -295,7 +296,8 @@ def load_sweep(path: str | Path) -> SweepSpec:
     everything = [("overrides", k) for k in overrides] + [("grid", k) for k in grid] + [("random", k) for k in random]
     _check_conflicts(path, everything, seeds)
 
-    spec = SweepSpec(name=path.stem, source=path, description=description, base=base, params_file=params_file,
+    spec = SweepSpec(name=path.stem, source=path, description=description, base=base,
+                     base_name=root.data["base"], params_file=params_file,
                      solver=solver, check=check, seeds=seeds, keep_runs=keep_runs, overrides=overrides, grid=grid,
                      random=random, draws=draws if random else 0, random_seed=random_seed, base_data=base_data,
                      params_data=params_data)

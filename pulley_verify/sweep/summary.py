@@ -87,7 +87,8 @@ def _numeric(value: Any) -> bool:
 
 
 def levels(rows: list[dict], key: str) -> list[dict]:
-    """Success per value of ``key``: exact values, or `MAX_LEVELS` bins of a numeric axis with more values.
+    """Success per value of ``key``: exact values, or `MAX_LEVELS` bins of a numeric axis with more values (of equal
+    width, or of equal ratio when the values span a factor of 10 or more).
 
     Each level: ``value`` (a number, the bin's centre for bins, or the value's text), ``low``/``high`` for bins,
     ``n``, ``passed``, ``rate`` and the count of each outcome.
@@ -97,11 +98,14 @@ def levels(rows: list[dict], key: str) -> list[dict]:
     distinct = sorted({v for v in values}, key=lambda v: v) if numeric else sorted({str(v) for v in values})
     groups: list[tuple[dict, list[dict]]] = []
     if numeric and len(distinct) > MAX_LEVELS:
-        edges = np.linspace(min(distinct), max(distinct), MAX_LEVELS + 1)
+        low, high = min(distinct), max(distinct)
+        spread = low > 0 and high / low >= 10  # a log-uniform draw: bins of equal ratio
+        edges = (np.geomspace if spread else np.linspace)(low, high, MAX_LEVELS + 1)
         index = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, MAX_LEVELS - 1)
         for b in range(MAX_LEVELS):
             members = [row for row, k in zip(rows, index, strict=True) if k == b]
-            groups.append(({"value": float((edges[b] + edges[b + 1]) / 2), "low": float(edges[b]),
+            centre = np.sqrt(edges[b] * edges[b + 1]) if spread else (edges[b] + edges[b + 1]) / 2
+            groups.append(({"value": float(centre), "low": float(edges[b]),
                             "high": float(edges[b + 1])}, members))
     else:
         for level in distinct:
@@ -138,7 +142,7 @@ def summarize_sweep(spec: SweepSpec, cases: list[Case], rows: list[dict]) -> dic
     counts = Counter(row["outcome"] for row in rows)
     checks = sorted({row.get("check") for row in rows if row.get("check")})
     return {
-        "sweep": spec.name, "description": spec.description, "spec": str(spec.source), "base": str(spec.base),
+        "sweep": spec.name, "description": spec.description, "spec": str(spec.source), "base": spec.base_name,
         "solver": spec.solver, "cases": len(cases), "rows": len(rows), "missing": len(cases) - len(rows),
         "outcomes": {o: counts[o] for o in OUTCOMES},
         "pass_rate": counts["passed"] / len(rows) if rows else None,
