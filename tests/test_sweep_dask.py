@@ -20,17 +20,6 @@ pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent
 CLI = [sys.executable, "-m", "pulley_verify"]
 
-#: 4 short cases, each verified in Drake.
-TINY = """
-    description = "test: 4 short runs"
-    base = "fig4a.toml"
-    check = "verify"
-    [overrides]
-    duration = 3.0
-    [grid]
-    "tunnels[0].gap" = [0.45, 0.6]
-    "measurement.position_noise" = [0.0, 0.005]
-"""
 #: 8 cases of about a second each (analytic check), so that a kill lands midway.
 LONGER = """
     base = "fig4a.toml"
@@ -73,7 +62,8 @@ def _stop(process: subprocess.Popen) -> None:
 
 @pytest.fixture
 def scheduler(tmp_path):
-    """A Dask scheduler and one worker (1 process, 1 thread), each its own process on 127.0.0.1; the address."""
+    """A Dask scheduler and a worker (2 processes of 1 thread), each started as its own process on 127.0.0.1; the
+    scheduler's address (read from its scheduler file)."""
     folder = tmp_path / "dask"
     folder.mkdir()
     scheduler_file = folder / "scheduler.json"
@@ -89,7 +79,7 @@ def scheduler(tmp_path):
             time.sleep(0.1)
         time.sleep(0.2)  # the file is written whole, but give the scheduler a moment to listen
         address = json.loads(scheduler_file.read_text(encoding="utf-8"))["address"]
-        processes.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nworkers", "1", "--nthreads",
+        processes.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nworkers", "2", "--nthreads",
                                            "1", "--no-dashboard", "--local-directory", str(folder)],
                                           stdout=logs[1], stderr=subprocess.STDOUT, start_new_session=True))
         yield address
@@ -100,29 +90,44 @@ def scheduler(tmp_path):
             log.close()
 
 
-def test_a_sweep_on_a_separate_scheduler_writes_one_row_per_case_and_a_rerun_computes_nothing(tmp_path, scheduler):
+def test_the_smoke_sweep_on_a_separate_scheduler_writes_one_row_per_case_and_a_rerun_computes_nothing(
+        tmp_path, scheduler):
+    from pulley_verify.sweep.spec import load_sweep, resolve_spec_path
+
     assert scheduler.startswith("tcp://127.0.0.1:")
-    spec, out = _spec(tmp_path, TINY, "tiny"), tmp_path / "out"
-    first = subprocess.run([*CLI, "sweep", str(spec), "--out", str(out), "--scheduler", scheduler, "--quiet"],
-                           capture_output=True, text=True, timeout=300)
+    spec, out = resolve_spec_path("smoke"), tmp_path / "out"
+    cases = load_sweep(spec).cases()
+    first = subprocess.run([*CLI, "sweep", "smoke", "--out", str(out), "--scheduler", scheduler, "--quiet"],
+                           capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr
-    assert "ran 4 case(s) now, 0 done before" in first.stdout and "1 worker(s)" in first.stdout
+    assert f"ran {len(cases)} case(s) now, 0 done before" in first.stdout and "2 worker(s)" in first.stdout
     rows = _rows(out)
-    assert len(rows) == 4 == len({r["case_id"] for r in rows})
+    assert {r["case_id"] for r in rows} == {c.case_id for c in cases}
+    assert len(rows) == len(cases) >= 8
     assert {r["check"] for r in rows} == {"verify"} and all(r["outcome"] for r in rows)
     assert all(r["min_clearance_m"] and r["min_tension_N"] and r["max_step_defect"] for r in rows)
     summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
-    assert summary["rows"] == summary["cases"] == 4 and summary["missing"] == 0
-    assert summary["invocation"]["ran"] == 4 and summary["invocation"]["address"] == scheduler
-    for figure in ("feasibility.png", "success_vs_noise.png", "solve_times.png"):
+    assert summary["rows"] == summary["cases"] == len(cases) and summary["missing"] == 0
+    assert summary["invocation"]["ran"] == len(cases) and summary["invocation"]["address"] == scheduler
+    for figure in ("feasibility.png", "success_vs_mismatch.png", "success_vs_noise.png", "solve_times.png"):
         assert (out / figure).read_bytes().startswith(b"\x89PNG")
     assert "| gap \\ length |" in (out / "summary.md").read_text(encoding="utf-8")
+    # a kept run (every case that did not pass) is a run directory that `verify` reads
+    kept = {p.name for p in (out / "runs").iterdir()}
+    assert kept == {r["case_id"] for r in rows if r["outcome"] != "passed"}
+    if kept:
+        run_dir = out / "runs" / sorted(kept)[0]
+        assert {p.name for p in run_dir.iterdir()} >= {"scenario.toml", "trajectory.npz", "summary.json",
+                                                       "verify.json"}
+        verify = subprocess.run([*CLI, "verify", str(run_dir), "--quiet", "--json", str(tmp_path / "v.json")],
+                                capture_output=True, text=True, timeout=300)
+        assert verify.returncode in (0, 1), verify.stderr
     table = (out / "results.csv").read_bytes()
     # the second invocation finds every case in the table: nothing submitted, no cluster needed
-    again = subprocess.run([*CLI, "sweep", str(spec), "--out", str(out), "--scheduler", "tcp://127.0.0.1:1",
+    again = subprocess.run([*CLI, "sweep", "smoke", "--out", str(out), "--scheduler", "tcp://127.0.0.1:1",
                             "--quiet"], capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert "ran 0 case(s) now, 4 done before" in again.stdout
+    assert f"ran 0 case(s) now, {len(cases)} done before" in again.stdout
     assert (out / "results.csv").read_bytes() == table
     assert json.loads((out / "summary.json").read_text(encoding="utf-8"))["invocation"]["ran"] == 0
 

@@ -411,32 +411,28 @@ class _KeyChecker:
 
 
 def _lookup(data: Any, parts: list[str | int], error, key: str, *, parent: bool = False) -> Any:
-    """The item at ``parts`` of ``data``; ``error(reason)`` when a table or index on the way does not exist."""
+    """The item at ``parts`` of ``data``; raises ``error(reason)`` (a `ConfigError`) when a table or index on the way
+    does not exist."""
     node, walked = data, []
     for part in parts:
         if isinstance(part, int):
             if not isinstance(node, list):
-                return _fail(error, f"{'.'.join(map(str, walked)) or 'the scenario'} is not a list")
+                raise error(f"{'.'.join(map(str, walked)) or 'the scenario'} is not a list")
             if part >= len(node):
-                return _fail(error, f"index {part} out of range: the base has {len(node)} "
-                                    f"{'.'.join(map(str, walked))}")
+                raise error(f"index {part} out of range: the base has {len(node)} {'.'.join(map(str, walked))}")
             node = node[part]
         else:
             if not isinstance(node, dict):
-                return _fail(error, f"{'.'.join(map(str, walked))} is not a table")
+                raise error(f"{'.'.join(map(str, walked))} is not a table")
             if part not in node:
                 close = difflib.get_close_matches(part, list(node), n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
-                return _fail(error, f"no {part!r} in the base{hint}")
+                raise error(f"no {part!r} in the base{hint}")
             node = node[part]
         walked.append(part)
     if parent and not isinstance(node, dict | list):
-        return _fail(error, f"{key} does not name a value in a table")
+        raise error(f"{key} does not name a value in a table")
     return node
-
-
-def _fail(error, reason: str):
-    raise error(reason)
 
 
 def apply_assignments(data: dict, params_data: dict, assignments: dict[str, Any], error) -> None:
