@@ -36,11 +36,7 @@ class ClosedFormPlant:
 
     def renormalize(self, x: np.ndarray) -> np.ndarray:
         """The state with p projected back to the unit sphere and omega normal to it (integration drift)."""
-        x = x.copy()
-        p = x[S.P] / np.linalg.norm(x[S.P])
-        x[S.P] = p
-        x[S.OMEGA] -= (x[S.OMEGA] @ p) * p
-        return x
+        return S.project_cable(x)
 
 
 def describe_plant(plant) -> dict:

@@ -31,9 +31,6 @@ class Sensor:
         seen[S.OMEGA_B] += m.rate_noise * rng.standard_normal(3)
         seen[S.L] += m.length_noise * rng.standard_normal()
         seen[S.LDOT] += m.length_rate_noise * rng.standard_normal()
-        # the cable direction stays a unit vector and its rate tangent to the sphere
-        p = seen[S.P] + m.angle_noise * rng.standard_normal(3)
-        p /= np.linalg.norm(p)
-        omega = seen[S.OMEGA] + m.rate_noise * rng.standard_normal(3)
-        seen[S.P], seen[S.OMEGA] = p, omega - (omega @ p) * p
-        return seen
+        seen[S.P] += m.angle_noise * rng.standard_normal(3)
+        seen[S.OMEGA] += m.rate_noise * rng.standard_normal(3)
+        return S.project_cable(seen)  # the cable direction stays a unit vector and its rate tangent to the sphere

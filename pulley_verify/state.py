@@ -84,3 +84,12 @@ def tilt_angle(x: np.ndarray) -> np.ndarray:
     """Angle (rad) between the body z axis and the inertial z axis; state (20,) or batch (T, 20)."""
     phi, theta = np.asarray(x)[..., PHI.start], np.asarray(x)[..., PHI.start + 1]
     return np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1.0, 1.0))
+
+
+def project_cable(x: np.ndarray) -> np.ndarray:
+    """A copy of the state (20,) with p on the unit sphere and omega normal to p (removes integration drift)."""
+    x = np.array(x, dtype=float)
+    p = x[P] / np.linalg.norm(x[P])
+    x[P] = p
+    x[OMEGA] -= (x[OMEGA] @ p) * p
+    return x

@@ -94,3 +94,33 @@ def test_pages_render_in_headless_chromium(report_dir, tmp_path):
     blue = (replay[..., 2] > 0.45) & (replay[..., 0] < 0.25) & (replay[..., 1] < 0.45)
     orange = (replay[..., 0] > 0.6) & (replay[..., 1] < 0.45) & (replay[..., 2] < 0.3)
     assert blue.sum() > 30 and orange.sum() > 5, (blue.sum(), orange.sum())
+
+
+def test_ctrl_c_during_report_keeps_the_scenarios_done_and_writes_the_index(tmp_path):
+    import signal
+    import sys
+    import time
+
+    out = tmp_path / "report"
+    scenarios = [str(data_dir("ocp") / f"{name}.toml") for name in ("fig4a", "fig4b", "fig4c", "fig4d", "fig5a")]
+    process = subprocess.Popen([sys.executable, "-m", "pulley_verify", "report", "--out", str(out), "--no-bench",
+                                "--plants", "none", "--quiet", "--scenarios", *scenarios],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "fig4a_replay.html").exists() and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=240)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, err
+    data = json.loads((out / "report.json").read_text())
+    done = list(data["scenarios"])
+    assert data["interrupted"] and 1 <= len(done) < len(scenarios)
+    index = (out / "index.html").read_text()
+    assert "interrupted" in index
+    for name in done:
+        assert (out / f"{name}.png").exists() and (out / f"{name}_replay.html").exists()
+        assert json.loads((out / "runs" / name / "verify.json").read_text())["passed"]

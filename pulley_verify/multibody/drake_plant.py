@@ -79,11 +79,7 @@ class _SimulatedPlant:
 
     def renormalize(self, x: np.ndarray) -> np.ndarray:
         """The state with p projected to the unit sphere and omega normal to it (a no-op up to round-off here)."""
-        x = x.copy()
-        p = x[S.P] / np.linalg.norm(x[S.P])
-        x[S.P] = p
-        x[S.OMEGA] -= (x[S.OMEGA] @ p) * p
-        return x
+        return S.project_cable(x)
 
     def describe(self) -> dict:
         """JSON-ready description of the plant."""

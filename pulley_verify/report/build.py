@@ -87,6 +87,9 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
             steps.set_postfix_str(scenario.name)
             run_dir = out / "runs" / scenario.name
             traj, summary = plan(scenario, run_dir, params)
+            if interrupt.requested:  # stopped inside this scenario's closed loop: not a completed scenario
+                data["interrupted"] = True
+                break
             save_figure(run_figure(traj, scenario, params, summary), out / f"{scenario.name}.png")
             write_replay(out / f"{scenario.name}_replay.html", traj.t_fine, traj.x_fine, scenario, params,
                          meshcat=meshcat)
@@ -107,10 +110,22 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
             data["bench"] = bench(params, load_scenario(bench_scenario))
         steps.update(1)
         steps.close()
+        data["sweeps"] = _sweeps(out)
         data["elapsed_s"] = time.time() - started
         write_json(out / "report.json", data)
         write_text(out / "index.html", render_index(data))
     return data
+
+
+def _sweeps(out: Path) -> list[dict]:
+    """Sweep results already in ``out/sweeps/NAME/`` (from `pulley-verify sweep`), to link from the index."""
+    found = []
+    for folder in sorted((out / "sweeps").glob("*/")):
+        if (folder / "summary.md").exists():
+            found.append({"name": folder.name, "summary": f"sweeps/{folder.name}/summary.md",
+                          "table": f"sweeps/{folder.name}/results.csv",
+                          "figures": [f"sweeps/{folder.name}/{png.name}" for png in sorted(folder.glob("*.png"))]})
+    return found
 
 
 def _label(scenario) -> str:
@@ -184,18 +199,27 @@ def render_index(data: dict) -> str:
     if "bench" in data:
         b = data["bench"]
         rti, sqp = b["rti"], b.get("full_sqp")
+        def outcome(run: dict) -> str:
+            return ("reached" if run["reached"] else "goal NOT reached") + (
+                ", collision-free" if run["collision_free"] else ", COLLISION")
+
         rows = [["RTI (" + b["default_qp_backend"] + ")", PAPER_TABLE_3["rti"]["mean_ms"],
-                 PAPER_TABLE_3["rti"]["max_ms"], f"{rti['mean_ms']:.2f}", f"{rti['max_ms']:.2f}"]]
+                 PAPER_TABLE_3["rti"]["max_ms"], f"{rti['mean_ms']:.2f}", f"{rti['max_ms']:.2f}", outcome(rti)]]
         for backend, run in b["rti_by_backend"].items():
             if backend != b["default_qp_backend"]:
-                rows.append([f"RTI ({backend})", "", "", f"{run['mean_ms']:.2f}", f"{run['max_ms']:.2f}"])
+                rows.append([f"RTI ({backend})", "", "", f"{run['mean_ms']:.2f}", f"{run['max_ms']:.2f}",
+                             outcome(run)])
         if sqp:
             rows.append(["without RTI (full SQP)", PAPER_TABLE_3["full_sqp"]["mean_ms"],
-                         PAPER_TABLE_3["full_sqp"]["max_ms"], f"{sqp['mean_ms']:.1f}", f"{sqp['max_ms']:.1f}"])
+                         PAPER_TABLE_3["full_sqp"]["max_ms"], f"{sqp['mean_ms']:.1f}", f"{sqp['max_ms']:.1f}",
+                         outcome(sqp)])
         sections.append(("Table 3: computation time per MPC step (ms)", H.table(
-            ["solver", "paper mean", "paper max", "this machine mean", "this machine max"], rows)
+            ["solver", "paper mean", "paper max", "this machine mean", "this machine max", "closed loop"], rows)
             + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
-              "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7.</p>"))
+              "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7."
+            + (" Here the converged SQP does not reach the goal while the RTI does: it stalls in front of the "
+               "tunnel, a local minimum of the extended cost (README, Performance)." if sqp and rti["reached"]
+               and not sqp["reached"] else "") + "</p>"))
     mc = data["model_consistency"]
     pairs = [key for key in mc if "_vs_" in key]
     rows = [[pair.replace("_vs_", " vs "), f"{mc[pair]['overall']['max_abs_err']:.1e}",
@@ -212,4 +236,14 @@ def render_index(data: dict) -> str:
                        f'<p><a href="{H.esc(entry["replay"])}">3-D replay</a> &middot; '
                        f'<a href="{H.esc(entry["run_dir"])}/summary.json">summary.json</a></p>')
     sections.append(("Figures", "".join(figures)))
+    sweeps = data.get("sweeps") or []
+    if sweeps:
+        parts = []
+        for sweep in sweeps:
+            parts.append(f"<h3>{H.esc(sweep['name'])}</h3><p><a href='{H.esc(sweep['summary'])}'>summary</a> &middot; "
+                         f"<a href='{H.esc(sweep['table'])}'>results table</a></p>")
+            parts += [f'<img src="{H.esc(figure)}" alt="{H.esc(sweep["name"])}">' for figure in sweep["figures"]]
+        sections.append(("Sweeps (pulley-verify sweep)", "<p class='small'>Results of the sweeps found in this "
+                         "folder's sweeps/ (written by <code>pulley-verify sweep ocp/sweeps/NAME.toml --out "
+                         "reports/sweeps/NAME</code>).</p>" + "".join(parts)))
     return H.page("pulley-verify report", sections, intro)
