@@ -106,7 +106,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from pulley_verify.params import load_params
-    from pulley_verify.report.build import build_report
+    from pulley_verify.report.build import REPORT_PLANTS, build_report
     from pulley_verify.resources import data_dir
     from pulley_verify.scenario import load_scenario, paper_scenarios
 
@@ -117,8 +117,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
     bench_scenario = None if args.no_bench else data_dir("ocp") / "fig4a.toml"
     plants = () if args.plants == "none" else tuple(p.strip() for p in args.plants.split(",") if p.strip())
     for plant in plants:
-        if plant not in ("drake", "drake-hifi"):
-            raise ConfigError("must be drake, drake-hifi or none", key="--plants", value=plant)
+        if plant not in REPORT_PLANTS:
+            raise ConfigError(f"must be among {', '.join(REPORT_PLANTS)} (or none)", key="--plants", value=plant)
     data = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
                         progress=not args.quiet, plants=plants)
     failed = [name for name, entry in data["scenarios"].items()
@@ -194,7 +194,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pulley_verify.scenario import PLANT_MODELS
+    from pulley_verify.scenario import PLANT_MODELS, QP_BACKENDS
 
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -214,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--no-reference", action="store_true",
                       help="on another plant, skip the closed-form run that the divergence is measured against")
     plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
-    plan.add_argument("--qp-backend", choices=("hpipm", "clarabel"),
+    plan.add_argument("--qp-backend", choices=QP_BACKENDS,
                       help="QP solver (default: the scenario's solver.qp_backend, hpipm)")
     plan.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     plan.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -62,11 +62,11 @@ class Trajectory:
 
 def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
     """Raise `ConfigError` when the start (at t = 0) or the goal (at the end) hanging state touches a plate."""
+    if not scenario.tunnels:
+        return
     for key, position, length, t in (
             ("start.load_position", scenario.start_load_position, scenario.start_cable_length, 0.0),
             ("goal.load_position", scenario.goal_load_position, scenario.goal_cable_length, scenario.duration)):
-        if not scenario.tunnels:
-            return
         x = S.hanging_state(position, length)[None, :]
         clear = clearances(x, list(scenario.tunnels), params, np.array([t]))
         touching = [name for name in BODIES if np.isfinite(clear[name][0]) and clear[name][0] <= 0.0]

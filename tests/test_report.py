@@ -124,3 +124,11 @@ def test_ctrl_c_during_report_keeps_the_scenarios_done_and_writes_the_index(tmp_
     for name in done:
         assert (out / f"{name}.png").exists() and (out / f"{name}_replay.html").exists()
         assert json.loads((out / "runs" / name / "verify.json").read_text())["passed"]
+
+
+def test_report_rejects_an_unknown_plant_with_one_line(capsys, tmp_path):
+    out = tmp_path / "report"
+    code = main(["report", "--out", str(out), "--plants", "drake,gazebo", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "--plants = 'gazebo'" in err, err
+    assert not out.exists()

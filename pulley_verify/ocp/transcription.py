@@ -191,7 +191,6 @@ class Transcription:
         fn = {name: f for group in self.codegen for name, f in group.functions.items()}
         self.dynamics_linearization = fn["dynamics_linearization"].map(N)
         self.shoot = fn["shoot"].map(N)
-        self.stage = fn["stage_residual"]
         self.stage_map = fn["stage_residual"].map(N)
         self.stage_linearization = fn["stage_linearization"].map(N)
         self.terminal = fn["terminal_residual"]

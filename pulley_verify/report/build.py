@@ -31,12 +31,12 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.report import html as H
 from pulley_verify.report.figures import overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
-from pulley_verify.scenario import load_scenario, paper_scenarios
+from pulley_verify.scenario import PLANT_MODELS, load_scenario, paper_scenarios
 from pulley_verify.verify import verify_run
 from pulley_verify.verify.divergence import divergence
 
 #: Drake plants each scenario is also flown on (`plan --plant`), compared with the closed-form plant's run.
-REPORT_PLANTS = ("drake", "drake-hifi")
+REPORT_PLANTS = tuple(model for model in PLANT_MODELS if model != "closed_form")
 
 
 def verify_and_compare(scenario, run_dir: Path, traj, params: PhysicalParams, plants: tuple[str, ...]) -> dict:
