@@ -103,3 +103,13 @@ def _disc_clearance(centres: np.ndarray, axes: np.ndarray, radius: float, height
                 point = centres + rad * (np.cos(angle) * e1 + np.sin(angle) * e2) + side * height * axes
                 best = np.minimum(best, _point_rectangle_distance(point, x, y, z, half_thickness))
     return best
+
+
+def smallest_vertical_extent(params: PhysicalParams, bounds) -> float:
+    """The system's smallest vertical extent (m): the height from the load sphere's bottom to the rotor disc's top
+    with the cable hanging straight down at the shortest length the OCP allows at its nodes (`bounds.cable_length[0]`
+    plus `bounds.cable_length_tightening`) and the quadrotor level: r_L + L_min + h/2. A tunnel whose gap is below
+    this cannot be passed between its plates; ``bounds`` is a `pulley_verify.scenario.Bounds`."""
+    geometry = params.geometry
+    shortest = bounds.cable_length[0] + bounds.cable_length_tightening
+    return float(geometry.load_radius + shortest + 0.5 * geometry.quadrotor_height)
