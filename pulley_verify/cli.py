@@ -25,9 +25,10 @@ def _cmd_check_model(args: argparse.Namespace) -> int:
     if args.n < 1:
         raise ConfigError("must be >= 1", key="--n", value=args.n)
     params = load_params(args.params)
-    report = check_model(params, n=args.n, seed=args.seed)
+    report = check_model(params, n=args.n, seed=args.seed, dynamics=args.model)
     blocks = [*STATE_BLOCKS, "overall"]
-    print(f"model consistency at {report.n} random states (seed {report.seed}), parameters {params.source}")
+    print(f"model consistency of the {args.model} model at {report.n} random states and disturbances "
+          f"(seed {report.seed}), parameters {params.source}")
     print("max abs / rel error of xdot per block")
     print(f"{'pair':28s}" + "".join(f"{b:>18s}" for b in blocks))
     for first, second in PAIRS:
@@ -194,6 +195,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pulley_verify.dynamics import MODEL_DYNAMICS
     from pulley_verify.scenario import PLANT_MODELS, QP_BACKENDS
 
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
@@ -203,6 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     check.add_argument("--json", type=Path, help="write the errors and timings as JSON here")
     check.add_argument("--params", type=Path, help="parameter TOML (default: the packaged models/default.toml)")
+    check.add_argument("--model", choices=MODEL_DYNAMICS, default="paper",
+                       help="closed-form model to check: the paper's (1)-(6) against Drake and Pinocchio, or the "
+                            "exact rotor model against both with the pulley a rotating body (default paper)")
     check.set_defaults(run=_cmd_check_model)
     plan = sub.add_parser("plan", help="closed-loop RTI MPC run of a scenario")
     plan.add_argument("scenario", type=Path, help="scenario TOML (e.g. ocp/fig4a.toml)")

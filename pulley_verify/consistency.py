@@ -1,4 +1,9 @@
-"""Model consistency: the closed form (1)-(6), Drake and Pinocchio compared at seeded random states."""
+"""Model consistency: the closed form (1)-(6), Drake and Pinocchio compared at seeded random states.
+
+``dynamics="exact"`` checks the exact rotor model (`pulley_verify.dynamics.exact_rotor_accelerations`) instead,
+against Drake and Pinocchio models with the pulley a rotating body (`pulley_verify.multibody.rotor_model`). Both
+checks apply a random disturbance d (force on the load, moment on the body, torque on the pulley) at every state.
+"""
 
 from __future__ import annotations
 
@@ -34,6 +39,9 @@ class SamplingRanges:
     thrust_fraction: float = 0.3  #: std of f relative to hover thrust
     moment: float = 0.1  #: N m, std of each moment component
     torque: float = 0.05  #: N m, std of tau about its hover value
+    load_force: float = 1.0  #: N, std of each component of the disturbance's force on the load
+    body_moment: float = 0.05  #: N m, std of each component of the disturbance's moment on the body
+    pulley_torque: float = 0.02  #: N m, std of the disturbance's torque on the pulley
 
 
 def _random_tilt(rng: np.random.Generator, max_angle: float) -> np.ndarray:
@@ -73,6 +81,12 @@ def random_states(params: PhysicalParams, n: int, seed: int, ranges: SamplingRan
     return xs, us
 
 
+def random_disturbances(n: int, seed: int, ranges: SamplingRanges = SamplingRanges()) -> np.ndarray:
+    """``n`` seeded random disturbances d (n, 7) = [F_L, M_d, tau_d] (Gaussian, standard deviations in ``ranges``)."""
+    scale = np.r_[[ranges.load_force] * 3, [ranges.body_moment] * 3, ranges.pulley_torque]
+    return np.random.default_rng(seed + 1_000_003).normal(size=(n, S.ND)) * scale
+
+
 def block_errors(a: np.ndarray, b: np.ndarray) -> dict[str, tuple[float, float]]:
     """Per state block, (absolute, relative) infinity-norm error between two xdot vectors.
 
@@ -95,26 +109,38 @@ class ConsistencyReport:
     errors: dict[str, dict[str, dict[str, float]]]  #: pair -> block (and "overall") -> {max_abs_err, max_rel_err}
     seconds_per_eval: dict[str, float]  #: implementation -> mean wall time of one xdot evaluation (s)
     rotor_terms: dict[str, dict[str, float]]  #: see `dropped_rotor_terms`
+    dynamics: str = "paper"  #: the closed-form model checked ("paper" or "exact")
 
     def max_rel_err(self) -> float:
         return max(e["overall"]["max_rel_err"] for e in self.errors.values())
 
     def to_dict(self) -> dict:
-        return {**self.errors, "n": self.n, "seed": self.seed, "max_rel_err": self.max_rel_err(),
+        return {**self.errors, "n": self.n, "seed": self.seed, "dynamics": self.dynamics,
+                "max_rel_err": self.max_rel_err(),
                 "relative_floor": RELATIVE_FLOOR, "seconds_per_eval": self.seconds_per_eval,
                 "dropped_rotor_terms": self.rotor_terms}
 
 
-def evaluate_all(params: PhysicalParams, xs: np.ndarray, us: np.ndarray, models: dict | None = None):
-    """xdot of every implementation at every (x, u), and the mean time per evaluation."""
-    models = models or {"closed_form": ClosedFormModel(params), "drake": DrakeModel(params),
-                        "pinocchio": PinocchioModel(params)}
+def implementations(params: PhysicalParams, dynamics: str = "paper") -> dict:
+    """The three implementations of a model: the closed form, Drake and Pinocchio (with a rotor body if "exact")."""
+    if dynamics == "exact":
+        from pulley_verify.multibody.rotor_model import RotorDrakeModel, RotorPinocchioModel
+
+        return {"closed_form": ClosedFormModel(params, dynamics="exact"), "drake": RotorDrakeModel(params),
+                "pinocchio": RotorPinocchioModel(params)}
+    return {"closed_form": ClosedFormModel(params), "drake": DrakeModel(params), "pinocchio": PinocchioModel(params)}
+
+
+def evaluate_all(params: PhysicalParams, xs: np.ndarray, us: np.ndarray, models: dict | None = None,
+                 ds: np.ndarray | None = None):
+    """xdot of every implementation at every (x, u) (and disturbance ``ds[k]``), and the mean time per evaluation."""
+    models = models or implementations(params)
     results, timing = {}, {}
     for name, model in models.items():
         out = np.empty_like(xs)
         start = time.perf_counter()
         for k in range(len(xs)):
-            out[k] = model.xdot(xs[k], us[k])
+            out[k] = model.xdot(xs[k], us[k]) if ds is None else model.xdot(xs[k], us[k], ds[k])
         timing[name] = (time.perf_counter() - start) / max(len(xs), 1)
         results[name] = out
     return results, timing
@@ -136,14 +162,17 @@ def compare(results: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, flo
     return errors
 
 
-def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0) -> ConsistencyReport:
-    """Compare the three implementations at ``n`` seeded random states."""
+def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0, dynamics: str = "paper") -> ConsistencyReport:
+    """Compare the three implementations of the ``dynamics`` model at ``n`` seeded random states and disturbances."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     xs, us = random_states(params, n, seed)
-    results, timing = evaluate_all(params, xs, us)
+    if dynamics == "exact":  # the exact model's hover has M = 0: sample the moments about that
+        us[:, S.MOMENT] -= hover_input(params)[S.MOMENT]
+    ds = random_disturbances(n, seed)
+    results, timing = evaluate_all(params, xs, us, implementations(params, dynamics), ds)
     return ConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
-                             rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]))
+                             rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]), dynamics=dynamics)
 
 
 def dropped_rotor_terms(params: PhysicalParams, xs: np.ndarray, xdots: np.ndarray) -> dict[str, dict[str, float]]:

@@ -51,11 +51,23 @@ def euler_rate_matrix_sym(phi_theta_psi):
     return ca.vertcat(ca.horzcat(1, sf * tt, cf * tt), ca.horzcat(0, cf, -sf), ca.horzcat(0, sf / ct, cf / ct))
 
 
-def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False):
+#: The models the MPC can use (``[model] dynamics``): the paper's (1)-(6), or `exact_rotor_accelerations`.
+MODEL_DYNAMICS = ("paper", "exact")
+
+
+def _disturbance_parts(d):
+    """(F_L, M_d, tau_d) of a disturbance vector d (7) (see `pulley_verify.state.ND`)."""
+    return d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE]
+
+
+def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False, d=None):
     """Symbolic (xdot, tension) of the closed-form model; ``sign[term]`` scales each optional term (1, 0 or -1).
 
     ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
     alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
+    ``d`` (7, default 0): the disturbance [F_L, M_d, tau_d]. F_L acts on the load, so the load's acceleration gains
+    (I - p p^T) F_L / m_L across the cable, (4) gains (m_Q / m_L) p x F_L and the cable pulls with
+    T = -m_L p.(v_L' + g e3) + p.F_L; M_d adds to M in (5) and tau_d to tau in the second row of (6) (only there).
     """
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
@@ -63,11 +75,14 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
     m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
+    d = ca.DM.zeros(S.ND) if d is None else d
+    force_l, moment_d, tau_d = _disturbance_parts(d)
 
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
-    omega_dot = (-ca.cross(p, thrust_w) - sign["cable_coriolis"] * 2.0 * m_q * length_dot * omega) / (m_q * length)
-    body_torque = (moment - sign["pulley_reaction"] * tau * e_p
+    omega_dot = (ca.cross(p, m_q / m_l * force_l - thrust_w)
+                 - sign["cable_coriolis"] * 2.0 * m_q * length_dot * omega) / (m_q * length)
+    body_torque = (moment + moment_d - sign["pulley_reaction"] * tau * e_p
                    - sign["quadrotor_gyroscopic"] * ca.cross(omega_b, inertia @ omega_b))
     omega_b_dot = ca.solve(inertia, body_torque)
     # (6) as the 4x4 system D [a; L''] = b with a = v_L' + g e3, solved exactly by block elimination: the (1,1) block
@@ -77,8 +92,10 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
     m_total = m_q + m_l
     coupling = sign["pulley_inertia_coupling"] * m_l * r
     centripetal = sign["cable_centripetal"] * m_q * length * ca.dot(p_dot, p_dot)
-    b_top = (ca.dot(p, thrust_w) - centripetal) * p
-    b_bottom = tau
+    along = ca.dot(p, force_l)
+    across = force_l - along * p
+    b_top = (ca.dot(p, thrust_w) + along - centripetal) * p + m_total / m_l * across
+    b_bottom = tau + tau_d + r * along
     schur = i_p / r + coupling * m_q * ca.dot(p, p) / m_total
     length_ddot = 0.0 * schur if locked_pulley else (b_bottom - coupling * ca.dot(p, b_top) / m_total) / schur
     load_acc_plus_g = (b_top + m_q * p * length_ddot) / m_total
@@ -86,27 +103,113 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
         v_l, p_dot, euler_rate_matrix_sym(phi) @ omega_b, load_acc_plus_g - g * ca.DM(S.E3), omega_dot, omega_b_dot,
         length_dot, length_ddot,
     )
-    tension = -m_l * ca.dot(p, load_acc_plus_g)
+    tension = -m_l * ca.dot(p, load_acc_plus_g) + along
     return xdot, tension
 
 
+def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
+    """Symbolic (xdot, tension) of the exact rotor model: (1)-(4) and (6) extended by the pulley as a rotor.
+
+    The pulley (inertia I_p about its shaft e_p, axisymmetric) spins at theta' = L'/r relative to the body, about an
+    axis through the body's centre of mass, where the cable also leaves it (the body of
+    `pulley_verify.multibody.hifi_model.HifiModel`). The angular momentum of body and rotor about the centre of mass
+    is h = I_Q Omega + (I_p L'/r) e_p (I_Q the locked inertia). The motor torque is internal, the cable passes through
+    the centre of mass, so only M + M_d turns the body; the rotor turns under tau + tau_d and the cable's r T:
+
+        I_Q Omega' + (I_p / r) L'' e_p = M + M_d - Omega x I_Q Omega - (I_p L' / r) Omega x e_p      (extends (5))
+        (I_p / r) L'' + I_p e_p . Omega' = tau + tau_d + r T                                          (extends (6))
+
+    with T = T_0 - (m_Q m_L / m) L'' from the translational rows (the load and the quadrotor along p), which are (4)
+    and the first row of (6) unchanged (with the load force F_L as in `_accelerations`). Hanging still is an
+    equilibrium at M = 0 (`hover_input` with ``dynamics="exact"``).
+    """
+    p, phi = x[S.P], x[S.PHI]
+    omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
+    f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
+    m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
+    m_total = m_q + m_l
+    inertia_inv = ca.DM(np.linalg.inv(params.I_Q))
+    inertia = ca.DM(params.I_Q)
+    e_p = ca.DM(params.e_p)
+    force_l, moment_d, tau_d = _disturbance_parts(d)
+    thrust_w = f * rotation_zyx_sym(phi)[:, 2]
+    p_dot = ca.cross(omega, p)
+    # the tension with L'' = 0, from the load's and the quadrotor's equations along p (p . p' = 0 on the sphere)
+    along = ca.dot(p, force_l)
+    tension_0 = m_l / m_total * (m_q / m_l * along + m_q * length * ca.dot(p_dot, p_dot) - ca.dot(p, thrust_w))
+    body = (moment + moment_d - ca.cross(omega_b, inertia @ omega_b)
+            - (i_p * length_dot / r) * ca.cross(omega_b, e_p))
+    # [[I_p/r + r m_Q m_L / m, I_p e_p^T], [(I_p/r) e_p, I_Q]] [L''; Omega'] = [tau + tau_d + r T_0; body]
+    axial = float(params.e_p @ np.linalg.solve(params.I_Q, params.e_p))
+    schur = i_p / r + r * m_q * m_l / m_total - i_p**2 / r * axial
+    length_ddot = (tau + tau_d + r * tension_0 - i_p * ca.dot(e_p, inertia_inv @ body)) / schur
+    omega_b_dot = inertia_inv @ (body - (i_p / r) * length_ddot * e_p)
+    tension = tension_0 - m_q * m_l / m_total * length_ddot
+    load_acc_plus_g = (force_l - tension * p) / m_l
+    omega_dot = (ca.cross(p, m_q / m_l * force_l - thrust_w) - 2.0 * m_q * length_dot * omega) / (m_q * length)
+    xdot = ca.vertcat(
+        x[S.V_L], p_dot, euler_rate_matrix_sym(phi) @ omega_b, load_acc_plus_g - g * ca.DM(S.E3), omega_dot,
+        omega_b_dot, length_dot, length_ddot,
+    )
+    return xdot, tension
+
+
+def check_exact_rotor(params: PhysicalParams) -> None:
+    """Raise `ValueError` when the rotor's axial inertia does not fit in the body's (I_Q - I_p e_p e_p^T must be
+    positive definite for `exact_rotor_accelerations`)."""
+    rest = params.I_Q - params.I_p * np.outer(params.e_p, params.e_p)
+    if np.linalg.eigvalsh(rest)[0] <= 0.0:
+        raise ValueError(f"the exact rotor model needs I_Q - I_p e_p e_p^T positive definite (I_p = {params.I_p})")
+
+
+def _model_expressions(x, u, d, params: PhysicalParams, dynamics: str, locked_pulley: bool = False):
+    if dynamics not in MODEL_DYNAMICS:
+        raise ValueError(f"unknown model dynamics {dynamics!r}; known: {', '.join(MODEL_DYNAMICS)}")
+    if dynamics == "paper":
+        return _accelerations(x, u, params, _term_signs((), ()), locked_pulley, d)
+    if locked_pulley:
+        raise ValueError("a locked pulley is only available with the paper's model")
+    check_exact_rotor(params)
+    return exact_rotor_accelerations(x, u, d, params)
+
+
+def build_model_dynamics(params: PhysicalParams, dynamics: str = "paper", *, locked_pulley: bool = False
+                         ) -> ca.Function:
+    """CasADi Function ``f(x[20], u[5], d[7]) -> xdot[20]`` of the named model (`MODEL_DYNAMICS`), disturbed by d."""
+    x, u, d = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU), ca.SX.sym("d", S.ND)
+    xdot, _ = _model_expressions(x, u, d, params, dynamics, locked_pulley)
+    return ca.Function("f", [x, u, d], [xdot], ["x", "u", "d"], ["xdot"])
+
+
+def build_model_tension(params: PhysicalParams, dynamics: str = "paper", *, locked_pulley: bool = False
+                        ) -> ca.Function:
+    """CasADi Function ``tension(x, u, d) -> T`` (N) of the named model: T = -m_L p.(v_L' + g e3) + p.F_L."""
+    x, u, d = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU), ca.SX.sym("d", S.ND)
+    _, tension = _model_expressions(x, u, d, params, dynamics, locked_pulley)
+    return ca.Function("tension", [x, u, d], [tension], ["x", "u", "d"], ["T"])
+
+
 def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
-                   locked_pulley: bool = False) -> ca.Function:
-    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of equations (1)-(6).
+                   locked_pulley: bool = False, dynamics: str = "paper") -> ca.Function:
+    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of equations (1)-(6) (or ``dynamics="exact"``), undisturbed.
 
     ``omit`` and ``flip`` name entries of `MODEL_TERMS` to drop or negate (ablations); the default is the paper's model.
     ``locked_pulley`` holds L fixed (see `_accelerations`).
     """
-    sign = _term_signs(omit, flip)
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
-    xdot, _ = _accelerations(x, u, params, sign, locked_pulley)
+    if dynamics == "paper":
+        xdot, _ = _accelerations(x, u, params, _term_signs(omit, flip), locked_pulley)
+    else:
+        if omit or flip:
+            raise ValueError("omit and flip apply to the paper's model only")
+        xdot, _ = _model_expressions(x, u, ca.DM.zeros(S.ND), params, dynamics, locked_pulley)
     return ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
 
 
-def build_tension(params: PhysicalParams, locked_pulley: bool = False) -> ca.Function:
+def build_tension(params: PhysicalParams, locked_pulley: bool = False, dynamics: str = "paper") -> ca.Function:
     """CasADi Function ``tension(x, u) -> T`` (N): the cable tension implied by (6), T = -m_L p.(v_L' + g e3)."""
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
-    _, tension = _accelerations(x, u, params, _term_signs((), ()), locked_pulley)
+    _, tension = _model_expressions(x, u, ca.DM.zeros(S.ND), params, dynamics, locked_pulley)
     return ca.Function("tension", [x, u], [tension], ["x", "u"], ["T"])
 
 
@@ -123,15 +226,21 @@ class ClosedFormModel:
     """The closed-form model of one parameter set: CasADi functions built once, numpy evaluation on top."""
 
     def __init__(self, params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
-                 locked_pulley: bool = False) -> None:
+                 locked_pulley: bool = False, dynamics: str = "paper") -> None:
         self.params = params
         self.locked_pulley = locked_pulley
-        self.f = build_dynamics(params, omit=omit, flip=flip, locked_pulley=locked_pulley)
-        self.tension_function = build_tension(params, locked_pulley)
+        self.dynamics = dynamics
+        self.f = build_dynamics(params, omit=omit, flip=flip, locked_pulley=locked_pulley, dynamics=dynamics)
+        self.tension_function = build_tension(params, locked_pulley, dynamics)
+        self._f_disturbed = None
 
-    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """State derivative (20,) at one state (20,) and input (5,)."""
-        return np.asarray(self.f(x, u)).ravel()
+    def xdot(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """State derivative (20,) at one state (20,) and input (5,), disturbed by ``d`` (7,) if given."""
+        if d is None:
+            return np.asarray(self.f(x, u)).ravel()
+        if self._f_disturbed is None:
+            self._f_disturbed = build_model_dynamics(self.params, self.dynamics, locked_pulley=self.locked_pulley)
+        return np.asarray(self._f_disturbed(x, u, d)).ravel()
 
     def tension(self, x: np.ndarray, u: np.ndarray) -> float:
         """Cable tension (N) at one state and input."""
@@ -149,16 +258,26 @@ def xdot(x: np.ndarray, u: np.ndarray, params: PhysicalParams) -> np.ndarray:
     return closed_form_model(params).xdot(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
 
 
-def hover_input(params: PhysicalParams) -> np.ndarray:
+def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray | None = None) -> np.ndarray:
     """Input that makes the load hanging still below a level quadrotor an exact equilibrium of (1)-(6).
 
     f = (m_Q + m_L) g, tau = -m_L g r and M = tau e_p. The paper's u_des has M = 0, which (5) turns into a pitching
-    acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the rotors.
+    acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the rotors. With
+    ``dynamics="exact"`` (`exact_rotor_accelerations`) the reaction is internal and M = 0.
+
+    ``d`` (7): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
+    MPC's target): the vertical load force F_z (f = m g - F_z, T = m_L g - F_z, tau = -r T - tau_d) and the body
+    moment (M = tau e_p - M_d, or -M_d). A horizontal load force would swing the cable and has no such equilibrium.
     """
-    tau = -params.m_L * params.g * params.r
+    if dynamics not in MODEL_DYNAMICS:
+        raise ValueError(f"unknown model dynamics {dynamics!r}; known: {', '.join(MODEL_DYNAMICS)}")
+    d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
+    force_z = d[S.D_FORCE][2]
+    tension = params.m_L * params.g - force_z
+    tau = -params.r * tension - d[S.D_TORQUE]
     u = np.zeros(S.NU)
-    u[S.THRUST] = params.m_total * params.g
-    u[S.MOMENT] = tau * params.e_p
+    u[S.THRUST] = params.m_total * params.g - force_z
+    u[S.MOMENT] = (tau * params.e_p if dynamics == "paper" else 0.0) - d[S.D_MOMENT]
     u[S.TAU] = tau
     return u
 
@@ -172,14 +291,19 @@ def paper_hover_input(params: PhysicalParams) -> np.ndarray:
 
 
 def rk4_step_function(f: ca.Function, dt: float, steps: int = 1, name: str = "F") -> ca.Function:
-    """``F(x, u) -> x_next``: ``steps`` classic RK4 steps of ``f`` over ``dt`` (s) with u held constant."""
+    """``F(x, u) -> x_next``: ``steps`` classic RK4 steps of ``f`` over ``dt`` (s) with u held constant.
+
+    A disturbed ``f(x, u, d)`` gives ``F(x, u, d)``, d held constant too.
+    """
     x, u = ca.SX.sym("x", f.size1_in(0)), ca.SX.sym("u", f.size1_in(1))
+    extra = [ca.SX.sym(f.name_in(i), f.size1_in(i)) for i in range(2, f.n_in())]
     h = dt / steps
     x_next = x
     for _ in range(steps):
-        k1 = f(x_next, u)
-        k2 = f(x_next + h / 2 * k1, u)
-        k3 = f(x_next + h / 2 * k2, u)
-        k4 = f(x_next + h * k3, u)
+        k1 = f(x_next, u, *extra)
+        k2 = f(x_next + h / 2 * k1, u, *extra)
+        k3 = f(x_next + h / 2 * k2, u, *extra)
+        k4 = f(x_next + h * k3, u, *extra)
         x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function(name, [x, u], [x_next], ["x", "u"], ["x_next"])
+    return ca.Function(name, [x, u, *extra], [x_next], ["x", "u", *[f.name_in(i) for i in range(2, f.n_in())]],
+                       ["x_next"])

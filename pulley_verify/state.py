@@ -44,6 +44,16 @@ TAU = 4
 
 E3 = np.array([0.0, 0.0, 1.0])
 
+#: Disturbance (7) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
+#: ``d = [F_L, M_d, tau_d]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B) and a torque on
+#: the pulley (N m, about its shaft, the sign of tau).
+ND = 7
+D_FORCE = slice(0, 3)
+D_MOMENT = slice(3, 6)
+D_TORQUE = 6
+DISTURBANCE_BLOCKS: dict[str, slice] = {"force_on_load": D_FORCE, "moment_on_body": D_MOMENT,
+                                        "torque_on_pulley": slice(D_TORQUE, D_TORQUE + 1)}
+
 
 def rotation_zyx(phi_theta_psi: np.ndarray) -> np.ndarray:
     """Rotation matrix R (body to inertial) of ZYX Euler angles ``[phi, theta, psi]`` (rad)."""
@@ -84,6 +94,13 @@ def tilt_angle(x: np.ndarray) -> np.ndarray:
     """Angle (rad) between the body z axis and the inertial z axis; state (20,) or batch (T, 20)."""
     phi, theta = np.asarray(x)[..., PHI.start], np.asarray(x)[..., PHI.start + 1]
     return np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1.0, 1.0))
+
+
+def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a - b for paper states (.., 20), with the Euler-angle entries wrapped to (-pi, pi]."""
+    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    d[..., PHI] = -(np.mod(-d[..., PHI] + np.pi, 2.0 * np.pi) - np.pi)
+    return d
 
 
 def project_cable(x: np.ndarray) -> np.ndarray:

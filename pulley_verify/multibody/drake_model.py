@@ -131,17 +131,32 @@ class DrakeModel:
         """Actuation vector of the plant: the pulley's generalized force tau / r on the prismatic joint (N)."""
         return np.array([u[S.TAU] / self.params.r])
 
-    def apply_inputs(self, context, u: np.ndarray) -> None:
-        """Fix the plant's input ports of a context to the paper's input ``u`` (5,)."""
-        self.plant.get_applied_spatial_force_input_port().FixValue(context, [self.body_wrench(context, u)])
-        self.plant.get_actuation_input_port().FixValue(context, self.generalized_actuation(u))
+    def apply_inputs(self, context, u: np.ndarray, d: np.ndarray | None = None) -> None:
+        """Fix the plant's input ports of a context to the paper's input ``u`` (5,) and disturbance ``d`` (7,): the
+        load force F_L on the load, M_d added to M and tau_d to the pulley's torque (not to its reaction)."""
+        u = np.asarray(u, dtype=float)
+        forces = [self.body_wrench(context, u)]
+        actuation = self.generalized_actuation(u)
+        if d is not None:
+            d = np.asarray(d, dtype=float)
+            rotation = self.plant.EvalBodyPoseInWorld(context, self.quadrotor).rotation().matrix()
+            forces[0].F_Bq_W = SpatialForce(forces[0].F_Bq_W.rotational() + rotation @ d[S.D_MOMENT],
+                                            forces[0].F_Bq_W.translational())
+            load_force = ExternallyAppliedSpatialForce()
+            load_force.body_index = self.load.index()
+            load_force.p_BoBq_B = np.zeros(3)
+            load_force.F_Bq_W = SpatialForce(np.zeros(3), d[S.D_FORCE])
+            forces.append(load_force)
+            actuation = actuation + self.generalized_actuation(np.r_[np.zeros(S.NU - 1), d[S.D_TORQUE]])
+        self.plant.get_applied_spatial_force_input_port().FixValue(context, forces)
+        self.plant.get_actuation_input_port().FixValue(context, actuation)
 
     # --- dynamics ----------------------------------------------------------------------------------------------
-    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The paper's state derivative (20,), from Drake's forward dynamics and kinematics."""
+    def xdot(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The paper's state derivative (20,), from Drake's forward dynamics and kinematics (disturbed by ``d``)."""
         context, plant = self.context, self.plant
         self.set_state(context, x)
-        self.apply_inputs(context, u)
+        self.apply_inputs(context, u, d)
         vdot = plant.EvalTimeDerivatives(context).get_generalized_velocity().CopyToVector()
         return self.paper_state_derivative(context, vdot)
 

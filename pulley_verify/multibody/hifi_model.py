@@ -40,30 +40,36 @@ def rotor_inertia(params: PhysicalParams) -> np.ndarray:
     return params.I_p * (0.5 * (np.eye(3) - np.outer(e, e)) + np.outer(e, e))
 
 
+def add_rotor_system(plant: MultibodyPlant, params: PhysicalParams, rotor_mass: float):
+    """Add the system with the pulley as a rotor body on a revolute joint (actuated by the motor) to ``plant``;
+    returns the shaft joint. The quadrotor body carries m_Q and I_Q minus the rotor's. Not finalized, no coupler."""
+    if not 0 < rotor_mass < params.m_Q:
+        raise ValueError(f"rotor_mass must be in (0, m_Q = {params.m_Q}) kg, got {rotor_mass}")
+    i_rotor = rotor_inertia(params)
+    body = params.replace(m_Q=params.m_Q - rotor_mass, I_Q=params.I_Q - i_rotor)
+    (instance,) = Parser(plant).AddModelsFromString(rd.urdf_text(body, pulley_transmission=False), "urdf")
+    plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -params.g])
+    quadrotor = plant.GetBodyByName(rd.QUADROTOR_LINK)
+    pulley = plant.AddRigidBody(PULLEY_LINK, instance, SpatialInertia.MakeFromCentralInertia(
+        rotor_mass, np.zeros(3), RotationalInertia(*np.diag(i_rotor), i_rotor[0, 1], i_rotor[0, 2],
+                                                   i_rotor[1, 2])))
+    shaft = plant.AddJoint(RevoluteJoint(PULLEY_JOINT, quadrotor.body_frame(), pulley.body_frame(),
+                                         np.asarray(params.e_p), 0.0))
+    plant.AddJointActuator("pulley_motor", shaft)
+    return shaft
+
+
 class HifiModel(DrakeModel):
     """The discrete plant with a rotating pulley, with the same maps to and from the paper's state as `DrakeModel`."""
 
     def __init__(self, params: PhysicalParams, time_step: float = 1e-3, rotor_mass: float = ROTOR_MASS) -> None:
         if not time_step > 0:
             raise ValueError(f"time_step must be > 0 (a discrete plant), got {time_step}")
-        if not 0 < rotor_mass < params.m_Q:
-            raise ValueError(f"rotor_mass must be in (0, m_Q = {params.m_Q}) kg, got {rotor_mass}")
         plant = MultibodyPlant(time_step)
         # SAP before the coupler constraint: AddCouplerConstraint refuses any other discrete solver
         plant.set_discrete_contact_approximation(DiscreteContactApproximation.kSap)
-        i_rotor = rotor_inertia(params)
-        body = params.replace(m_Q=params.m_Q - rotor_mass, I_Q=params.I_Q - i_rotor)
-        (instance,) = Parser(plant).AddModelsFromString(rd.urdf_text(body, pulley_transmission=False), "urdf")
-        plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, -params.g])
-        quadrotor = plant.GetBodyByName(rd.QUADROTOR_LINK)
-        pulley = plant.AddRigidBody(PULLEY_LINK, instance, SpatialInertia.MakeFromCentralInertia(
-            rotor_mass, np.zeros(3), RotationalInertia(*np.diag(i_rotor), i_rotor[0, 1], i_rotor[0, 2],
-                                                       i_rotor[1, 2])))
-        shaft = plant.AddJoint(RevoluteJoint(PULLEY_JOINT, quadrotor.body_frame(), pulley.body_frame(),
-                                             np.asarray(params.e_p), 0.0))
-        plant.AddJointActuator("pulley_motor", shaft)
-        plant.AddCouplerConstraint(plant.GetJointByName(rd.LENGTH_JOINT, instance), shaft, gear_ratio=params.r,
-                                   offset=0.0)
+        shaft = add_rotor_system(plant, params, rotor_mass)
+        plant.AddCouplerConstraint(plant.GetJointByName(rd.LENGTH_JOINT), shaft, gear_ratio=params.r, offset=0.0)
         plant.Finalize()
         super().__init__(params, plant)
         self.time_step = float(time_step)

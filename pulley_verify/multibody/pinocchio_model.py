@@ -82,20 +82,32 @@ class PinocchioModel:
         return x
 
     # --- inputs and dynamics -----------------------------------------------------------------------------------
-    def external_forces(self, u: np.ndarray) -> list:
-        """Per-joint external forces (LOCAL frames): thrust, body moment and pulley reaction on the quadrotor."""
+    #: Whether the motor's reaction -tau e_p acts on the quadrotor from outside (the paper's (5)).
+    pulley_reaction = True
+
+    def external_forces(self, q: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> list:
+        """Per-joint external forces (LOCAL frames): thrust, body moment (+ M_d) and, as in (5), the pulley's reaction
+        on the quadrotor; the disturbance's load force F_L on the load."""
+        d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
         forces = [pin.Force.Zero() for _ in range(self.model.njoints)]
-        forces[self.root] = pin.Force(np.array([0.0, 0.0, u[S.THRUST]]),
-                                      u[S.MOMENT] - u[S.TAU] * self.params.e_p)
+        reaction = u[S.TAU] * self.params.e_p if self.pulley_reaction else np.zeros(3)
+        forces[self.root] = pin.Force(np.array([0.0, 0.0, u[S.THRUST]]), u[S.MOMENT] + d[S.D_MOMENT] - reaction)
+        pin.forwardKinematics(self.model, self.data, q)
+        forces[self.length] = pin.Force(self.data.oMi[self.length].rotation.T @ d[S.D_FORCE], np.zeros(3))
         return forces
 
-    def xdot(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The paper's state derivative (20,), from `pinocchio.aba` and Pinocchio's kinematics."""
-        model, data = self.model, self.data
+    def xdot(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The paper's state derivative (20,), from `pinocchio.aba` and Pinocchio's kinematics (disturbed by ``d``)."""
+        model = self.model
         q, v = self.to_qv(x)
         tau = np.zeros(model.nv)
-        tau[self._length_v] = u[S.TAU] / self.params.r
-        a = pin.aba(model, data, q, v, tau, self.external_forces(u)).copy()
+        tau[self._length_v] = (u[S.TAU] + (0.0 if d is None else d[S.D_TORQUE])) / self.params.r
+        a = pin.aba(model, self.data, q, v, tau, self.external_forces(q, u, d)).copy()
+        return self.paper_state_derivative(q, v, a)
+
+    def paper_state_derivative(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """The paper's xdot (20,) of Pinocchio's (q, v) and generalized accelerations ``a``."""
+        model, data = self.model, self.data
         _, v_l, _, length, length_dot, p, p_dot = self._kinematics(q, v, a)
         world, local = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED, pin.ReferenceFrame.LOCAL
         a_l = pin.getClassicalAcceleration(model, data, self.length, world).linear

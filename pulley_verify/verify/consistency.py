@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
+from pulley_verify.state import state_difference
 
 #: Largest step defect (inf norm of the state difference over one interval) a consistent run may show.
 STEP_DEFECT_TOLERANCE = 1e-6
@@ -51,13 +52,6 @@ class ConsistencyReport:
                 "worst_step": None if k is None else {"k": k, "t_s": float(self.times[k])},
                 "step_defect_per_block": self.block_max, "replay_plant": self.replay_plant,
                 "inconsistent_steps": int(np.sum(self.defects > self.tolerance))}
-
-
-def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a - b for paper states (.., 20), with the Euler-angle entries wrapped to (-pi, pi]."""
-    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    d[..., S.PHI] = -(np.mod(-d[..., S.PHI] + np.pi, 2.0 * np.pi) - np.pi)
-    return d
 
 
 def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,

@@ -1,0 +1,42 @@
+"""The exact rotor model: its hanging equilibrium, its cross-check against multibody models with a rotating pulley
+body (Drake and Pinocchio, the coupler eliminated by the velocity map), and that the check can fail."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pulley_verify import state as S
+from pulley_verify.consistency import check_model, compare, evaluate_all, random_disturbances, random_states
+from pulley_verify.dynamics import ClosedFormModel, hover_input
+from pulley_verify.multibody.rotor_model import RotorDrakeModel, RotorPinocchioModel
+
+TOLERANCE = 1e-9  # relative, per block of xdot, as for (1)-(6)
+
+
+def test_exact_model_agrees_with_drake_and_pinocchio_rotor_bodies(params):
+    report = check_model(params, n=300, seed=4, dynamics="exact")
+    for pair, table in report.errors.items():
+        for block, errors in table.items():
+            assert errors["max_rel_err"] < TOLERANCE, (pair, block, errors)
+    assert report.dynamics == "exact"
+
+
+def test_the_paper_model_fails_the_rotor_body_check(params):
+    """The paper's (5)-(6) against the rotor bodies: the reaction torque and the rotor terms show up."""
+    xs, us = random_states(params, 20, seed=2)
+    models = {"closed_form": ClosedFormModel(params), "drake": RotorDrakeModel(params),
+              "pinocchio": RotorPinocchioModel(params)}
+    errors = compare(evaluate_all(params, xs, us, models, random_disturbances(20, 2))[0])
+    assert errors["closed_form_vs_drake"]["Omega"]["max_rel_err"] > 1e-3
+    assert errors["drake_vs_pinocchio"]["overall"]["max_rel_err"] < TOLERANCE
+
+
+@pytest.mark.parametrize("d", [np.zeros(S.ND), np.array([0.0, 0.0, -0.8, 0.0, 0.0, 0.0, 0.0]),
+                               np.array([0.0, 0.0, 0.6, 0.02, -0.05, 0.01, 0.004])])
+def test_hanging_still_is_an_equilibrium_with_the_offset_free_target(params, d):
+    for dynamics in ("paper", "exact"):
+        x = S.hanging_state([0.3, -1.0, 1.2], 0.8, yaw=0.4)
+        u = hover_input(params, dynamics, d)
+        assert np.max(np.abs(ClosedFormModel(params, dynamics=dynamics).xdot(x, u, d))) < 1e-12
+    assert np.all(hover_input(params, "exact")[S.MOMENT] == 0.0)  # the motor's reaction is internal
