@@ -43,8 +43,20 @@ def _cmd_check_model(args: argparse.Namespace) -> int:
     worst = report.max_rel_err()
     passed = worst < MODEL_TOLERANCE
     print(f"largest relative error {worst:.2e}: {'PASS' if passed else 'FAIL'} (tolerance {MODEL_TOLERANCE:g})")
+    extra = {}
+    if args.model == "exact":
+        from pulley_verify.consistency import hifi_agreement
+
+        agreement = hifi_agreement(params, progress=not args.quiet)
+        extra["hifi_agreement"] = agreement.to_dict()
+        print(f"drake-hifi plant (SAP, {agreement.step:g} s) over {agreement.intervals} intervals of "
+              f"{agreement.dt:g} s, open loop: largest |difference| per block after one interval")
+        print(f"{'':28s}" + "".join(f"{b:>10s}" for b in STATE_BLOCKS))
+        for label, row in (("hifi step vs half step", agreement.discretization),
+                           ("hifi vs exact model", agreement.exact), ("hifi vs paper model", agreement.paper)):
+            print(f"{label:28s}" + "".join(f"{row[b]:10.1e}" for b in STATE_BLOCKS))
     if args.json:
-        write_json(args.json, {**report.to_dict(), "tolerance": MODEL_TOLERANCE, "passed": passed,
+        write_json(args.json, {**report.to_dict(), **extra, "tolerance": MODEL_TOLERANCE, "passed": passed,
                                "params": params.to_dict()})
     return 0 if passed else 1
 
@@ -205,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     check.add_argument("--json", type=Path, help="write the errors and timings as JSON here")
     check.add_argument("--params", type=Path, help="parameter TOML (default: the packaged models/default.toml)")
+    check.add_argument("--quiet", action="store_true", help="no progress bar")
     check.add_argument("--model", choices=MODEL_DYNAMICS, default="paper",
                        help="closed-form model to check: the paper's (1)-(6) against Drake and Pinocchio, or the "
                             "exact rotor model against both with the pulley a rotating body (default paper)")

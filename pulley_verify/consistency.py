@@ -198,3 +198,67 @@ def dropped_rotor_terms(params: PhysicalParams, xs: np.ndarray, xdots: np.ndarra
         out[name] = {"median_Nm": float(np.median(values)), "max_Nm": float(np.max(values)),
                      "median_ratio": float(np.median(values / scale))}
     return out
+
+
+@dataclass
+class HifiAgreement:
+    """How well the closed-form models explain the high-fidelity plant, per interval of a short open-loop flight.
+
+    Per state block, the largest over intervals of |difference| (SI units of the block) between the hifi plant's state
+    after one interval from x[k] and: the same plant at half its time step (``discretization``, the plant's own
+    discretization error, up to a factor of about 2 for a first-order scheme), the exact rotor model and the paper's
+    model (both RK4 at a tenth of the plant step, the plant's parameters).
+    """
+
+    intervals: int
+    dt: float  #: s per interval
+    step: float  #: s, the hifi plant's time step
+    discretization: dict[str, float]
+    exact: dict[str, float]
+    paper: dict[str, float]
+
+    def to_dict(self) -> dict:
+        return {"intervals": self.intervals, "dt_s": self.dt, "step_s": self.step,
+                "hifi_step_vs_half_step": self.discretization, "hifi_vs_exact": self.exact,
+                "hifi_vs_paper": self.paper}
+
+
+def smooth_inputs(params: PhysicalParams, times: np.ndarray) -> np.ndarray:
+    """Inputs (len(times), 5) around the exact model's hover: slow sinusoids in thrust, moment and pulley torque."""
+    u = np.repeat(hover_input(params, "exact")[None, :], len(times), axis=0)
+    w = 2.0 * np.pi * np.asarray(times)
+    u[:, S.THRUST] += 1.5 * np.sin(w / 1.3)
+    u[:, S.MOMENT] += np.c_[0.004 * np.sin(w / 0.9), 0.006 * np.sin(w / 1.1 + 0.5), 0.003 * np.sin(w / 0.7)]
+    u[:, S.TAU] += 0.02 * np.sin(w / 0.8 + 1.0)
+    return u
+
+
+def hifi_agreement(params: PhysicalParams, *, duration: float = 1.2, dt: float = 0.06, step: float = 1e-3,
+                   progress: bool = False) -> HifiAgreement:
+    """Fly the hifi plant open loop under `smooth_inputs` (held per interval) and compare every interval (see
+    `HifiAgreement`)."""
+    from tqdm import tqdm
+
+    from pulley_verify.dynamics import ModelIntegrator
+    from pulley_verify.multibody.drake_plant import HifiPlant
+    from pulley_verify.state import state_difference
+
+    steps = round(duration / dt)
+    plant, half = HifiPlant(params, dt, step), HifiPlant(params, dt, step / 2)
+    fine = step / 10
+    models = {"exact": ModelIntegrator(params, "exact", fine), "paper": ModelIntegrator(params, "paper", fine)}
+    n_fine = round(dt / fine)
+    us = smooth_inputs(params, dt * np.arange(steps))
+    x = S.hanging_state([0.0, 0.0, 1.0], 0.9)
+    worst = {name: dict.fromkeys(S.STATE_BLOCKS, 0.0) for name in ("discretization", "exact", "paper")}
+    for k in tqdm(range(steps), desc="hifi agreement", unit="interval", disable=not progress, leave=False):
+        x_next = plant.advance(x, us[k])[-1]
+        others = {"discretization": half.advance(x, us[k])[-1]}
+        for name, model in models.items():
+            others[name] = model.advance(x, np.repeat(us[k][None, :], n_fine, axis=0))
+        for name, other in others.items():
+            diff = np.abs(state_difference(other, x_next))
+            for block, sl in S.STATE_BLOCKS.items():
+                worst[name][block] = max(worst[name][block], float(diff[sl].max()))
+        x = S.project_cable(x_next)
+    return HifiAgreement(intervals=steps, dt=dt, step=step, **worst)

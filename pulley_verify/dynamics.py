@@ -307,3 +307,26 @@ def rk4_step_function(f: ca.Function, dt: float, steps: int = 1, name: str = "F"
         x_next = x_next + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function(name, [x, u, *extra], [x_next], ["x", "u", *[f.name_in(i) for i in range(2, f.n_in())]],
                        ["x_next"])
+
+
+class ModelIntegrator:
+    """A model ``f(x, u, d)`` integrated like the closed-form plant: RK4 at ``step`` (s), per-step inputs."""
+
+    def __init__(self, params: PhysicalParams, dynamics: str, step: float, *, locked_pulley: bool = False) -> None:
+        self.step = float(step)
+        f = build_model_dynamics(params, dynamics, locked_pulley=locked_pulley)
+        self._one = rk4_step_function(f, self.step, 1, name="model_plant_step")
+        self._accumulators: dict[int, ca.Function] = {}
+
+    def states(self, x: np.ndarray, inputs: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The states (n, 20) after 1, ..., n = ``len(inputs)`` steps from ``x``, ``inputs[i]`` on step i, under the
+        disturbance ``d`` (7,; default 0)."""
+        n = len(inputs)
+        d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
+        if n not in self._accumulators:  # one per length (an interval, and its parts around an input latency)
+            self._accumulators[n] = self._one.mapaccum(f"model_steps_{n}", n)
+        return np.asarray(self._accumulators[n](x, np.asarray(inputs, dtype=float).T, np.repeat(d[:, None], n, 1))).T
+
+    def advance(self, x: np.ndarray, inputs: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """The state (20,) after ``len(inputs)`` steps (see `states`)."""
+        return self.states(x, inputs, d)[-1] if len(inputs) else np.array(x, dtype=float)

@@ -18,6 +18,7 @@ from pulley_verify.ocp.solver import SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.scenario import Scenario
+from pulley_verify.estimator import StateEstimator
 from pulley_verify.sensor import Sensor
 
 
@@ -43,6 +44,8 @@ class Trajectory:
     fault_messages: list[str] = field(default_factory=list)
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: (T - 1, 7) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m)] (zeros: no estimator)
+    disturbance_estimate: np.ndarray = field(default_factory=lambda: np.zeros((0, S.ND)))
 
     def save(self, path: str | Path) -> Path:
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -87,6 +90,10 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     plant = plant or make_plant(params, scenario)
     mpc = solver_object or SOLVERS[solver](params, scenario)
     steps = round(scenario.duration / h.dt)
+    u_previous = mpc.ocp.u_des()  # held by the plant until the first input arrives (with an input latency)
+    estimator = StateEstimator(params, scenario, u_previous)
+    latency, latency_steps = scenario.measurement.input_latency, estimator.latency_steps
+    disturbances = []
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
@@ -100,7 +107,12 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
                 status = "interrupted"
                 break
             t = k * h.dt
-            u, stats = mpc.step(sensor(x), t)
+            estimate = estimator.estimate(sensor(x))
+            if estimator.enabled:
+                mpc.ocp.set_disturbance(estimate.disturbance)
+            u, stats = mpc.step(estimate.x0, t + latency)
+            estimator.sent(u)
+            disturbances.append(estimate.disturbance)
             stats_list.append(stats)
             sol = getattr(mpc, "solution", None)
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
@@ -109,7 +121,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
                 messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")
             else:
                 consecutive = 0
-            fine = plant.advance(x, u)
+            fine = plant.advance(x, u, u_previous, latency_steps) if latency_steps else plant.advance(x, u)
+            u_previous = u
             x = plant.renormalize(fine[-1])
             fine_t.append(t + plant.step * np.arange(1, plant.substeps + 1))
             fine_x.append(fine)
@@ -137,7 +150,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         qp_fallbacks=col("qp_fallbacks").astype(int),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
-        predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)
+        predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages,
+        disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND))
 
 
 def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:

@@ -6,29 +6,32 @@ from __future__ import annotations
 import numpy as np
 
 from pulley_verify import state as S
-from pulley_verify.dynamics import build_dynamics, rk4_step_function
+from pulley_verify.dynamics import ModelIntegrator
 from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
 
 class ClosedFormPlant:
-    """RK4 of (1)-(6) at ``step`` (s); `advance` holds u over one MPC interval ``dt`` and returns the fine states."""
+    """RK4 of (1)-(6) (or of ``dynamics="exact"``) at ``step`` (s); `advance` holds u over one MPC interval ``dt`` and
+    returns the fine states."""
 
     name = "closed_form"
 
-    def __init__(self, params: PhysicalParams, dt: float, step: float, *, locked_pulley: bool = False) -> None:
+    def __init__(self, params: PhysicalParams, dt: float, step: float, *, locked_pulley: bool = False,
+                 dynamics: str = "paper") -> None:
         substeps = round(dt / step)
         if substeps < 1 or abs(substeps * step - dt) > 1e-9 * dt:
             raise ConfigError(f"must divide horizon.dt = {dt} into whole steps", key="plant.step", value=step)
         self.params, self.dt, self.step, self.substeps = params, dt, step, substeps
-        one = rk4_step_function(build_dynamics(params, locked_pulley=locked_pulley), step, 1, name="plant_step")
-        self._accumulate = one.mapaccum("plant_interval", substeps)
+        self._integrator = ModelIntegrator(params, dynamics, step, locked_pulley=locked_pulley)
+        self.dynamics = dynamics
 
-    def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (substeps, 20) at step, 2 step, ..., dt after ``x`` under constant ``u``."""
-        states = np.asarray(self._accumulate(x, np.tile(np.asarray(u, dtype=float)[:, None], (1, self.substeps))))
-        return states.T
+    def advance(self, x: np.ndarray, u: np.ndarray, previous: np.ndarray | None = None,
+                latency_steps: int = 0) -> np.ndarray:
+        """States (substeps, 20) at step, 2 step, ..., dt after ``x`` under ``u``, held from the start or, with an
+        input latency, after ``previous`` held for the first ``latency_steps`` steps."""
+        return self._integrator.states(x, held_inputs(u, previous, latency_steps, self.substeps))
 
     def describe(self) -> dict:
         """JSON-ready description of the plant."""
@@ -37,6 +40,18 @@ class ClosedFormPlant:
     def renormalize(self, x: np.ndarray) -> np.ndarray:
         """The state with p projected back to the unit sphere and omega normal to it (integration drift)."""
         return S.project_cable(x)
+
+
+def held_inputs(u: np.ndarray, previous: np.ndarray | None, latency_steps: int, substeps: int) -> np.ndarray:
+    """The input (substeps, 5) on each plant step of an interval: ``previous`` for ``latency_steps``, then ``u``."""
+    if not 0 <= latency_steps < substeps:
+        raise ValueError(f"latency_steps must be in [0, {substeps}), got {latency_steps}")
+    inputs = np.repeat(np.asarray(u, dtype=float)[None, :], substeps, axis=0)
+    if latency_steps:
+        if previous is None:
+            raise ValueError("an input latency needs the previous input")
+        inputs[:latency_steps] = previous
+    return inputs
 
 
 def describe_plant(plant) -> dict:

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from pulley_verify.codegen import CODEGEN_MODES
+from pulley_verify.dynamics import MODEL_DYNAMICS as _MODEL_DYNAMICS
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
 from pulley_verify.resources import data_dir
@@ -128,6 +129,7 @@ class Measurement:
     length_rate_noise: float  #: m/s, on Ldot
     delay_steps: int  #: the MPC at step k sees the state of step k - delay_steps
     seed: int
+    input_latency: float = 0.0  #: s, the plant applies each input this much after the MPC step that computed it
 
     @property
     def exact(self) -> bool:
@@ -137,6 +139,37 @@ class Measurement:
 
 #: No noise, no delay.
 EXACT_MEASUREMENT = Measurement(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, delay_steps=0, seed=0)
+
+
+#: The MPC's models (`pulley_verify.dynamics.MODEL_DYNAMICS`), named in ``[model] dynamics``.
+MODEL_DYNAMICS = _MODEL_DYNAMICS
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """The model inside the MPC (its predictions, its estimator and its delay compensation)."""
+
+    dynamics: str = "paper"  #: "paper" (1)-(6), or "exact" (the pulley as a rotor, `exact_rotor_accelerations`)
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The offset-free MPC's EKF on [x, d] (`pulley_verify.estimator`), and the delay compensation."""
+
+    enabled: bool  #: estimate the disturbance d and give it to the MPC
+    compensate_delay: bool  #: predict the measured state through the inputs already sent (delay and latency)
+    #: std of the measurement the EKF assumes, per block: position m, velocity m/s, angle rad, rate rad/s, length m,
+    #: length rate m/s
+    measurement_std: tuple[float, ...]
+    process_std: tuple[float, ...]  #: std of the state's process noise per MPC interval, the same blocks and units
+    disturbance_rate_std: tuple[float, ...]  #: random walk of d: force N/s^0.5, moment N m/s^0.5, torque N m/s^0.5
+    initial_disturbance_std: tuple[float, ...]  #: std of d at the start: N, N m, N m
+
+
+#: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
+ESTIMATOR_OFF = EstimatorSettings(enabled=False, compensate_delay=True, measurement_std=(1e-3,) * 6,
+                                  process_std=(1e-3,) * 6, disturbance_rate_std=(1.0,) * 3,
+                                  initial_disturbance_std=(1.0,) * 3)
 
 
 @dataclass(frozen=True)
@@ -169,6 +202,8 @@ class Scenario:
     plant: PlantSettings
     solver: SolverSettings
     measurement: Measurement = field(default_factory=lambda: EXACT_MEASUREMENT)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    estimator: EstimatorSettings = field(default_factory=lambda: ESTIMATOR_OFF)
     source: str = "<python>"
 
     def replace(self, **changes) -> Scenario:
@@ -206,7 +241,8 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         sections = {}
-        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver", "measurement"):
+        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver", "measurement", "model",
+                     "estimator"):
             sections[name] = dataclasses.asdict(getattr(self, name))
         return {
             "duration": self.duration,
@@ -359,8 +395,20 @@ def _build(root: Table, path: Path) -> Scenario:
         **{name: measurement.number(name, nonnegative=True) for name in (
             "position_noise", "velocity_noise", "angle_noise", "rate_noise", "length_noise", "length_rate_noise")},
         delay_steps=measurement.integer("delay_steps", minimum=0, maximum=100),
-        seed=measurement.integer("seed", minimum=0))
+        seed=measurement.integer("seed", minimum=0),
+        input_latency=measurement.number("input_latency", nonnegative=True))
     measurement.finish()
+    model = root.table("model")
+    model_values = ModelSettings(dynamics=model.string("dynamics", choices=MODEL_DYNAMICS))
+    model.finish()
+    estimator = root.table("estimator")
+    estimator_values = EstimatorSettings(
+        enabled=estimator.boolean("enabled", True), compensate_delay=estimator.boolean("compensate_delay", True),
+        measurement_std=tuple(estimator.vector("measurement_std", 6, positive=True).tolist()),
+        process_std=tuple(estimator.vector("process_std", 6, positive=True).tolist()),
+        disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
+        initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()))
+    estimator.finish()
     for table in (root, start, goal):
         table.finish()
     low, high = bounds_values.cable_length
@@ -373,11 +421,25 @@ def _build(root: Table, path: Path) -> Scenario:
     if plant_values.step > horizon_values.dt:
         raise ConfigError(f"must not exceed horizon.dt = {horizon_values.dt}", file=path, key="plant.step",
                           value=plant_values.step)
+    check_input_latency(measurement_values.input_latency, horizon_values.dt, plant_values.step, path)
     return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
                     start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
                     tunnels=tuple(tunnels), horizon=horizon_values, cost=cost_values, weights=weights,
                     potential=potential_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
-                    measurement=measurement_values, source=str(path))
+                    measurement=measurement_values, model=model_values, estimator=estimator_values,
+                    source=str(path))
+
+
+def check_input_latency(latency: float, dt: float, step: float, file=None) -> int:
+    """The input latency in plant steps; `ConfigError` unless it is a whole number of plant steps below dt."""
+    if not 0.0 <= latency < dt:
+        raise ConfigError(f"must be in [0, horizon.dt = {dt}) s", file=file, key="measurement.input_latency",
+                          value=latency)
+    steps = round(latency / step)
+    if abs(steps * step - latency) > 1e-9 * max(dt, 1.0):
+        raise ConfigError(f"must be a whole number of plant steps (plant.step = {step} s)", file=file,
+                          key="measurement.input_latency", value=latency)
+    return steps
 
 
 def paper_scenarios() -> list[Path]:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from pulley_verify import state as S
-from pulley_verify.consistency import check_model, compare, evaluate_all, random_disturbances, random_states
+from pulley_verify.consistency import (check_model, compare, evaluate_all, hifi_agreement, random_disturbances,
+                                       random_states)
 from pulley_verify.dynamics import ClosedFormModel, hover_input
 from pulley_verify.multibody.rotor_model import RotorDrakeModel, RotorPinocchioModel
 
@@ -40,3 +41,15 @@ def test_hanging_still_is_an_equilibrium_with_the_offset_free_target(params, d):
         u = hover_input(params, dynamics, d)
         assert np.max(np.abs(ClosedFormModel(params, dynamics=dynamics).xdot(x, u, d))) < 1e-12
     assert np.all(hover_input(params, "exact")[S.MOMENT] == 0.0)  # the motor's reaction is internal
+
+
+@pytest.mark.slow
+def test_hifi_plant_agrees_with_the_exact_model_within_its_discretization_error(params):
+    """Step replay of the exact model against the hifi plant (SAP, 1 ms): every interval's difference is within
+    3x the plant's own discretization error (measured by halving its step; first order: about 2x), per block, and the
+    paper's model misses by far more (the motor's reaction torque on the attitude)."""
+    report = hifi_agreement(params, duration=0.6)
+    for block in S.STATE_BLOCKS:
+        assert report.exact[block] <= 3.0 * report.discretization[block] + 1e-12, block
+    assert report.paper["Omega"] > 1e4 * report.exact["Omega"]
+    assert report.paper["Phi"] > 1e2 * report.exact["Phi"]

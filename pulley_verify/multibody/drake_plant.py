@@ -23,6 +23,7 @@ from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
 from pulley_verify.multibody.hifi_model import HifiModel
 from pulley_verify.params import PhysicalParams
+from pulley_verify.plant import held_inputs
 
 #: Default target accuracy of the continuous plant's RK5 (Drake's relative error measure per step).
 DRAKE_ACCURACY = 1e-12
@@ -62,11 +63,16 @@ class _SimulatedPlant:
         self._u_port.FixValue(self.context, np.asarray(u, dtype=float))
         self.simulator.Initialize()
 
-    def advance(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (substeps, 20) at step, 2 step, ..., dt after ``x`` under constant ``u``."""
-        self._start(x, u)
+    def advance(self, x: np.ndarray, u: np.ndarray, previous: np.ndarray | None = None,
+                latency_steps: int = 0) -> np.ndarray:
+        """States (substeps, 20) at step, 2 step, ..., dt after ``x`` under ``u`` (after ``previous`` for the first
+        ``latency_steps`` steps: an input latency)."""
+        inputs = held_inputs(u, previous, latency_steps, self.substeps)
+        self._start(x, inputs[0])
         out = np.empty((self.substeps, S.NX))
         for i in range(self.substeps):
+            if i == latency_steps and latency_steps:
+                self._u_port.FixValue(self.context, inputs[i])
             self.simulator.AdvanceTo((i + 1) * self.step)
             out[i] = self.model.paper_state(self.plant_context)
         return out

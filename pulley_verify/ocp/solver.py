@@ -184,7 +184,7 @@ class FullSqpSolver(GaussNewtonSqp):
         self.tol, self.max_iter = tol, max_iter
 
     def merit(self, it: Iterate, ps: np.ndarray, ws: np.ndarray, mu: float) -> float:
-        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us))))
+        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us, ps))))
 
     def solve_nlp(self, x_hat: np.ndarray, t: float, stats: StepStats) -> Iterate:
         it = self.embed(x_hat)

@@ -1,8 +1,9 @@
 """Direct multiple shooting of the OCP (17)-(20): RK4 intervals, J1 + J2 as least-squares residuals, bounds.
 
 Every function is built once per (parameters, scenario structure) and evaluated for all shooting intervals at once
-(`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
-moving tunnel needs no rebuild.
+(`casadi.Function.map`). Goal, hover input, tunnel geometry and the estimated disturbance d (the last `S.ND` entries,
+`Transcription.d_slice`) are per-node *parameters*, so a changed goal, a moving tunnel or a new estimate needs no
+rebuild. The dynamics are the ``[model] dynamics`` model's, ``f(x, u, d)``.
 
 Stage residual r_k (42 + 2 per tunnel): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1),
 Ldot (1), u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel),
@@ -21,7 +22,8 @@ import numpy as np
 from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
-from pulley_verify.dynamics import build_dynamics, build_tension, hover_input, paper_hover_input, rk4_step_function
+from pulley_verify.dynamics import (build_model_dynamics, build_tension, hover_input, paper_hover_input,
+                                    rk4_step_function)
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
@@ -53,19 +55,22 @@ class Transcription:
         h = scenario.horizon
         self.N, self.dt = h.N, h.dt
         self.n_tunnels = len(scenario.tunnels)
-        self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS
+        self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS + S.ND
+        self.d_slice = slice(self.n_p - S.ND, self.n_p)  #: the disturbance's rows of the node parameters
+        self.dynamics = scenario.model.dynamics
+        self.disturbance = np.zeros(S.ND)
         self.nr = stage_residual_size(self.n_tunnels)
         self.extended = scenario.cost.mode == "extended"
         locked = scenario.plant.lock_pulley
-        self.f = build_dynamics(params, locked_pulley=locked)
-        self.tension = build_tension(params, locked_pulley=locked)
+        self.f = build_model_dynamics(params, self.dynamics, locked_pulley=locked)
+        self.tension = build_tension(params, locked_pulley=locked, dynamics=self.dynamics)
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
         self._build()
         self.bounds = self._bounds()
         # node parameters of static tunnels are computed once, not per MPC step
         self._moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in scenario.tunnels)
         self._static_parameters = np.concatenate([self.x_des(), self.u_des(),
-                                                  ob.tunnel_parameters(scenario, params, 0.0)])
+                                                  ob.tunnel_parameters(scenario, params, 0.0), self.disturbance])
         self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
         self._static_columns.setflags(write=False)
         self._parameter_velocity = np.zeros(self.n_p)  # d(parameters)/dt of moving tunnels
@@ -80,7 +85,26 @@ class Transcription:
         return S.hanging_state(self.scenario.goal_load_position, self.scenario.goal_cable_length)
 
     def u_des(self) -> np.ndarray:
-        return hover_input(self.params) if self.extended else paper_hover_input(self.params)
+        """The input the cost aims at: the hanging equilibrium of the model under the current disturbance estimate
+        ("extended"), or the paper's u_des ("strict")."""
+        if not self.extended:
+            return paper_hover_input(self.params)
+        return hover_input(self.params, self.dynamics, self.disturbance)
+
+    def set_disturbance(self, d: np.ndarray) -> None:
+        """The disturbance (7,) of every node from now on (the estimator's), and the input target that balances it."""
+        d = np.asarray(d, dtype=float)
+        if d.shape != (S.ND,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"a disturbance must be {S.ND} finite numbers, got {d}")
+        if np.array_equal(d, self.disturbance):
+            return
+        self.disturbance = d.copy()
+        parameters = self._static_parameters.copy()
+        parameters[S.NX:S.NX + S.NU] = self.u_des()
+        parameters[self.d_slice] = d
+        self._static_parameters = parameters
+        self._static_columns = np.repeat(parameters[:, None], self.N + 1, axis=1)
+        self._static_columns.setflags(write=False)
 
     def node_parameters(self, t: float) -> np.ndarray:
         """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s), each at its own time.
@@ -160,12 +184,13 @@ class Transcription:
         """Build each per-node function once, compile them to C (cached), and map them over the horizon."""
         N, nt = self.N, max(self.n_tunnels, 1)
         sc = self.scenario
-        x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
+        x, u, d = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU), ca.SX.sym("d", S.ND)
         p, w = ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt)
-        x_next = self.F(x, u)
+        x_next = self.F(x, u, d)
         a, b = ca.jacobian(x_next, x), ca.jacobian(x_next, u)
-        dynamics = ca.Function("dynamics_linearization", [x, u], [x_next, a, b], ["x", "u"], ["x_next", "A", "B"])
-        shoot = ca.Function("shoot", [x, u], [x_next], ["x", "u"], ["x_next"])
+        dynamics = ca.Function("dynamics_linearization", [x, u, d], [x_next, a, b], ["x", "u", "d"],
+                               ["x_next", "A", "B"])
+        shoot = ca.Function("shoot", [x, u, d], [x_next], ["x", "u", "d"], ["x_next"])
         r = self._stage_residual(x, u, p, w)
         jx, ju = ca.jacobian(r, x), ca.jacobian(r, u)
         stage = ca.Function("stage_residual", [x, u, p, w], [r], ["x", "u", "p", "w"], ["r"])
@@ -217,7 +242,7 @@ class Transcription:
     def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> dict[str, np.ndarray]:
         """All intervals at once: x_next, A, B (dynamics) and r, Jx, Ju (stage), r_N, Jx_N (terminal)."""
         N, nx, nu = self.N, S.NX, S.NU
-        x_next, a, b = self._calls["dynamics_linearization"](xs[:N].T, us.T)
+        x_next, a, b = self._calls["dynamics_linearization"](xs[:N].T, us.T, ps[self.d_slice, :N])
         r, jx, ju = self._calls["stage_linearization"](xs[:N].T, us.T, ps[:, :N], ws[:, :N])
         r_n, jx_n = self._calls["terminal_linearization"](xs[N], ps[:, N], ws[:, N])
         return {
@@ -237,9 +262,10 @@ class Transcription:
         r_n = self._calls["terminal"](xs[self.N], ps[:, self.N], ws[:, self.N])[0].ravel()
         return 0.5 * float(np.sum(r * r) + r_n @ r_n)
 
-    def defects(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
-        """Shooting gaps F(x_k, u_k) - x_{k+1} (N, 20)."""
-        return self._calls["shoot"](xs[:self.N].T, us.T)[0].T - xs[1:]
+    def defects(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray | None = None) -> np.ndarray:
+        """Shooting gaps F(x_k, u_k, d_k) - x_{k+1} (N, 20), d from ``ps`` (default: the current disturbance)."""
+        ds = np.repeat(self.disturbance[:, None], self.N, axis=1) if ps is None else ps[self.d_slice, :self.N]
+        return self._calls["shoot"](xs[:self.N].T, us.T, ds)[0].T - xs[1:]
 
     def _bounds(self) -> BoundsVectors:
         b = self.scenario.bounds

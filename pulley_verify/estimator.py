@@ -1,0 +1,172 @@
+"""What the MPC knows of the plant: an EKF of the state and a disturbance, and the prediction through the delay.
+
+Offset-free MPC (Pannocchia and Rawlings 2003; Maeder, Borrelli and Morari 2009): the model ``f(x, u, d)`` of
+`pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d]`` (force on the load N,
+moment on the body N m, torque on the pulley N m), modelled as a random walk. An extended Kalman filter on the
+augmented state ``[x, d]`` (27) estimates it from the measured states and the inputs the plant applied:
+
+- prediction: the mean through the model at the plant's step (RK4, the inputs exactly as the plant applied them,
+  with the input latency), the covariance through the Jacobians [[A, B_d], [0, I]] of one MPC interval of the
+  MPC's own RK4 step (CasADi, built once); process noise ``process_std`` on x, ``disturbance_rate_std^2 dt`` on d;
+- update: the whole state is measured (std ``measurement_std``), Euler angles wrapped; Joseph form.
+
+Delay compensation: the measurement at step k is the state of step k - delay_steps, and the plant applies u_k
+``input_latency`` late. `StateEstimator.estimate` therefore predicts the estimate forward through the inputs already
+sent to t_k + input_latency, where the new input starts to act, with the model and the disturbance estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from pulley_verify import state as S
+from pulley_verify.dynamics import ModelIntegrator, build_model_dynamics, rk4_step_function
+from pulley_verify.params import PhysicalParams
+from pulley_verify.scenario import Scenario, check_input_latency
+
+NZ = S.NX + S.ND  #: the EKF's augmented state [x, d]
+
+#: State entries of each of the six noise blocks of ``measurement_std`` and ``process_std``.
+_NOISE_BLOCKS = (
+    (S.X_L,),  # position, m
+    (S.V_L,),  # velocity, m/s
+    (S.P, S.PHI),  # angles, rad
+    (S.OMEGA, S.OMEGA_B),  # rates, rad/s
+    (slice(S.L, S.L + 1),),  # length, m
+    (slice(S.LDOT, S.LDOT + 1),),  # length rate, m/s
+)
+
+
+def state_std(blocks: tuple[float, ...]) -> np.ndarray:
+    """The per-entry standard deviations (20,) of six per-block ones (position, velocity, angle, rate, length,
+    length rate)."""
+    out = np.empty(S.NX)
+    for value, slices in zip(blocks, _NOISE_BLOCKS, strict=True):
+        for sl in slices:
+            out[sl] = value
+    return out
+
+
+def disturbance_std(blocks: tuple[float, ...]) -> np.ndarray:
+    """Per-entry standard deviations (7,) of [force, moment, torque] ones."""
+    return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2]]
+
+
+@dataclass(frozen=True)
+class EstimateStep:
+    """What `StateEstimator.estimate` gives the MPC at one step."""
+
+    x0: np.ndarray  #: (20,) the state to embed: the estimate predicted to t_k + input_latency
+    disturbance: np.ndarray  #: (7,) the disturbance estimate
+
+
+class DisturbanceEkf:
+    """EKF on [x, d] with a random-walk d, one predict-update per measured interval (see the module docstring)."""
+
+    def __init__(self, params: PhysicalParams, scenario: Scenario, integrator: ModelIntegrator) -> None:
+        settings, dt = scenario.estimator, scenario.horizon.dt
+        self.integrator = integrator
+        f = build_model_dynamics(params, scenario.model.dynamics, locked_pulley=scenario.plant.lock_pulley)
+        coarse = rk4_step_function(f, dt, scenario.horizon.rk4_steps)
+        x, u, d = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU), ca.SX.sym("d", S.ND)
+        x_next = coarse(x, u, d)
+        self._jacobians = ca.Function("ekf_jacobians", [x, u, d],
+                                      [ca.jacobian(x_next, x), ca.jacobian(x_next, d)])
+        self.r = np.diag(state_std(settings.measurement_std) ** 2)
+        self.q = np.diag(np.r_[state_std(settings.process_std) ** 2,
+                               disturbance_std(settings.disturbance_rate_std) ** 2 * dt])
+        self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std) ** 2)
+        self.z: np.ndarray | None = None
+        self.cov: np.ndarray | None = None
+
+    def start(self, y: np.ndarray) -> None:
+        """The filter at its first measurement: x = y, d = 0."""
+        self.z = np.r_[np.asarray(y, dtype=float), np.zeros(S.ND)]
+        self.cov = np.zeros((NZ, NZ))
+        self.cov[:S.NX, :S.NX] = self.r
+        self.cov[S.NX:, S.NX:] = self.p0_d
+
+    def predict(self, inputs: np.ndarray) -> None:
+        """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
+        x, d = self.z[:S.NX], self.z[S.NX:]
+        a, b_d = (np.asarray(m) for m in self._jacobians(x, inputs[-1], d))
+        phi = np.eye(NZ)
+        phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
+        self.z = np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d]
+        self.cov = phi @ self.cov @ phi.T + self.q
+
+    def update(self, y: np.ndarray) -> None:
+        """With the measured state ``y`` (20,)."""
+        innovation = S.state_difference(y, self.z[:S.NX])
+        p_zx = self.cov[:, :S.NX]
+        gain = np.linalg.solve(self.cov[:S.NX, :S.NX] + self.r, p_zx.T).T
+        self.z = self.z + gain @ innovation
+        self.z[:S.NX] = S.project_cable(self.z[:S.NX])
+        keep = np.eye(NZ)
+        keep[:, :S.NX] -= gain
+        self.cov = keep @ self.cov @ keep.T + gain @ self.r @ gain.T
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.z[:S.NX].copy()
+
+    @property
+    def d(self) -> np.ndarray:
+        return self.z[S.NX:].copy()
+
+
+class StateEstimator:
+    """The MPC's state and disturbance at each step, from the measurements and the inputs sent (call order:
+    `estimate` then `sent`, once per MPC step)."""
+
+    def __init__(self, params: PhysicalParams, scenario: Scenario, u_initial: np.ndarray) -> None:
+        settings, m = scenario.estimator, scenario.measurement
+        self.dt, self.step = scenario.horizon.dt, scenario.plant.step
+        self.substeps = round(self.dt / self.step)
+        self.latency_steps = check_input_latency(m.input_latency, self.dt, self.step, scenario.source)
+        self.delay_steps = m.delay_steps
+        self.compensate = settings.compensate_delay and (self.delay_steps > 0 or self.latency_steps > 0)
+        self.enabled = settings.enabled
+        needed = self.enabled or self.compensate
+        self.integrator = ModelIntegrator(params, scenario.model.dynamics, self.step,
+                                          locked_pulley=scenario.plant.lock_pulley) if needed else None
+        self.ekf = DisturbanceEkf(params, scenario, self.integrator) if self.enabled else None
+        self.sent_inputs = [np.asarray(u_initial, dtype=float).copy()]  #: u_{-1} (held before step 0), u_0, ...
+        self._k = 0
+        self._measured = -1  #: the step whose state the filter holds
+
+    def interval_inputs(self, i: int) -> np.ndarray:
+        """The inputs (substeps, 5) the plant applies on interval i: u_{i-1} for the latency, then u_i."""
+        previous, current = self.sent_inputs[i], self.sent_inputs[i + 1]
+        inputs = np.repeat(current[None, :], self.substeps, axis=0)
+        inputs[:self.latency_steps] = previous
+        return inputs
+
+    def estimate(self, y: np.ndarray) -> EstimateStep:
+        """The state to embed and the disturbance at this step, from the measurement ``y`` (of step k - delay)."""
+        k = self._k
+        j = max(k - self.delay_steps, 0)
+        if self.ekf is not None:
+            if self._measured < 0:
+                self.ekf.start(y)
+            elif j > self._measured:
+                for i in range(self._measured, j):
+                    self.ekf.predict(self.interval_inputs(i))
+                self.ekf.update(y)
+            self._measured = j
+            x, d = self.ekf.x, self.ekf.d
+        else:
+            x, d = np.array(y, dtype=float), np.zeros(S.ND)
+        if self.compensate:
+            for i in range(j, k):
+                x = S.project_cable(self.integrator.advance(x, self.interval_inputs(i), d))
+            x = self.integrator.advance(x, np.repeat(self.sent_inputs[k][None, :], self.latency_steps, axis=0), d)
+        return EstimateStep(x0=x, disturbance=d)
+
+    def sent(self, u: np.ndarray) -> None:
+        """The input the MPC sent at this step (the plant applies it ``input_latency`` late)."""
+        self.sent_inputs.append(np.asarray(u, dtype=float).copy())
+        self._k += 1

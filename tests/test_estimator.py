@@ -1,0 +1,98 @@
+"""The offset-free MPC's estimator and the delay compensation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pulley_verify import state as S
+from pulley_verify.dynamics import ModelIntegrator, hover_input
+from pulley_verify.errors import ConfigError
+from pulley_verify.estimator import StateEstimator
+from pulley_verify.plant import ClosedFormPlant
+from pulley_verify.scenario import load_scenario, load_scenario_data
+from pulley_verify.sensor import Sensor
+
+
+def scenario_with(measurement=None, estimator=None, dynamics="paper"):
+    base = load_scenario("ocp/fig4a.toml")
+    return base.replace(measurement=dataclasses.replace(base.measurement, **(measurement or {})),
+                        estimator=dataclasses.replace(base.estimator, **(estimator or {})),
+                        model=dataclasses.replace(base.model, dynamics=dynamics))
+
+
+@pytest.mark.parametrize("dynamics", ["paper", "exact"])
+def test_the_ekf_converges_to_a_constant_disturbance(params, dynamics):
+    """The true system is the model under a constant d; flown by its own (undisturbed) hover input plus a wobble,
+    the estimate reaches d within 2.4 s."""
+    scenario = scenario_with(dynamics=dynamics)
+    dt, step = scenario.horizon.dt, scenario.plant.step
+    substeps = round(dt / step)
+    d_true = np.array([0.3, -0.2, -0.9, 0.01, -0.03, 0.005, 0.004])
+    truth = ModelIntegrator(params, dynamics, step)
+    u_hover = hover_input(params, dynamics, d_true)
+    estimator = StateEstimator(params, scenario, u_hover)
+    x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
+    for k in range(40):
+        estimate = estimator.estimate(x)
+        u = u_hover + np.array([0.3, 0.002, -0.002, 0.001, 0.005]) * np.sin(0.7 * k)
+        estimator.sent(u)
+        x = S.project_cable(truth.advance(x, np.repeat(u[None, :], substeps, axis=0), d_true))
+    error = estimate.disturbance - d_true
+    assert np.max(np.abs(error[S.D_FORCE])) < 2e-2  # N
+    assert np.max(np.abs(error[S.D_MOMENT])) < 2e-3  # N m
+    assert abs(error[S.D_TORQUE]) < 1e-3  # N m
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_prediction_through_the_delay_is_the_plants_delayed_state(params, enabled):
+    """On the model-exact plant (closed form, the MPC's parameters), with 2 steps of measurement delay and 20 ms of
+    input latency, the state the MPC embeds at t_k is the plant's state at t_k + 20 ms, to 1e-9."""
+    scenario = scenario_with({"delay_steps": 2, "input_latency": 0.02}, {"enabled": enabled})
+    dt, step = scenario.horizon.dt, scenario.plant.step
+    plant = ClosedFormPlant(params, dt, step)
+    u_previous = hover_input(params)
+    estimator, sensor = StateEstimator(params, scenario, u_previous), Sensor(scenario.measurement)
+    latency = round(0.02 / step)
+    x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
+    worst = 0.0
+    for k in range(12):
+        x0 = estimator.estimate(sensor(x)).x0
+        u = hover_input(params) + np.array([1.0, 0.01, -0.02, 0.005, 0.03]) * np.sin(0.9 * k + 0.3)
+        estimator.sent(u)
+        fine = plant.advance(x, u, u_previous, latency)
+        worst = max(worst, float(np.max(np.abs(S.state_difference(x0, fine[latency - 1])))))
+        u_previous, x = u, plant.renormalize(fine[-1])
+    assert worst < 1e-9
+
+
+def test_an_input_latency_must_be_whole_plant_steps_below_dt():
+    data = {"duration": 1.0, "start": {"load_position": [0, 0, 1], "cable_length": 1.0},
+            "goal": {"load_position": [1, 0, 1], "cable_length": 1.0}, "tunnels": []}
+    for value, words in ((0.0205, "whole number of plant steps"), (0.06, "[0, horizon.dt"), (-0.01, ">= 0")):
+        with pytest.raises(ConfigError) as info:
+            load_scenario_data({**data, "measurement": {"input_latency": value}}, file="x.toml")
+        assert "measurement.input_latency" in str(info.value)
+        assert words in str(info.value)
+
+
+@pytest.mark.slow
+def test_offset_free_mpc_removes_the_load_mass_offset(params, tmp_path):
+    """A load 40 % heavier than the model's on the closed-form plant: the estimator finds the extra weight, and the
+    load reaches the goal (without it, the load settles short)."""
+    from pulley_verify.mpc import run_mpc
+
+    base = load_scenario_data({"duration": 4.0, "start": {"load_position": [0, 0, 1], "cable_length": 1.0},
+                               "goal": {"load_position": [1.5, 0.5, 1.2], "cable_length": 0.8}, "tunnels": []},
+                              file="free.toml").with_plant(load_mass_factor=1.4)
+    errors = {}
+    for enabled in (True, False):
+        scenario = base.replace(estimator=dataclasses.replace(base.estimator, enabled=enabled))
+        traj = run_mpc(params, scenario)
+        errors[enabled] = float(np.linalg.norm(traj.x[-1, S.X_L] - scenario.goal_load_position))
+        if enabled:
+            assert traj.disturbance_estimate.shape == (len(traj.u), S.ND)
+            assert traj.disturbance_estimate[-1, 2] == pytest.approx(-0.4 * params.m_L * params.g, rel=2e-2)
+    assert errors[True] < 0.02 < errors[False]
