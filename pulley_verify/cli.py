@@ -67,6 +67,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from pulley_verify.verify.closed_loop import plan_with_reference
 
     scenario = load_scenario(args.scenario).with_plant(args.plant, args.load_mass_factor, args.pulley_inertia_factor)
+    scenario = scenario.with_mpc(args.model, None if args.estimator is None else args.estimator == "on",
+                                 args.delay_steps, args.input_latency)
     if args.qp_backend is not None:
         scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=args.qp_backend))
     params = load_params(args.params)
@@ -188,7 +190,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
         raise ConfigError("must be > 0", key="--tolerance", value=args.tolerance)
     params = load_params(args.params) if args.params else None
     report = verify_run(args.directory, params=params, subsamples=args.subsamples, defect_tolerance=args.tolerance,
-                        progress=not args.quiet)
+                        progress=not args.quiet, model=args.model)
     path = write_json(args.json or args.directory / "verify.json", report)
     clear, defect = report["min_clearance_m"], report["max_step_defect"]
     contact = report["first_contact"]
@@ -199,7 +201,10 @@ def _cmd_verify(args: argparse.Namespace) -> int:
              f"COLLISION at t = {contact['t_s']:.3f} s ({contact['body']} / tunnel {contact['tunnel']} "
              f"{contact['plate']} plate)")
           + "; " + ("step replay skipped" if defect is None else f"max step defect {defect:.1e} (tolerance "
-                    f"{report['step_defect_tolerance']:g}{'' if report['step_consistent'] else ', INCONSISTENT'})")
+                    f"{report['step_defect_tolerance']:g}{'' if report['step_consistent'] else ', INCONSISTENT'}"
+                    f", on {report['judged_on']['plant']})")
+          + ("" if report["model_mismatch"] is None else
+             f"; {report['model_mismatch']['model']} model mismatch {report['model_mismatch']['max_step_defect']:.1e}")
           + f"; min tension {report['min_tension_N']:.2f} N"
           + ("" if report["taut"] else f", SLACK for {report['slack_duration_s']:.3f} s")
           + f"; {'PASS' if report['passed'] else 'FAIL'} in {report['timing_s']['total']:.1f} s; wrote {path}")
@@ -231,6 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--pulley-inertia-factor", type=float, help="plant's pulley inertia / the model's (default 1)")
     plan.add_argument("--no-reference", action="store_true",
                       help="on another plant, skip the closed-form run that the divergence is measured against")
+    plan.add_argument("--model", choices=MODEL_DYNAMICS,
+                      help="the MPC's model (default: the scenario's [model] dynamics, paper)")
+    plan.add_argument("--estimator", choices=("on", "off"),
+                      help="offset-free MPC's disturbance estimator (default: the scenario's [estimator] enabled, on)")
+    plan.add_argument("--delay-steps", type=int, help="measurement delay in MPC steps (default: the scenario's)")
+    plan.add_argument("--input-latency", type=float, help="input latency in s (default: the scenario's, 0)")
     plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
     plan.add_argument("--qp-backend", choices=QP_BACKENDS,
                       help="QP solver (default: the scenario's solver.qp_backend, hpipm)")
@@ -277,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fine samples posed between recorded states (default 5, at least 4)")
     verify.add_argument("--tolerance", type=float, default=1e-6, help="largest step defect accepted (default 1e-6)")
     verify.add_argument("--params", type=Path, help="parameter TOML (default: the run's, from summary.json)")
+    verify.add_argument("--model", choices=MODEL_DYNAMICS,
+                        help="model the mismatch replay runs (default: the run's [model] dynamics); the verdict "
+                             "replays the plant that flew")
     verify.add_argument("--quiet", action="store_true", help="no progress bar")
     verify.set_defaults(run=_cmd_verify)
     return parser

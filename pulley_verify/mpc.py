@@ -46,6 +46,8 @@ class Trajectory:
     qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     #: (T - 1, 7) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m)] (zeros: no estimator)
     disturbance_estimate: np.ndarray = field(default_factory=lambda: np.zeros((0, S.ND)))
+    #: (5,) the input the plant held before u[0] arrived (seen only with an input latency)
+    u_before: np.ndarray = field(default_factory=lambda: np.zeros(S.NU))
 
     def save(self, path: str | Path) -> Path:
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -151,7 +153,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages,
-        disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND))
+        disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND), u_before=estimator.sent_inputs[0].copy())
 
 
 def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:

@@ -235,6 +235,26 @@ class Scenario:
                               value=plant.model)
         return self.replace(plant=plant)
 
+    def with_mpc(self, dynamics: str | None = None, estimator: bool | None = None, delay_steps: int | None = None,
+                 input_latency: float | None = None) -> Scenario:
+        """A copy with the MPC's model, the estimator switch, the measurement delay (steps) and the input latency (s)
+        replaced where given (as `plan --model --estimator --delay-steps --input-latency` do)."""
+        out = self
+        if dynamics is not None:
+            if dynamics not in MODEL_DYNAMICS:
+                raise ConfigError(f"must be one of {', '.join(MODEL_DYNAMICS)}", key="--model", value=dynamics)
+            out = out.replace(model=dataclasses.replace(out.model, dynamics=dynamics))
+        if estimator is not None:
+            out = out.replace(estimator=dataclasses.replace(out.estimator, enabled=bool(estimator)))
+        if delay_steps is not None:
+            if not 0 <= delay_steps <= 100:
+                raise ConfigError("must be in [0, 100]", key="--delay-steps", value=delay_steps)
+            out = out.replace(measurement=dataclasses.replace(out.measurement, delay_steps=int(delay_steps)))
+        if input_latency is not None:
+            check_input_latency(input_latency, out.horizon.dt, out.plant.step, "--input-latency")
+            out = out.replace(measurement=dataclasses.replace(out.measurement, input_latency=float(input_latency)))
+        return out
+
     def to_toml(self) -> str:
         """The scenario with every default filled in, as TOML text (a run directory's ``scenario.toml``)."""
         return _to_toml(self.to_dict())

@@ -53,3 +53,32 @@ def test_hifi_plant_agrees_with_the_exact_model_within_its_discretization_error(
         assert report.exact[block] <= 3.0 * report.discretization[block] + 1e-12, block
     assert report.paper["Omega"] > 1e4 * report.exact["Omega"]
     assert report.paper["Phi"] > 1e2 * report.exact["Phi"]
+
+
+@pytest.mark.slow
+def test_verify_tension_of_a_hifi_run_is_drakes_cable_force(params):
+    """verify judges a drake-hifi run's tension by the exact model with the plant's parameters: that is the force
+    Drake's discrete plant puts on the load, m_L (dv_L/h + g e3) along -p, to its discretization error (the median
+    difference halves with the time step); the paper's (6) is off by a constant that does not."""
+    from pulley_verify.consistency import smooth_inputs
+    from pulley_verify.dynamics import build_tension
+    from pulley_verify.multibody.drake_plant import HifiPlant
+
+    medians = {}
+    for step in (1e-3, 5e-4):
+        plant = HifiPlant(params, 0.06, step)
+        x = S.hanging_state([0.0, 0.0, 1.0], 0.9)
+        us = smooth_inputs(params, 0.06 * np.arange(10))
+        errors = {"exact": [], "paper": []}
+        for k in range(10):
+            fine = np.vstack([x[None], plant.advance(x, us[k])])
+            acceleration = np.diff(fine[:, S.V_L], axis=0) / step
+            drake = -params.m_L * np.sum(fine[1:, S.P] * (acceleration + params.g * S.E3), axis=1)
+            for name in errors:
+                model = build_tension(params, dynamics=name).map(len(drake))
+                errors[name].append(np.abs(drake - np.asarray(model(fine[1:].T, us[k])).ravel())[1:])
+            x = S.project_cable(fine[-1])
+        medians[step] = {name: float(np.median(np.concatenate(e))) for name, e in errors.items()}
+    assert medians[1e-3]["exact"] < 1e-4
+    assert medians[5e-4]["exact"] < 0.6 * medians[1e-3]["exact"]
+    assert medians[5e-4]["paper"] > 5.0 * medians[5e-4]["exact"]

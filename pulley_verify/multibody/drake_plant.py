@@ -115,5 +115,10 @@ class HifiPlant(_SimulatedPlant):
     def __init__(self, params: PhysicalParams, dt: float, step: float, **model_options) -> None:
         super().__init__(HifiModel(params, time_step=step, **model_options), dt, step)
 
+    def advance_to(self, x: np.ndarray, u: np.ndarray, duration: float) -> np.ndarray:
+        """The state (20,) after the whole number of time steps nearest ``duration`` (s): a discrete plant stops only
+        at its steps, and a duration a rounding error short of one would lose the last."""
+        return super().advance_to(x, u, round(float(duration) / self.step) * self.step)
+
     def describe(self) -> dict:
         return {**super().describe(), "discrete_solver": "sap", "rotor_mass_kg": self.model.rotor_mass}

@@ -55,8 +55,12 @@ class ConsistencyReport:
 
 
 def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,
-                   tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False) -> ConsistencyReport:
-    """Replay every interval of (t, x, u) in ``plant`` (default: `DrakePlant` of ``params``) and measure defects."""
+                   tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False, latency_steps: int = 0,
+                   u_before: np.ndarray | None = None) -> ConsistencyReport:
+    """Replay every interval of (t, x, u) in ``plant`` (default: `DrakePlant` of ``params``) and measure defects.
+
+    With an input latency of ``latency_steps`` plant steps, interval k holds u[k - 1] (``u_before`` for k = 0) for
+    those steps first, as the plant loop did."""
     if plant is None:
         from pulley_verify.multibody.drake_plant import DrakePlant
 
@@ -64,7 +68,14 @@ def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: Physical
         plant = DrakePlant(params, dt, dt)
     diffs = np.empty((len(u), S.NX))
     for k in tqdm(range(len(u)), desc="replay", unit="step", disable=not progress, leave=False):
-        diffs[k] = state_difference(plant.advance_to(x[k], u[k], float(t[k + 1] - t[k])), x[k + 1])
+        if latency_steps:
+            previous = u[k - 1] if k else u_before
+            replayed = plant.advance(x[k], u[k], previous, latency_steps)[-1]
+        elif hasattr(plant, "advance_to"):
+            replayed = plant.advance_to(x[k], u[k], float(t[k + 1] - t[k]))
+        else:
+            replayed = plant.advance(x[k], u[k])[-1]
+        diffs[k] = state_difference(replayed, x[k + 1])
     block_max = {name: float(np.abs(diffs[:, sl]).max()) if len(diffs) else 0.0
                  for name, sl in S.STATE_BLOCKS.items()}
     return ConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),

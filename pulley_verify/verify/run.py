@@ -1,4 +1,12 @@
-"""`verify`: a recorded run judged by Drake geometry, a replay in Drake, and the cable tension; one JSON report."""
+"""`verify`: a recorded run judged by Drake geometry, a replay in Drake, and the cable tension; one JSON report.
+
+The run is judged on the plant that flew it (`plant_that_flew`): the step replay runs that plant (with its own
+parameters: the load-mass and pulley-inertia factors of ``[plant]``, and the input latency), and the tension is the
+one of that plant's physics (the exact rotor model for drake-hifi, whose cable force it is to the plant's
+discretization error; the paper's (6) otherwise), with its parameters. The MPC's model mismatch, a replay against
+the model (``[model] dynamics`` or ``model=``) with the model's parameters, is reported beside it and judged by
+nothing.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +14,58 @@ import time
 from pathlib import Path
 
 from pulley_verify.params import PhysicalParams
+from pulley_verify.plant import plant_params
+from pulley_verify.scenario import Scenario, check_input_latency
 from pulley_verify.verify.collisions import MAX_DISTANCE, SUBSAMPLES, check_collisions, sample_indices
 from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE, replay_defects
 from pulley_verify.verify.run_dir import load_run
 from pulley_verify.verify.tension import tension_along
 
+#: The physics of each plant model, as a closed-form model (`pulley_verify.dynamics.MODEL_DYNAMICS`).
+PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact"}
+
+
+def plant_that_flew(params: PhysicalParams, scenario: Scenario, dt: float):
+    """The Drake plant that replays a run: the continuous plant of (1)-(6) (closed_form and drake runs) or the hifi
+    plant at the run's plant step, each with the plant's parameters (`pulley_verify.plant.plant_params`)."""
+    from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
+
+    physical = plant_params(params, scenario)
+    if scenario.plant.model == "drake-hifi":
+        return HifiPlant(physical, dt, scenario.plant.step)
+    return DrakePlant(physical, dt, scenario.plant.step)
+
+
+def model_plant(params: PhysicalParams, dynamics: str, dt: float, step: float):
+    """A plant of the MPC's model with the model's parameters: Drake's continuous plant of (1)-(6) ("paper"), or the
+    exact rotor model by RK4 at ``step`` ("exact", checked against Drake's rotor body by `check-model`)."""
+    if dynamics == "paper":
+        from pulley_verify.multibody.drake_plant import DrakePlant
+
+        return DrakePlant(params, dt, step)
+    from pulley_verify.plant import ClosedFormPlant
+
+    plant = ClosedFormPlant(params, dt, step, dynamics=dynamics)
+    plant.name = f"closed_form ({dynamics} model)"
+    return plant
+
 
 def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, subsamples: int = SUBSAMPLES,
                defect_tolerance: float = STEP_DEFECT_TOLERANCE, max_distance: float = MAX_DISTANCE,
-               progress: bool = False) -> dict:
+               progress: bool = False, model: str | None = None) -> dict:
     """The verification report of a run directory (see README, "verify"); ``passed`` is False when a check fails.
 
+    ``model``: the MPC model the mismatch replay uses (default: the run's ``[model] dynamics``).
     Raises `ConfigError` for a directory that is not a readable run.
     """
     start = time.perf_counter()
     run = load_run(directory, params)
     traj, scenario = run.trajectory, run.scenario
+    dynamics = model or scenario.model.dynamics
+    physical = plant_params(run.params, scenario)
+    latency_steps = check_input_latency(scenario.measurement.input_latency, run.dt, scenario.plant.step,
+                                        run.directory / "scenario.toml")
+    u_before = traj.u_before if traj.u_before is not None else traj.u[0]
     timing = {}
     clock = time.perf_counter()
     indices = sample_indices(len(traj.t) - 1, run.substeps, subsamples)
@@ -29,15 +73,21 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
                                   max_distance=max_distance, progress=progress)
     timing["collisions"] = time.perf_counter() - clock
     clock = time.perf_counter()
+    mismatch = None
     if scenario.plant.lock_pulley:  # Drake's plant has no locked pulley: no replay
         consistency = None
     else:
-        consistency = replay_defects(traj.t, traj.x, traj.u, run.params, tolerance=defect_tolerance,
-                                     progress=progress)
+        replay = dict(tolerance=defect_tolerance, progress=progress, latency_steps=latency_steps, u_before=u_before)
+        consistency = replay_defects(traj.t, traj.x, traj.u, physical,
+                                     plant=plant_that_flew(run.params, scenario, run.dt), **replay)
+        mismatch = replay_defects(traj.t, traj.x, traj.u, run.params,
+                                  plant=model_plant(run.params, dynamics, run.dt, scenario.plant.step), **replay)
     timing["replay"] = time.perf_counter() - clock
     clock = time.perf_counter()
-    tension = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, run.substeps, run.params,
-                            locked_pulley=scenario.plant.lock_pulley)
+    tension = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, run.substeps, physical,
+                            locked_pulley=scenario.plant.lock_pulley,
+                            dynamics=PLANT_DYNAMICS.get(scenario.plant.model, "paper"),
+                            latency_steps=latency_steps, u_before=u_before)
     timing["tension"] = time.perf_counter() - clock
     failures = []
     if not collisions.collision_free:
@@ -49,13 +99,22 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
     consistency_dict = consistency.to_dict() if consistency is not None else {
         "max_step_defect": None, "step_defect_tolerance": defect_tolerance, "step_consistent": None,
         "replay_skipped": "locked pulley: the Drake plant has no brake on the cable length"}
+    mismatch_dict = None if mismatch is None else {
+        "model": dynamics, "replay_plant": mismatch.replay_plant, "max_step_defect": mismatch.max_defect,
+        "median_step_defect": mismatch.to_dict()["median_step_defect"],
+        "step_defect_per_block": mismatch.block_max}
     timing["total"] = time.perf_counter() - start
     plant = run.summary.get("plant", {"name": scenario.plant.model})
     return {
         "run": str(run.directory), "scenario": run.summary.get("scenario", scenario.name), "plant": plant,
+        "judged_on": {"plant": scenario.plant.model, "load_mass_factor": scenario.plant.load_mass_factor,
+                      "pulley_inertia_factor": scenario.plant.pulley_inertia_factor,
+                      "input_latency_s": scenario.measurement.input_latency,
+                      "tension_model": PLANT_DYNAMICS.get(scenario.plant.model, "paper"),
+                      "m_L": physical.m_L, "I_p": physical.I_p},
         "status": traj.status,
         "duration_s": float(traj.t[-1] - traj.t[0]), "steps": len(traj.u), "subsamples": subsamples,
         "passed": not failures, "failures": failures,
-        **collisions.to_dict(), **consistency_dict, **tension.to_dict(),
+        **collisions.to_dict(), **consistency_dict, "model_mismatch": mismatch_dict, **tension.to_dict(),
         "timing_s": timing,
     }

@@ -32,6 +32,8 @@ class Recorded:
     t_fine: np.ndarray  #: (F,) s
     x_fine: np.ndarray  #: (F, 20)
     status: str = "completed"
+    u_before: np.ndarray | None = None  #: (5,) the input the plant held before u[0] arrived (input latency)
+    disturbance_estimate: np.ndarray | None = None  #: (T - 1, 7) the MPC's disturbance estimate, if recorded
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +70,16 @@ def _fine_layout(traj: Recorded, file: Path) -> int:
     return substeps
 
 
+def _optional(arrays: dict, name: str, shape: tuple[int, ...], file: Path) -> np.ndarray | None:
+    """An optional array of trajectory.npz, checked for its shape and finiteness when present."""
+    if name not in arrays:
+        return None
+    value = np.asarray(arrays[name], dtype=float)
+    if value.shape != shape or not np.all(np.isfinite(value)):
+        raise ConfigError(f"must be a finite array of shape {shape}", file=file, key=name, value=list(value.shape))
+    return value
+
+
 def load_run(directory: str | Path, params: PhysicalParams | None = None) -> Run:
     """Read and check a run directory. ``params`` overrides the parameters recorded in summary.json (if any)."""
     directory = Path(directory)
@@ -101,7 +113,9 @@ def load_run(directory: str | Path, params: PhysicalParams | None = None) -> Run
                                                                                      float(steps.max())])
     status = str(arrays["status"]) if "status" in arrays else "completed"
     traj = Recorded(t=t.astype(float), x=x.astype(float), u=u.astype(float),
-                    t_fine=arrays["t_fine"].astype(float), x_fine=arrays["x_fine"].astype(float), status=status)
+                    t_fine=arrays["t_fine"].astype(float), x_fine=arrays["x_fine"].astype(float), status=status,
+                    u_before=_optional(arrays, "u_before", (S.NU,), npz),
+                    disturbance_estimate=_optional(arrays, "disturbance_estimate", (len(t) - 1, S.ND), npz))
     substeps = _fine_layout(traj, npz)
     scenario_file = directory / SCENARIO_FILE
     if not scenario_file.is_file():

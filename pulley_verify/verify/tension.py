@@ -1,4 +1,5 @@
-"""Cable tension along a recorded run, from the model: T = -m_L p . (v_L' + g e3) of equation (6).
+"""Cable tension along a recorded run, from a model: T = -m_L p . (v_L' + g e3) of equation (6) (or of the exact rotor
+model, the physics of the drake-hifi plant), with the parameters of the plant that flew.
 
 The paper assumes a taut cable and never checks it; a cable can only pull, so T <= 0 anywhere means the model's
 motion is not physical there (the cable would go slack). T is evaluated at every fine sample with the input held
@@ -53,13 +54,24 @@ class TensionReport:
 
 
 def tension_along(t: np.ndarray, x: np.ndarray, u: np.ndarray, t_fine: np.ndarray, x_fine: np.ndarray,
-                  substeps: int, params: PhysicalParams, *, locked_pulley: bool = False) -> TensionReport:
-    """Tension at every fine sample (interval (i - 1) // substeps, sample 0 with u[0]) and at each x[k] with u[k]."""
-    fine_interval = np.maximum(np.arange(len(t_fine)) - 1, 0) // substeps
+                  substeps: int, params: PhysicalParams, *, locked_pulley: bool = False, dynamics: str = "paper",
+                  latency_steps: int = 0, u_before: np.ndarray | None = None) -> TensionReport:
+    """Tension at every fine sample (interval (i - 1) // substeps, sample 0 with u[0]) and at each x[k] with u[k],
+    of the ``dynamics`` model with ``params`` (the plant's). With an input latency, the input held at each sample is
+    the previous one for the first ``latency_steps`` steps of an interval (``u_before`` before u[0])."""
+    index = np.arange(len(t_fine))
+    fine_interval = np.maximum(index - 1, 0) // substeps
+    held = u[fine_interval]
+    switched = np.r_[u_before if u_before is not None else u[0]][None, :]
+    if latency_steps:
+        late = (np.maximum(index - 1, 0) % substeps) < latency_steps  # the steps before the new input arrives
+        previous = np.concatenate([switched, u[:-1]])[fine_interval]
+        held = np.where(late[:, None], previous, held)
     times = np.concatenate([t_fine, t[:-1]])
     states = np.concatenate([x_fine, x[:-1]])
-    inputs = np.concatenate([u[fine_interval], u])
-    tension = build_tension(params, locked_pulley=locked_pulley).map(len(times))
+    starts = u if not latency_steps else np.concatenate([switched, u[:-1]])
+    inputs = np.concatenate([held, starts])
+    tension = build_tension(params, locked_pulley=locked_pulley, dynamics=dynamics).map(len(times))
     values = np.asarray(tension(states.T, inputs.T)).ravel()
     order = np.argsort(times, kind="stable")
     return TensionReport(times=times[order], tension=values[order])
