@@ -122,7 +122,7 @@ def test_the_packaged_sweeps_load_and_are_found_by_name():
     assert len(smoke.cases()) >= 8
     feasibility_map = load_sweep(resolve_spec_path("feasibility"))
     assert {"tunnels[0].gap", "tunnels[0].length"} <= set(feasibility_map.grid)
-    assert len(load_sweep(resolve_spec_path("robustness")).cases()) == 32
+    assert len(load_sweep(resolve_spec_path("robustness")).cases()) == 64
 
 
 def test_derived_tunnel_keys_map_onto_the_intervals(tmp_path):

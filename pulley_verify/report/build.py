@@ -29,7 +29,7 @@ from pulley_verify.io import write_json, write_text
 from pulley_verify.mpc import plan
 from pulley_verify.params import PhysicalParams
 from pulley_verify.report import html as H
-from pulley_verify.report.figures import overview_figure, run_figure, save_figure
+from pulley_verify.report.figures import disturbance_figure, overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
 from pulley_verify.scenario import PLANT_MODELS, load_scenario, paper_scenarios
 from pulley_verify.verify import verify_run
@@ -50,9 +50,14 @@ def verify_and_compare(scenario, run_dir: Path, traj, params: PhysicalParams, pl
         plant_traj, plant_summary = plan(scenario.with_plant(model), plant_dir, params)
         plant_verification = verify_run(plant_dir, params=params)
         write_json(plant_dir / "verify.json", plant_verification)
+        figure = f"{scenario.name}_{model}_disturbance.png"
+        save_figure(disturbance_figure(plant_traj, scenario.with_plant(model), params), run_dir.parent.parent / figure)
         result["plants"][model] = {
             "divergence_from_closed_form": divergence(plant_traj.t, plant_traj.x, traj.t, traj.x),
             "reached": plant_summary["reached"], "final_error_m": plant_summary["final_error_m"],
+            "estimator": scenario.estimator.enabled, "model": scenario.model.dynamics,
+            "final_disturbance_estimate": plant_traj.disturbance_estimate[-1].tolist(),
+            "disturbance_figure": figure,
             "verify": _verify_digest(plant_verification), "run_dir": f"runs/{plant_dir.name}"}
     return result
 
@@ -235,6 +240,11 @@ def render_index(data: dict) -> str:
         figures.append(f'<h3>{H.esc(name)}</h3><img src="{H.esc(entry["figure"])}" alt="{H.esc(name)}">'
                        f'<p><a href="{H.esc(entry["replay"])}">3-D replay</a> &middot; '
                        f'<a href="{H.esc(entry["run_dir"])}/summary.json">summary.json</a></p>')
+        for model, plant in entry.get("plants", {}).items():
+            if plant.get("disturbance_figure"):
+                figures.append(f'<p class="small">{H.esc(name)} on {H.esc(model)}: the offset-free MPC\'s '
+                               f'disturbance estimate (dashed: the known mismatch)</p>'
+                               f'<img src="{H.esc(plant["disturbance_figure"])}" alt="{H.esc(name)} {H.esc(model)}">')
     sections.append(("Figures", "".join(figures)))
     sweeps = data.get("sweeps") or []
     if sweeps:

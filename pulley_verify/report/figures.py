@@ -112,3 +112,42 @@ def overview_figure(runs: list[tuple[Trajectory, Scenario, str]], params: Physic
     axes[0, 0].legend(loc="upper right", fontsize=8)
     fig.suptitle(title)
     return fig
+
+
+def known_mismatch(traj: Trajectory, scenario: Scenario, params: PhysicalParams) -> np.ndarray:
+    """The disturbance (T - 1, 7) the plant's known mismatch amounts to, NaN where it is not known in closed form:
+    a load of mass factor k at rest is a force -(k - 1) m_L g e3 on the model's load; the paper's model flown on the
+    drake-hifi plant misses the motor's reaction, a moment tau e_p on the body (the rotor terms are left out)."""
+    out = np.full((len(traj.u), S.ND), np.nan)
+    factor = scenario.plant.load_mass_factor
+    out[:, S.D_FORCE] = [0.0, 0.0, -(factor - 1.0) * params.m_L * params.g]
+    if scenario.plant.model == "drake-hifi" and scenario.model.dynamics == "paper":
+        out[:, S.D_MOMENT] = traj.u[:, S.TAU, None] * params.e_p[None, :]
+    elif scenario.plant.pulley_inertia_factor == 1.0:
+        out[:, S.D_MOMENT] = 0.0
+    if scenario.plant.pulley_inertia_factor == 1.0 and factor == 1.0:
+        out[:, S.D_TORQUE] = 0.0
+    return out
+
+
+def disturbance_figure(traj: Trajectory, scenario: Scenario, params: PhysicalParams, title: str | None = None):
+    """The MPC's disturbance estimate over time (force on the load, moment on the body, torque on the pulley), with
+    the known mismatch (`known_mismatch`) dashed."""
+    fig = Figure(figsize=(10, 5.2), layout="constrained")
+    axes = fig.subplots(3, 1, sharex=True)
+    t = traj.t[:-1]
+    d, known = traj.disturbance_estimate, known_mismatch(traj, scenario, params)
+    panels = (("force on load (N)", S.D_FORCE, ("x", "y", "z")), ("moment on body (N m)", S.D_MOMENT, ("x", "y", "z")),
+              ("torque on pulley (N m)", slice(S.D_TORQUE, S.D_TORQUE + 1), ("",)))
+    for ax, (label, sl, names) in zip(axes, panels, strict=True):
+        for i, name in enumerate(names):
+            line, = ax.plot(t, d[:, sl][:, i], lw=1.2, label=f"estimate {name}".strip())
+            if np.all(np.isfinite(known[:, sl][:, i])):
+                ax.plot(t, known[:, sl][:, i], "--", lw=1.0, color=line.get_color(), label=f"known {name}".strip())
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=6, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(title or f"{scenario.name}: disturbance estimate ({scenario.plant.model} plant, "
+                          f"{scenario.model.dynamics} model)")
+    return fig
