@@ -18,6 +18,7 @@ from pulley_verify import state as S
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_plant import DRAKE_ACCURACY
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
+from pulley_verify.estimator import StateEstimator
 from pulley_verify.ocp.solver import SOLVERS
 from pulley_verify.params import PhysicalParams
 from pulley_verify.plant import plant_params
@@ -27,9 +28,9 @@ from pulley_verify.scenario import Scenario
 class MpcController(LeafSystem):
     """Input ``plant_state`` (q, v); discrete state and output ``u`` (5), updated every ``dt`` from t = 0."""
 
-    def __init__(self, solver, model: DrakeModel, dt: float, u_initial: np.ndarray) -> None:
+    def __init__(self, solver, model: DrakeModel, dt: float, u_initial: np.ndarray, estimator=None) -> None:
         super().__init__()
-        self._solver, self._model = solver, model
+        self._solver, self._model, self._estimator = solver, model, estimator
         self._nq = model.plant.num_positions()
         self.state_port = self.DeclareVectorInputPort("plant_state", model.plant.num_multibody_states())
         held = self.DeclareDiscreteState(np.asarray(u_initial, dtype=float))
@@ -43,7 +44,15 @@ class MpcController(LeafSystem):
     def _update(self, context, discrete_state) -> None:
         qv = self.state_port.Eval(context)
         x = self._model.from_qv(qv[:self._nq], qv[self._nq:])
-        u, stats = self._solver.step(x, context.get_time())
+        x0 = x
+        if self._estimator is not None:  # the offset-free MPC's estimate, as `pulley_verify.mpc.run_mpc` uses it
+            estimate = self._estimator.estimate(x)
+            if self._estimator.enabled:
+                self._solver.ocp.set_disturbance(estimate.disturbance)
+            x0 = estimate.x0
+        u, stats = self._solver.step(x0, context.get_time())
+        if self._estimator is not None:
+            self._estimator.sent(u)
         discrete_state.get_mutable_vector(0).SetFromVector(u)
         self.times.append(context.get_time())
         self.states.append(x)
@@ -66,7 +75,11 @@ def fly_diagram(params: PhysicalParams, scenario: Scenario, *, solver: str = "rt
     builder = DiagramBuilder()
     plant = builder.AddSystem(model.plant)
     adapter = builder.AddSystem(PaperInputAdapter(model))
-    controller = builder.AddSystem(MpcController(SOLVERS[solver](params, scenario), model, dt, np.zeros(S.NU)))
+    if scenario.measurement.input_latency or not scenario.measurement.exact:
+        raise ValueError("fly_diagram measures the plant's state exactly, without delay or input latency")
+    mpc = SOLVERS[solver](params, scenario)
+    estimator = StateEstimator(params, scenario, mpc.ocp.u_des())
+    controller = builder.AddSystem(MpcController(mpc, model, dt, np.zeros(S.NU), estimator))
     builder.Connect(plant.get_state_output_port(), controller.state_port)
     builder.Connect(controller.u_port, adapter.u_port)
     builder.Connect(plant.get_body_poses_output_port(), adapter.poses_port)
