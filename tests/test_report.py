@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from pulley_verify.cli import main
+from pulley_verify.report.results import render_results
 from pulley_verify.resources import data_dir
 
 TESTS = Path(__file__).resolve().parent / "scenarios"
@@ -56,6 +57,8 @@ def test_the_report_writes_its_pages_figures_replays_and_runs(report_dir):
     for name in data["scenarios"]:
         assert f'href="{name}_replay.html"' in index and f'src="{name}.png"' in index
     assert "Verification in Drake" in index and "drake-hifi" in index
+    results = (report_dir / "RESULTS.md").read_text(encoding="utf-8")
+    assert results == render_results(data) and "| fig5a | pass |" in results
 
 
 def test_no_page_references_a_network_resource(report_dir):

@@ -4,6 +4,7 @@ Layout of ``out`` (default ``reports/``):
 
     index.html                 the report (open it in a browser; no network needed)
     report.json                every figure of the tables, machine-readable
+    RESULTS.md                 the same figures as Markdown (`pulley_verify.report.results`)
     fig4_overview.png, fig5_overview.png
     <scenario>.png             the run in the style of the paper's Fig. 4 / 5
     <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
@@ -31,6 +32,7 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.report import html as H
 from pulley_verify.report.figures import overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
+from pulley_verify.report.results import write_results
 from pulley_verify.scenario import PLANT_MODELS, load_scenario, paper_scenarios
 from pulley_verify.verify import verify_run
 from pulley_verify.verify.divergence import divergence
@@ -113,6 +115,7 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
         data["sweeps"] = _sweeps(out)
         data["elapsed_s"] = time.time() - started
         write_json(out / "report.json", data)
+        write_results(out)  # RESULTS.md: the measured figures the README and docs/ link to
         write_text(out / "index.html", render_index(data))
     return data
 
