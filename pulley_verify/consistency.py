@@ -147,14 +147,16 @@ def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0) -> Consist
 
 
 def dropped_rotor_terms(params: PhysicalParams, xs: np.ndarray, xdots: np.ndarray) -> dict[str, dict[str, float]]:
-    """Size of the rotor-coupling terms that (5) and the second row of (6) leave out, at given states.
+    """Size of the rotor-coupling terms that the paper's model leaves out (see `dynamics._accelerations`), at given
+    states.
 
     With the pulley a rotor spinning about e_p at rate L'/r relative to the body, exact rigid-body dynamics read
         (I_Q - I_p e_p e_p^T) Omega' = M - tau e_p - Omega x I_Q Omega - (I_p L' / r) Omega x e_p
         (I_p / r) L'' + I_p e_p . Omega' = tau + r T
     so the paper drops the axial coupling I_p e_p (e_p . Omega') and the gyroscopic moment (I_p L'/r) Omega x e_p in
-    (5), and I_p e_p . Omega' in the pulley row. Returns, per term, the median and max magnitude (N m) and the median
-    ratio to the term it sits beside (|I_Q Omega'| for the body, |tau| for the pulley row, with the model's xdot).
+    its attitude equation, and I_p e_p . Omega' in the pulley row. Returns, per term, the median and max magnitude
+    (N m) and the median ratio to a term it sits beside (|I_Q Omega'| for the body, with the model's xdot; the hover
+    pulley torque m_L g r for the pulley row).
     """
     omega_b, length_dot = xs[:, S.OMEGA_B], xs[:, S.LDOT]
     omega_b_dot = xdots[:, S.OMEGA_B]

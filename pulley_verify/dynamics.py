@@ -52,7 +52,8 @@ def euler_rate_matrix_sym(phi_theta_psi):
 
 
 def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False):
-    """Symbolic (xdot, tension) of the closed-form model; ``sign[term]`` scales each optional term (1, 0 or -1).
+    """Symbolic (xdot, tension) of the closed-form model, the paper's equations (1)-(6); ``sign[term]`` scales each
+    optional term (1, 0 or -1). The tension is T = -m_L p.(v_L' + g e3), implied by (6).
 
     ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
     alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
@@ -92,7 +93,7 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
 
 def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
                    locked_pulley: bool = False) -> ca.Function:
-    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of equations (1)-(6).
+    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of the closed-form model (see `_accelerations`).
 
     ``omit`` and ``flip`` name entries of `MODEL_TERMS` to drop or negate (ablations); the default is the paper's model.
     ``locked_pulley`` holds L fixed (see `_accelerations`).
@@ -104,7 +105,7 @@ def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: It
 
 
 def build_tension(params: PhysicalParams, locked_pulley: bool = False) -> ca.Function:
-    """CasADi Function ``tension(x, u) -> T`` (N): the cable tension implied by (6), T = -m_L p.(v_L' + g e3)."""
+    """CasADi Function ``tension(x, u) -> T`` (N): the cable tension of the model (see `_accelerations`)."""
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
     _, tension = _accelerations(x, u, params, _term_signs((), ()), locked_pulley)
     return ca.Function("tension", [x, u], [tension], ["x", "u"], ["T"])
@@ -145,15 +146,17 @@ def closed_form_model(params: PhysicalParams) -> ClosedFormModel:
 
 
 def xdot(x: np.ndarray, u: np.ndarray, params: PhysicalParams) -> np.ndarray:
-    """Numpy convenience: the state derivative (20,) of equations (1)-(6)."""
+    """Numpy convenience: the state derivative (20,) of the closed-form model (see `_accelerations`)."""
     return closed_form_model(params).xdot(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
 
 
 def hover_input(params: PhysicalParams) -> np.ndarray:
-    """Input that makes the load hanging still below a level quadrotor an exact equilibrium of (1)-(6).
+    """Input that makes the load hanging still below a level quadrotor an exact equilibrium of the closed-form model
+    (see `_accelerations`).
 
-    f = (m_Q + m_L) g, tau = -m_L g r and M = tau e_p. The paper's u_des has M = 0, which (5) turns into a pitching
-    acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the rotors.
+    f = (m_Q + m_L) g, tau = -m_L g r and M = tau e_p. The paper's u_des has M = 0, which the paper's attitude
+    equation turns into a pitching acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the
+    rotors.
     """
     tau = -params.m_L * params.g * params.r
     u = np.zeros(S.NU)
@@ -164,7 +167,8 @@ def hover_input(params: PhysicalParams) -> np.ndarray:
 
 
 def paper_hover_input(params: PhysicalParams) -> np.ndarray:
-    """The paper's u_des = [(m_Q + m_L) g, 0, 0, 0, -m_L r g] (not an equilibrium of (5); see `hover_input`)."""
+    """The paper's u_des = [(m_Q + m_L) g, 0, 0, 0, -m_L r g]: not an equilibrium of the paper's attitude equation
+    (see `hover_input`)."""
     u = np.zeros(S.NU)
     u[S.THRUST] = params.m_total * params.g
     u[S.TAU] = -params.m_L * params.g * params.r

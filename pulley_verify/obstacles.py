@@ -29,7 +29,8 @@ def cable_points_sym(x):
 
 
 def _soft_box_factor(coord, low, high, alpha: int, beta):
-    """exp(-((c - mid) / (width / beta))^alpha) of (13), written as a power of a square (alpha even)."""
+    """One footprint factor of lambda_Obs (see `plate_potential_sym`), exp(-((c - mid) / (width / beta))^alpha),
+    written as a power of a square (alpha even)."""
     scaled_sq = ((coord - 0.5 * (low + high)) * beta / (high - low)) ** 2
     return ca.exp(-ca.fmin(scaled_sq ** (alpha // 2), _EXPONENT_CAP))
 
@@ -130,8 +131,9 @@ def crossing_penalty_sym(x, tunnel, alpha: int, beta: float, softness: float = 0
     """Smooth indicator (0..1, per plate: 2,) that the cable spans a plate's height inside the plate's soft footprint.
 
     The point of the cable at the plate's height, c = x_L + s (x_Q - x_L) with s = (z_L - z_plate) / (z_L - z_Q),
-    exists when 0 < s < 1; the penalty is bump(s) times the footprint factors of (13) at c. It sees a plate that
-    falls between two of the 11 points of (15), which a thin plate and a long cable otherwise allow.
+    exists when 0 < s < 1; the penalty is bump(s) times the footprint factors of `plate_potential_sym` at c. It sees
+    a plate that falls between two of the 11 points of `cable_points_sym`, which a thin plate and a long cable
+    otherwise allow.
     """
     x_l, p, length = x[S.X_L], x[S.P], x[S.L]
     rise = ca.fmax(-length * p[2], 1e-3)  # z_Q - z_L (> 0 when the quadrotor is above the load)

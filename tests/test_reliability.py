@@ -269,7 +269,7 @@ def test_fig4a_is_passed_with_measurement_noise(params):
     from pulley_verify.scenario import Measurement
 
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
-    # the documented level (README, Reliability)
+    # the documented level (docs/reliability.md)
     noise = Measurement(position_noise=0.005, velocity_noise=0.01, angle_noise=0.005, rate_noise=0.01,
                         length_noise=0.002, length_rate_noise=0.005, delay_steps=0, seed=1)
     scenario = base.replace(measurement=noise)

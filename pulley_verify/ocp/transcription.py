@@ -29,8 +29,8 @@ NR_STATE = 20  #: residual entries on the state (the terminal residual has these
 
 
 def stage_residual_size(n_tunnels: int) -> int:
-    """Entries of the stage residual: state (20), input (5), potential (11 cable + 4 rim points), mid-height pull (1),
-    one plate-crossing penalty per plate (2 per tunnel), and the tension penalty (1)."""
+    """Entries of the stage residual: state 20, input 5, potential 11 cable + 4 rim points, mid-height pull 1, one
+    plate-crossing penalty per plate (2 per tunnel), and the tension penalty 1."""
     return NR_STATE + S.NU + ob.CABLE_POINTS + ob.RIM_POINTS + 1 + 2 * n_tunnels + 1
 
 
@@ -100,6 +100,8 @@ class Transcription:
         return [p[base + j * ob.TUNNEL_PARAMS: base + (j + 1) * ob.TUNNEL_PARAMS] for j in range(self.n_tunnels)]
 
     def _state_residual(self, x, p, w):
+        """State part of the stage residual, Q1^(1/2) (x - x_des), with the windowed L_ref and (extended mode) the
+        pseudo-Huber position error; times sqrt(terminal_factor) it is the terminal residual (see `_stage_residual`)."""
         sc, wt = self.scenario, self.scenario.weights
         x_des = p[:S.NX]
         tunnels = self._tunnels(p)
@@ -124,6 +126,10 @@ class Transcription:
         return ca.vertcat(*blocks)
 
     def _stage_residual(self, x, u, p, w):
+        """Residual r_k of one stage, whose 1/2 |r_k|^2 is its cost: J1 of (12), [x - x_des; u - u_des] scaled by
+        Q1^(1/2) (the state part from `_state_residual`, which also gives the terminal term with L = terminal_factor
+        Q1), J2's Q2^(1/2) Lambda (see `ob.potential_vector_sym`), and the extended mode's mid-height pull, plate
+        crossings and tension penalty."""
         sc, wt = self.scenario, self.scenario.weights
         u_des = p[S.NX:S.NX + S.NU]
         input_weights = np.sqrt([wt.thrust, wt.moment, wt.moment, wt.moment, wt.pulley_torque])
@@ -242,6 +248,8 @@ class Transcription:
         return self._calls["shoot"](xs[:self.N].T, us.T)[0].T - xs[1:]
 
     def _bounds(self) -> BoundsVectors:
+        """Bounds at nodes 1..N: the inputs, |roll| and |pitch| <= tilt, and the cable length of (16) tightened by
+        ``cable_length_tightening`` (m) so that L stays inside between nodes."""
         b = self.scenario.bounds
         u_low = np.array([b.thrust[0], -b.moment, -b.moment, -b.moment, -b.pulley_torque])
         u_high = np.array([b.thrust[1], b.moment, b.moment, b.moment, b.pulley_torque])

@@ -221,7 +221,7 @@ def render_index(data: dict) -> str:
             + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
               "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7."
             + (" Here the converged SQP does not reach the goal while the RTI does: it stalls in front of the "
-               "tunnel, a local minimum of the extended cost (README, Performance)." if sqp and rti["reached"]
+               "tunnel, a local minimum of the extended cost (docs/performance.md)." if sqp and rti["reached"]
                and not sqp["reached"] else "") + "</p>"))
     mc = data["model_consistency"]
     pairs = [key for key in mc if "_vs_" in key]

@@ -15,7 +15,8 @@ from pulley_verify.verify.tension import tension_along
 def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, subsamples: int = SUBSAMPLES,
                defect_tolerance: float = STEP_DEFECT_TOLERANCE, max_distance: float = MAX_DISTANCE,
                progress: bool = False) -> dict:
-    """The verification report of a run directory (see README, "verify"); ``passed`` is False when a check fails.
+    """The verification report of a run directory (docs/verification.md, keys in docs/outputs.md); ``passed`` is
+    False when a check fails.
 
     Raises `ConfigError` for a directory that is not a readable run.
     """
