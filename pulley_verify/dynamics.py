@@ -61,7 +61,8 @@ def _disturbance_parts(d):
 
 
 def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False, d=None):
-    """Symbolic (xdot, tension) of the closed-form model; ``sign[term]`` scales each optional term (1, 0 or -1).
+    """Symbolic (xdot, tension) of the closed-form model, the paper's equations (1)-(6); ``sign[term]`` scales each
+    optional term (1, 0 or -1). The tension is T = -m_L p.(v_L' + g e3) + p.F_L, implied by (6).
 
     ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
     alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
@@ -108,7 +109,7 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
 
 
 def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
-    """Symbolic (xdot, tension) of the exact rotor model: (1)-(4) and (6) extended by the pulley as a rotor.
+    """Symbolic (xdot, tension) of the exact rotor model: `_accelerations` with the pulley as a rotor.
 
     The pulley (inertia I_p about its shaft e_p, axisymmetric) spins at theta' = L'/r relative to the body, about an
     axis through the body's centre of mass, where the cable also leaves it (the body of
@@ -116,12 +117,13 @@ def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
     is h = I_Q Omega + (I_p L'/r) e_p (I_Q the locked inertia). The motor torque is internal, the cable passes through
     the centre of mass, so only M + M_d turns the body; the rotor turns under tau + tau_d and the cable's r T:
 
-        I_Q Omega' + (I_p / r) L'' e_p = M + M_d - Omega x I_Q Omega - (I_p L' / r) Omega x e_p      (extends (5))
-        (I_p / r) L'' + I_p e_p . Omega' = tau + tau_d + r T                                          (extends (6))
+        I_Q Omega' + (I_p / r) L'' e_p = M + M_d - Omega x I_Q Omega - (I_p L' / r) Omega x e_p
+        (I_p / r) L'' + I_p e_p . Omega' = tau + tau_d + r T
 
-    with T = T_0 - (m_Q m_L / m) L'' from the translational rows (the load and the quadrotor along p), which are (4)
-    and the first row of (6) unchanged (with the load force F_L as in `_accelerations`). Hanging still is an
-    equilibrium at M = 0 (`hover_input` with ``dynamics="exact"``).
+    extending the paper's attitude equation and the pulley row of `_accelerations`, with T = T_0 - (m_Q m_L / m) L''
+    from the translational rows (the load and the quadrotor along p), which are the paper's cable and load rows
+    unchanged (with the load force F_L as in `_accelerations`). Hanging still is an equilibrium at M = 0
+    (`hover_input` with ``dynamics="exact"``).
     """
     p, phi = x[S.P], x[S.PHI]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
@@ -191,7 +193,8 @@ def build_model_tension(params: PhysicalParams, dynamics: str = "paper", *, lock
 
 def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: Iterable[str] = (),
                    locked_pulley: bool = False, dynamics: str = "paper") -> ca.Function:
-    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of equations (1)-(6) (or ``dynamics="exact"``), undisturbed.
+    """CasADi Function ``f(x[20], u[5]) -> xdot[20]`` of the closed-form model (see `_accelerations`), or of
+    ``dynamics="exact"`` (`exact_rotor_accelerations`), undisturbed.
 
     ``omit`` and ``flip`` name entries of `MODEL_TERMS` to drop or negate (ablations); the default is the paper's model.
     ``locked_pulley`` holds L fixed (see `_accelerations`).
@@ -207,7 +210,8 @@ def build_dynamics(params: PhysicalParams, *, omit: Iterable[str] = (), flip: It
 
 
 def build_tension(params: PhysicalParams, locked_pulley: bool = False, dynamics: str = "paper") -> ca.Function:
-    """CasADi Function ``tension(x, u) -> T`` (N): the cable tension implied by (6), T = -m_L p.(v_L' + g e3)."""
+    """CasADi Function ``tension(x, u) -> T`` (N): the cable tension of the model (see `_accelerations`, or
+    `exact_rotor_accelerations` with ``dynamics="exact"``)."""
     x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
     _, tension = _model_expressions(x, u, ca.DM.zeros(S.ND), params, dynamics, locked_pulley)
     return ca.Function("tension", [x, u], [tension], ["x", "u"], ["T"])
@@ -254,18 +258,19 @@ def closed_form_model(params: PhysicalParams) -> ClosedFormModel:
 
 
 def xdot(x: np.ndarray, u: np.ndarray, params: PhysicalParams) -> np.ndarray:
-    """Numpy convenience: the state derivative (20,) of equations (1)-(6)."""
+    """Numpy convenience: the state derivative (20,) of the closed-form model (see `_accelerations`)."""
     return closed_form_model(params).xdot(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
 
 
 def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray | None = None) -> np.ndarray:
-    """Input that makes the load hanging still below a level quadrotor an exact equilibrium of (1)-(6).
+    """Input that makes the load hanging still below a level quadrotor an exact equilibrium of the closed-form model
+    (see `_accelerations`).
 
-    f = (m_Q + m_L) g, tau = -m_L g r and M = tau e_p. The paper's u_des has M = 0, which (5) turns into a pitching
-    acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the rotors. With
-    ``dynamics="exact"`` (`exact_rotor_accelerations`) the reaction is internal and M = 0.
+    f = (m_Q + m_L) g, tau = -m_L g r and M = tau e_p. The paper's u_des has M = 0, which the paper's attitude
+    equation turns into a pitching acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the
+    rotors. With ``dynamics="exact"`` (`exact_rotor_accelerations`) the reaction is internal and M = 0.
 
-    ``d`` (7): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
+    ``d`` (7,): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
     MPC's target): the vertical load force F_z (f = m g - F_z, T = m_L g - F_z, tau = -r T - tau_d) and the body
     moment (M = tau e_p - M_d, or -M_d). A horizontal load force would swing the cable and has no such equilibrium.
     """
@@ -283,7 +288,8 @@ def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray |
 
 
 def paper_hover_input(params: PhysicalParams) -> np.ndarray:
-    """The paper's u_des = [(m_Q + m_L) g, 0, 0, 0, -m_L r g] (not an equilibrium of (5); see `hover_input`)."""
+    """The paper's u_des = [(m_Q + m_L) g, 0, 0, 0, -m_L r g]: not an equilibrium of the paper's attitude equation
+    (see `hover_input`)."""
     u = np.zeros(S.NU)
     u[S.THRUST] = params.m_total * params.g
     u[S.TAU] = -params.m_L * params.g * params.r

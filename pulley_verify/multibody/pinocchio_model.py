@@ -86,8 +86,8 @@ class PinocchioModel:
     pulley_reaction = True
 
     def external_forces(self, q: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> list:
-        """Per-joint external forces (LOCAL frames): thrust, body moment (+ M_d) and, as in (5), the pulley's reaction
-        on the quadrotor; the disturbance's load force F_L on the load."""
+        """Per-joint external forces (LOCAL frames): thrust, body moment (+ M_d) and, as in the paper's attitude
+        equation, the pulley's reaction on the quadrotor; the disturbance's load force F_L on the load."""
         d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
         forces = [pin.Force.Zero() for _ in range(self.model.njoints)]
         reaction = u[S.TAU] * self.params.e_p if self.pulley_reaction else np.zeros(3)

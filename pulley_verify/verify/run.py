@@ -3,7 +3,7 @@
 The run is judged on the plant that flew it (`plant_that_flew`): the step replay runs that plant (with its own
 parameters: the load-mass and pulley-inertia factors of ``[plant]``, and the input latency), and the tension is the
 one of that plant's physics (the exact rotor model for drake-hifi, whose cable force it is to the plant's
-discretization error; the paper's (6) otherwise), with its parameters. The MPC's model mismatch, a replay against
+discretization error; the paper's model otherwise), with its parameters. The MPC's model mismatch, a replay against
 the model (``[model] dynamics`` or ``model=``) with the model's parameters, is reported beside it and judged by
 nothing.
 """
@@ -26,8 +26,8 @@ PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact
 
 
 def plant_that_flew(params: PhysicalParams, scenario: Scenario, dt: float):
-    """The Drake plant that replays a run: the continuous plant of (1)-(6) (closed_form and drake runs) or the hifi
-    plant at the run's plant step, each with the plant's parameters (`pulley_verify.plant.plant_params`)."""
+    """The Drake plant that replays a run: the continuous plant of the paper's model (closed_form and drake runs) or
+    the hifi plant at the run's plant step, each with the plant's parameters (`pulley_verify.plant.plant_params`)."""
     from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
 
     physical = plant_params(params, scenario)
@@ -37,7 +37,7 @@ def plant_that_flew(params: PhysicalParams, scenario: Scenario, dt: float):
 
 
 def model_plant(params: PhysicalParams, dynamics: str, dt: float, step: float):
-    """A plant of the MPC's model with the model's parameters: Drake's continuous plant of (1)-(6) ("paper"), or the
+    """A plant of the MPC's model with the model's parameters: Drake's continuous plant of the paper's model, or the
     exact rotor model by RK4 at ``step`` ("exact", checked against Drake's rotor body by `check-model`)."""
     if dynamics == "paper":
         from pulley_verify.multibody.drake_plant import DrakePlant
@@ -53,7 +53,8 @@ def model_plant(params: PhysicalParams, dynamics: str, dt: float, step: float):
 def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, subsamples: int = SUBSAMPLES,
                defect_tolerance: float = STEP_DEFECT_TOLERANCE, max_distance: float = MAX_DISTANCE,
                progress: bool = False, model: str | None = None) -> dict:
-    """The verification report of a run directory (see README, "verify"); ``passed`` is False when a check fails.
+    """The verification report of a run directory (docs/verification.md, keys in docs/outputs.md); ``passed`` is
+    False when a check fails.
 
     ``model``: the MPC model the mismatch replay uses (default: the run's ``[model] dynamics``).
     Raises `ConfigError` for a directory that is not a readable run.
