@@ -15,9 +15,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from pulley_verify.mpc import Trajectory, run_mpc, summarize
+from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.ocp.solver import SOLVERS
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import Trajectory
 from pulley_verify.scenario import QP_BACKENDS, Scenario
 
 #: The paper's Table 3 (MATMPC, compiled C, qpOASES on a condensed QP, Intel i7-1165G7), ms per MPC step.
@@ -88,8 +89,8 @@ def timed_run(params: PhysicalParams, scenario: Scenario, solver: str, *, progre
     return {
         "solver": solver, "qp_backend": scenario.solver.qp_backend, **step_statistics(traj),
         "build_s": build_s, "codegen": mpc.ocp.build_report(), "compiled": mpc.ocp.compiled,
-        "run_wall_s": run_s, "reached": summary["reached"], "collision_free": summary["collision_free"],
-        "min_clearance_m": summary["min_clearance_m"], "peak_memory_mb": peak_memory_mb(),
+        "run_wall_s": run_s, "reached": summary.reached, "collision_free": summary.collision_free,
+        "min_clearance_m": summary.min_clearance_m, "peak_memory_mb": peak_memory_mb(),
     }
 
 

@@ -59,22 +59,23 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     params = load_params(args.params)
     _, summary = plan_with_reference(scenario, args.out, params, solver=args.solver, progress=not args.quiet,
                                      reference=not args.no_reference)
-    clearance = summary["min_clearance_m"]
-    print(f"{scenario.name}: {summary['status']}; goal {'reached' if summary['reached'] else 'NOT reached'} "
-          f"(final error {summary['final_error_m']:.3f} m); "
+    clearance = summary.min_clearance_m
+    low, high = summary.cable_length_range_m
+    print(f"{scenario.name}: {summary.status}; goal {'reached' if summary.reached else 'NOT reached'} "
+          f"(final error {summary.final_error_m:.3f} m); "
           + ("no obstacle" if clearance is None else
              f"min clearance {clearance * 100:.1f} cm ({'collision-free' if clearance > 0 else 'COLLISION'})")
-          + f"; L in [{summary['cable_length_range_m'][0]:.2f}, {summary['cable_length_range_m'][1]:.2f}] m; "
-          f"solve time mean {summary['solve_time_ms']['mean']:.1f} ms, max {summary['solve_time_ms']['max']:.1f} ms; "
+          + f"; L in [{low:.2f}, {high:.2f}] m; "
+          f"solve time mean {summary.solve_time_ms.mean:.1f} ms, max {summary.solve_time_ms.max:.1f} ms; "
           f"wrote {args.out}")
-    if "divergence_from_closed_form" in summary:
-        d = summary["divergence_from_closed_form"]
-        print(f"plant {scenario.plant.model} vs closed_form: max |x_L difference| {d['max_load_position_m']:.3g} m "
-              f"(t = {d['t_max_load_position_s']:.2f} s), max attitude difference {d['max_attitude_rad']:.3g} rad, "
-              f"max |L difference| {d['max_cable_length_m']:.3g} m")
-    if summary["status"] == "interrupted":
+    d = summary.divergence_from_closed_form
+    if d is not None:
+        print(f"plant {scenario.plant.model} vs closed_form: max |x_L difference| {d.max_load_position_m:.3g} m "
+              f"(t = {d.t_max_load_position_s:.2f} s), max attitude difference {d.max_attitude_rad:.3g} rad, "
+              f"max |L difference| {d.max_cable_length_m:.3g} m")
+    if summary.status == "interrupted":
         return 130
-    ok = summary["reached"] and summary["collision_free"] and summary["status"] == "completed"
+    ok = summary.reached and summary.collision_free and summary.status == "completed"
     return 0 if ok else 1
 
 
@@ -119,15 +120,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
     for plant in plants:
         if plant not in REPORT_PLANTS:
             raise ConfigError(f"must be among {', '.join(REPORT_PLANTS)} (or none)", key="--plants", value=plant)
-    data = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
-                        progress=not args.quiet, plants=plants)
-    failed = [name for name, entry in data["scenarios"].items()
-              if not (entry["summary"]["reached"] and entry["summary"]["collision_free"]
-                      and entry["verify"]["passed"])]
-    print(f"wrote {args.out / 'index.html'}: {len(data['scenarios'])} scenarios"
+    report = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
+                          progress=not args.quiet, plants=plants)
+    failed = [name for name, result in report.scenarios.items() if not result.passed]
+    print(f"wrote {args.out / 'index.html'}: {len(report.scenarios)} scenarios"
           + (f"; not passed: {', '.join(failed)}" if failed else "; all reached, collision-free, verified")
-          + ("; interrupted" if data["interrupted"] else ""))
-    if data["interrupted"]:
+          + ("; interrupted" if report.interrupted else ""))
+    if report.interrupted:
         return 130
     return 1 if failed else 0
 
@@ -165,8 +164,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from pulley_verify.io import write_json
     from pulley_verify.params import load_params
+    from pulley_verify.run_record import verification_path, write_verification
     from pulley_verify.verify import verify_run
 
     if args.subsamples < 4:
@@ -176,21 +175,21 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     params = load_params(args.params) if args.params else None
     report = verify_run(args.directory, params=params, subsamples=args.subsamples, defect_tolerance=args.tolerance,
                         progress=not args.quiet)
-    path = write_json(args.json or args.directory / "verify.json", report)
-    clear, defect = report["min_clearance_m"], report["max_step_defect"]
-    contact = report["first_contact"]
-    print(f"{report['scenario']}: "
+    path = write_verification(args.json or verification_path(args.directory), report)
+    c, replay, tension = report.collisions, report.replay, report.tension
+    clear, defect, contact = c.min_clearance_m, replay.max_step_defect, c.first_contact
+    print(f"{report.scenario}: "
           + ("no obstacle, " if clear is None else f"min clearance {clear * 100:.2f} cm (analytic "
-             f"{report['min_clearance_analytic_m'] * 100:.2f} cm), ")
-          + ("collision-free" if report["collision_free"] else
-             f"COLLISION at t = {contact['t_s']:.3f} s ({contact['body']} / tunnel {contact['tunnel']} "
-             f"{contact['plate']} plate)")
+             f"{c.min_clearance_analytic_m * 100:.2f} cm), ")
+          + ("collision-free" if c.collision_free else
+             f"COLLISION at t = {contact.t_s:.3f} s ({contact.body} / tunnel {contact.tunnel} "
+             f"{contact.plate} plate)")
           + "; " + ("step replay skipped" if defect is None else f"max step defect {defect:.1e} (tolerance "
-                    f"{report['step_defect_tolerance']:g}{'' if report['step_consistent'] else ', INCONSISTENT'})")
-          + f"; min tension {report['min_tension_N']:.2f} N"
-          + ("" if report["taut"] else f", SLACK for {report['slack_duration_s']:.3f} s")
-          + f"; {'PASS' if report['passed'] else 'FAIL'} in {report['timing_s']['total']:.1f} s; wrote {path}")
-    return 0 if report["passed"] else 1
+                    f"{replay.step_defect_tolerance:g}{'' if replay.step_consistent else ', INCONSISTENT'})")
+          + f"; min tension {tension.min_tension_N:.2f} N"
+          + ("" if tension.taut else f", SLACK for {tension.slack_duration_s:.3f} s")
+          + f"; {'PASS' if report.passed else 'FAIL'} in {report.timing_s.total:.1f} s; wrote {path}")
+    return 0 if report.passed else 1
 
 
 def build_parser() -> argparse.ArgumentParser:

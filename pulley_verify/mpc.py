@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -13,51 +12,12 @@ from pulley_verify import state as S
 from pulley_verify.errors import ConfigError
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.interrupt import DeferredInterrupt
-from pulley_verify.io import read_npz, write_json, write_npz, write_text
 from pulley_verify.ocp.solver import SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, make_plant
+from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
 from pulley_verify.scenario import Scenario
 from pulley_verify.sensor import Sensor
-
-
-@dataclass
-class Trajectory:
-    """A closed-loop run. ``u[k]`` is held on ``[t[k], t[k+1])``; fine plant samples in ``t_fine``, ``x_fine``."""
-
-    t: np.ndarray  #: (T,) s
-    x: np.ndarray  #: (T, 20)
-    u: np.ndarray  #: (T - 1, 5)
-    t_fine: np.ndarray  #: (F,) s, the plant's integration grid
-    x_fine: np.ndarray  #: (F, 20)
-    solve_time: np.ndarray  #: (T - 1,) s per MPC step
-    linearize_time: np.ndarray
-    assemble_time: np.ndarray
-    qp_time: np.ndarray
-    qp_iterations: np.ndarray  #: (T - 1,) Clarabel iterations per step (summed over SQP iterations)
-    sqp_iterations: np.ndarray
-    qp_solved: np.ndarray  #: (T - 1,) bool
-    fault: np.ndarray  #: (T - 1,) bool: the step fell back on the shifted previous solution
-    predicted_x: np.ndarray  #: (T - 1, N + 1, 20) the horizon planned at each step
-    status: str = "completed"
-    fault_messages: list[str] = field(default_factory=list)
-    #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
-    qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-
-    def save(self, path: str | Path) -> Path:
-        arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                  if isinstance(getattr(self, f.name), np.ndarray)}
-        arrays["status"] = np.array(self.status)
-        arrays["fault_messages"] = np.array(self.fault_messages if self.fault_messages else [""])
-        return write_npz(path, **arrays)
-
-    @classmethod
-    def load(cls, path: str | Path) -> Trajectory:
-        data = read_npz(path)
-        names = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {k: v for k, v in data.items() if k in names and k not in ("status", "fault_messages")}
-        messages = [str(m) for m in data.get("fault_messages", np.array([""])) if str(m)]
-        return cls(**kwargs, status=str(data.get("status", "completed")), fault_messages=messages)
 
 
 def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
@@ -102,7 +62,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
             t = k * h.dt
             u, stats = mpc.step(sensor(x), t)
             stats_list.append(stats)
-            sol = getattr(mpc, "solution", None)
+            sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
             if stats.fault:
                 consecutive += 1
@@ -137,11 +97,12 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         qp_fallbacks=col("qp_fallbacks").astype(int),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
-        predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)
+        predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages))
 
 
-def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
-    """The run's summary: goal reached, final error, clearances, ranges, solve times, faults."""
+def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> RunSummary:
+    """The run's summary: goal reached, final error, clearances, ranges, solve times, faults (no plant, parameters
+    or solver: `plan` adds them)."""
     goal = scenario.goal_load_position
     final_error = float(np.linalg.norm(traj.x[-1, S.X_L] - goal))
     clear = clearances(traj.x_fine, list(scenario.tunnels), params, traj.t_fine)
@@ -152,28 +113,28 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> d
     u = traj.u
     tilt = S.tilt_angle(traj.x_fine)
     solve_ms = traj.solve_time * 1e3
-    return {
-        "scenario": scenario.name,
-        "status": traj.status,
-        "reached": reached,
-        "final_error_m": final_error,
-        "collision_free": bool(min_clearance is None or min_clearance > 0.0),
-        "min_clearance_m": min_clearance,
-        "min_clearance_per_body_m": per_body,
-        "cable_length_range_m": [float(traj.x_fine[:, S.L].min()), float(traj.x_fine[:, S.L].max())],
-        "max_tilt_rad": float(tilt.max()),
-        "input_ranges": {name: [float(u[:, i].min()), float(u[:, i].max())] if len(u) else [None, None]
-                         for i, name in enumerate(("f", "M_x", "M_y", "M_z", "tau"))},
-        "inputs_within_bounds": _inputs_within_bounds(u, scenario),
-        "solve_time_ms": {"mean": float(solve_ms.mean()) if len(solve_ms) else None,
-                          "median": float(np.median(solve_ms)) if len(solve_ms) else None,
-                          "max": float(solve_ms.max()) if len(solve_ms) else None},
-        "faults": int(traj.fault.sum()),
-        "qp_fallbacks": int(traj.qp_fallbacks.sum()),
-        "fault_messages": traj.fault_messages[:20],
-        "steps": len(u),
-        "horizon": {"N": scenario.horizon.N, "dt": scenario.horizon.dt},
-    }
+    return RunSummary(
+        scenario=scenario.name,
+        status=traj.status,
+        reached=reached,
+        final_error_m=final_error,
+        collision_free=bool(min_clearance is None or min_clearance > 0.0),
+        min_clearance_m=min_clearance,
+        min_clearance_per_body_m=per_body,
+        cable_length_range_m=(float(traj.x_fine[:, S.L].min()), float(traj.x_fine[:, S.L].max())),
+        max_tilt_rad=float(tilt.max()),
+        input_ranges={name: (float(u[:, i].min()), float(u[:, i].max())) if len(u) else (None, None)
+                      for i, name in enumerate(("f", "M_x", "M_y", "M_z", "tau"))},
+        inputs_within_bounds=_inputs_within_bounds(u, scenario),
+        solve_time_ms=SolveTimes(mean=float(solve_ms.mean()) if len(solve_ms) else None,
+                                 median=float(np.median(solve_ms)) if len(solve_ms) else None,
+                                 max=float(solve_ms.max()) if len(solve_ms) else None),
+        faults=int(traj.fault.sum()),
+        qp_fallbacks=int(traj.qp_fallbacks.sum()),
+        fault_messages=tuple(traj.fault_messages[:20]),
+        steps=len(u),
+        horizon=HorizonSummary(N=scenario.horizon.N, dt=scenario.horizon.dt),
+    )
 
 
 def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) -> bool:
@@ -186,25 +147,17 @@ def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) 
 
 
 def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalParams | None = None, *,
-         solver: str = "rti", progress: bool = False, plant=None) -> tuple[Trajectory, dict]:
-    """Closed-loop run of ``scenario``; with ``out`` writes trajectory.npz, summary.json and scenario.toml there.
+         solver: str = "rti", progress: bool = False, plant=None) -> tuple[Trajectory, RunSummary]:
+    """Closed-loop run of ``scenario``; with ``out`` writes the run directory there
+    (`pulley_verify.run_record.write_run`).
 
     The plant defaults to the one ``scenario.plant`` names (`pulley_verify.plant.make_plant`)."""
     params = params or load_params()
     plant = plant or make_plant(params, scenario)
     traj = run_mpc(params, scenario, solver=solver, progress=progress, plant=plant)
-    summary = {**summarize(traj, params, scenario), "plant": describe_plant(plant)}
+    summary = dataclasses.replace(summarize(traj, params, scenario), plant=describe_plant(plant), params=params,
+                                  solver=solver)
     if out is not None:
-        out = Path(out)
         with DeferredInterrupt():  # a Ctrl-C while writing lets the writes finish
-            _write_run(out, scenario, traj, summary, params, solver)
+            write_run(out, scenario, traj, summary)
     return traj, summary
-
-
-def _write_run(out: Path, scenario: Scenario, traj: Trajectory, summary: dict, params: PhysicalParams,
-               solver: str) -> None:
-    """The run directory: scenario.toml, trajectory.npz, then summary.json (each written atomically)."""
-    write_text(out / "scenario.toml", scenario.to_toml())
-    traj.save(out / "trajectory.npz")
-    write_json(out / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
-

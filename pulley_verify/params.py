@@ -10,7 +10,7 @@ import numpy as np
 
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
-from pulley_verify.resources import data_dir
+from pulley_verify.resources import data_dir, portable_path
 
 DEFAULT_PARAMS_FILE = "default.toml"
 
@@ -100,7 +100,7 @@ class PhysicalParams:
         return {
             "m_Q": self.m_Q, "m_L": self.m_L, "I_Q": self.I_Q.tolist(), "I_p": self.I_p, "r": self.r,
             "e_p": self.e_p.tolist(), "g": self.g, "geometry": dataclasses.asdict(self.geometry),
-            "source": self.source,
+            "source": portable_path(self.source),
         }
 
 

@@ -17,3 +17,16 @@ def data_dir(name: str) -> Path:
         if candidate.is_dir():
             return candidate
     raise FileNotFoundError(f"data folder {name!r} not found beside {_PACKAGE_DIR}")
+
+
+def portable_path(path: str | Path) -> str:
+    """``path`` as a committed result should record it: a packaged data file as its data name
+    (``ocp/fig4a.toml``), a file of the checkout relative to the repository, anything else as given."""
+    text = str(path)
+    if text.startswith("<"):  # "<python>", "<data>": not a file
+        return text
+    resolved = Path(path).resolve()
+    for root in (_PACKAGE_DIR / "_data", _PACKAGE_DIR.parent):
+        if resolved.is_relative_to(root) and root.is_dir():
+            return resolved.relative_to(root).as_posix()
+    return text

@@ -104,7 +104,10 @@ class Bounds:
 
 
 #: Plant models a scenario can name in ``[plant] model`` (see `pulley_verify.plant.make_plant`).
-PLANT_MODELS = ("closed_form", "drake", "drake-hifi")
+#: The plant of the model itself: (1)-(6) integrated by RK4 (`pulley_verify.plant.ClosedFormPlant`).
+CLOSED_FORM = "closed_form"
+#: Plant models a scenario may fly (built by `pulley_verify.plant.PLANTS`).
+PLANT_MODELS = (CLOSED_FORM, "drake", "drake-hifi")
 
 
 @dataclass(frozen=True)

@@ -32,13 +32,13 @@ CASES = [*paper_scenarios(), TESTS / "offset_tunnel.toml", TESTS / "two_tunnels.
 def test_scenario_is_passed_with_the_default_weights(params, path):
     scenario = load_scenario(path)
     traj, summary = plan(scenario, None, params)
-    assert summary["status"] == "completed" and summary["faults"] == 0
-    assert summary["reached"], summary["final_error_m"]
+    assert summary.status == "completed" and summary.faults == 0
+    assert summary.reached, summary.final_error_m
     if scenario.tunnels:
-        assert summary["min_clearance_m"] > CLEARANCE_MARGIN, summary["min_clearance_per_body_m"]
+        assert summary.min_clearance_m > CLEARANCE_MARGIN, summary.min_clearance_per_body_m
         if path.parent == data_dir("ocp"):  # the paper's centred tunnels: through, not around, so the pulley works
-            assert summary["cable_length_range_m"][0] < scenario.tunnels[0].gap
-    assert summary["inputs_within_bounds"]
+            assert summary.cable_length_range_m[0] < scenario.tunnels[0].gap
+    assert summary.inputs_within_bounds
     low, high = scenario.bounds.cable_length
     assert low - 1e-3 <= traj.x_fine[:, S.L].min() and traj.x_fine[:, S.L].max() <= high + 1e-3
     # the cable stays taut (the model's assumption) at every fine sample, with margin
@@ -54,7 +54,7 @@ def test_locked_pulley_cannot_pass_the_lowest_tunnel(params):
                                                                lock_pulley=True))
     traj, summary = plan(locked, None, params)
     assert np.ptp(traj.x_fine[:, S.L]) < 1e-9  # the cable length never changed
-    assert not (summary["reached"] and summary["collision_free"])
+    assert not (summary.reached and summary.collision_free)
 
 
 @pytest.mark.slow

@@ -104,13 +104,13 @@ def test_make_plant_honours_the_scenario_and_the_mismatch_factors(params, short_
 @pytest.mark.slow
 def test_closed_loops_on_drake_plants_are_measured_against_the_closed_form_run(params, short_scenario):
     _, drake = plan_with_reference(short_scenario.with_plant("drake"), None, params)
-    gap = drake["divergence_from_closed_form"]
-    assert gap["samples"] == 21 and gap["max_state_inf"] < 1e-8  # same model, same MPC: integration error only
-    assert drake["plant"]["name"] == "drake"
+    gap = drake.divergence_from_closed_form
+    assert gap.samples == 21 and gap.max_state_inf < 1e-8  # same model, same MPC: integration error only
+    assert drake.plant["name"] == "drake"
     _, hifi = plan_with_reference(short_scenario.with_plant("drake-hifi"), None, params)
-    gap = hifi["divergence_from_closed_form"]
+    gap = hifi.divergence_from_closed_form
     # the uncancelled pitch moment m_L g r shows within the first second
-    assert gap["max_attitude_rad"] > 1e-2 and np.isfinite(gap["max_state_inf"])
+    assert gap.max_attitude_rad > 1e-2 and np.isfinite(gap.max_state_inf)
 
 
 @pytest.mark.slow
@@ -135,7 +135,7 @@ def test_plan_cli_on_the_drake_plant_writes_the_divergence(tmp_path, short_scena
 def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_scenario, tmp_path):
     from pulley_verify.mpc import run_mpc
     from pulley_verify.multibody.mpc_system import fly_diagram
-    from pulley_verify.verify import load_run, save_run
+    from pulley_verify.run_record import load_run, save_run
 
     recorded, stats = fly_diagram(params, short_scenario)
     interface = run_mpc(params, short_scenario, plant=DrakePlant(params, DT, STEP))

@@ -19,10 +19,11 @@ from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.cli import main
 from pulley_verify.errors import ConfigError
-from pulley_verify.mpc import Trajectory, run_mpc, summarize
+from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.ocp.solver import RtiSolver
 from pulley_verify.params import default_params_path
 from pulley_verify.resources import data_dir
+from pulley_verify.run_record import Trajectory
 from pulley_verify.scenario import load_scenario
 
 TESTS = Path(__file__).resolve().parent / "scenarios"
@@ -178,7 +179,7 @@ def test_a_non_finite_linearization_is_a_fault_and_the_flight_goes_on(params, sh
     assert traj.status == "completed" and traj.fault.tolist()[4:6] == [True, True] and traj.fault.sum() == 2
     assert all("linearization is not finite (A)" in m for m in traj.fault_messages)
     summary = summarize(traj, params, short_fig4a)
-    assert summary["faults"] == 2 and np.all(np.isfinite(traj.x))
+    assert summary.faults == 2 and np.all(np.isfinite(traj.x))
 
 
 @pytest.mark.parametrize("backend", ["clarabel", "hpipm"])
@@ -235,7 +236,7 @@ def test_a_moving_tunnel_is_passed_by_the_same_built_solver(params):
     functions = (solver.ocp.dynamics_linearization, solver.ocp.stage_linearization)
     traj = run_mpc(params, scenario, solver_object=solver)
     summary = summarize(traj, params, scenario)
-    assert summary["reached"] and summary["collision_free"] and summary["min_clearance_m"] > 0.005
+    assert summary.reached and summary.collision_free and summary.min_clearance_m > 0.005
     assert (solver.ocp.dynamics_linearization, solver.ocp.stage_linearization) == functions  # nothing rebuilt
     # the tunnel the solver saw moved: node parameters at the start and the end differ by velocity * duration
     tunnel0, tunnel1 = solver.ocp.node_parameters(0.0), solver.ocp.node_parameters(scenario.duration)
@@ -274,4 +275,4 @@ def test_fig4a_is_passed_with_measurement_noise(params):
                         length_noise=0.002, length_rate_noise=0.005, delay_steps=0, seed=1)
     scenario = base.replace(measurement=noise)
     summary = summarize(run_mpc(params, scenario), params, scenario)
-    assert summary["reached"] and summary["collision_free"] and summary["min_clearance_m"] > 0.005
+    assert summary.reached and summary.collision_free and summary.min_clearance_m > 0.005

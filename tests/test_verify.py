@@ -18,8 +18,9 @@ from pulley_verify.io import read_npz, write_npz
 from pulley_verify.mpc import plan
 from pulley_verify.plant import ClosedFormPlant
 from pulley_verify.resources import data_dir
+from pulley_verify.run_record import Trajectory, save_run
 from pulley_verify.scenario import load_scenario
-from pulley_verify.verify import Recorded, save_run, verify_run
+from pulley_verify.verify import verify_run
 from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE
 
 #: Step defect of a run flown on the closed-form plant (RK4, 1 ms): measured about 1e-10 on every paper scenario.
@@ -124,7 +125,7 @@ def constructed_run(tmp_path, params, inputs):
     t = dt * np.arange(len(xs))
     t_fine = np.concatenate([[0.0], *[k * dt + plant.step * np.arange(1, plant.substeps + 1)
                                       for k in range(len(inputs))]])
-    recorded = Recorded(t=t, x=np.array(xs), u=np.array(inputs), t_fine=t_fine, x_fine=np.concatenate(fine))
+    recorded = Trajectory(t=t, x=np.array(xs), u=np.array(inputs), t_fine=t_fine, x_fine=np.concatenate(fine))
     return save_run(tmp_path / "run", recorded, scenario, params)
 
 
@@ -137,9 +138,9 @@ def test_pushing_cable_is_reported_slack(params, tmp_path):
     tension = build_tension(params)
     assert float(tension(S.hanging_state([0, 0, 1], 1.0), push)) < 0.0  # the case is what it claims
     report = verify_run(run)
-    assert not report["taut"] and report["failures"] == ["slack cable"]
-    assert report["min_tension_N"] < 0.0 and report["step_consistent"] and report["collision_free"]
-    (start, end), = report["slack_intervals_s"]
+    assert not report.tension.taut and report.failures == ("slack cable",)
+    assert report.tension.min_tension_N < 0.0 and report.replay.step_consistent and report.collisions.collision_free
+    (start, end), = report.tension.slack_intervals_s
     assert start == pytest.approx(0.24, abs=1e-9) and end == pytest.approx(0.36, abs=1e-9)
     result = run_cli("verify", str(run), "--quiet")
     assert result.returncode == 1 and "SLACK" in result.stdout
@@ -147,8 +148,8 @@ def test_pushing_cable_is_reported_slack(params, tmp_path):
 
 def test_hover_is_taut_and_consistent(params, tmp_path):
     report = verify_run(constructed_run(tmp_path, params, [hover_input(params)] * 5))
-    assert report["passed"] and report["min_tension_N"] == pytest.approx(params.m_L * params.g, rel=1e-9)
-    assert report["max_step_defect"] < 1e-12 and report["min_clearance_m"] is None
+    assert report.passed and report.tension.min_tension_N == pytest.approx(params.m_L * params.g, rel=1e-9)
+    assert report.replay.max_step_defect < 1e-12 and report.collisions.min_clearance_m is None
 
 
 def test_bad_input_exits_2_with_one_line(fig4a_run, tmp_path):

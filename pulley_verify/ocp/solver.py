@@ -58,7 +58,9 @@ class GaussNewtonSqp:
         sv = scenario.solver
         self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
                                 fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
-        self.iterate: Iterate | None = None
+        self.iterate: Iterate | None = None  #: the shifted iterate the next step starts from
+        self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
+        self.last_qp_data = None  #: the QP of the last SQP iteration (its gradient prices the line search)
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""

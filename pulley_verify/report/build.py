@@ -7,7 +7,7 @@ Layout of ``out`` (default ``reports/``):
     fig4_overview.png, fig5_overview.png
     <scenario>.png             the run in the style of the paper's Fig. 4 / 5
     <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
-    runs/<scenario>/           the `plan` run directory (trajectory.npz, summary.json, scenario.toml, verify.json)
+    runs/<scenario>/           the `plan` run directory (`pulley_verify.run_record`), with its verify report
 
 Each scenario's files are written atomically as it completes; a Ctrl-C stops after the current scenario and still
 writes index.html and report.json for what is done. Runs are deterministic (no randomness but the seeded
@@ -16,7 +16,9 @@ model-consistency states).
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from pydrake.geometry import Meshcat
@@ -31,47 +33,117 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.report import html as H
 from pulley_verify.report.figures import overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
-from pulley_verify.scenario import PLANT_MODELS, load_scenario, paper_scenarios
+from pulley_verify.resources import portable_path
+from pulley_verify.run_record import (
+    SUMMARY_FILE,
+    Divergence,
+    RunSummary,
+    VerificationReport,
+    verification_path,
+    write_verification,
+)
+from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, load_scenario, paper_scenarios
 from pulley_verify.verify import verify_run
+from pulley_verify.verify.collisions import SUBSAMPLES
+from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE
 from pulley_verify.verify.divergence import divergence
 
 #: Drake plants each scenario is also flown on (`plan --plant`), compared with the closed-form plant's run.
-REPORT_PLANTS = tuple(model for model in PLANT_MODELS if model != "closed_form")
+REPORT_PLANTS = tuple(model for model in PLANT_MODELS if model != CLOSED_FORM)
 
 
-def verify_and_compare(scenario, run_dir: Path, traj, params: PhysicalParams, plants: tuple[str, ...]) -> dict:
-    """`verify` of the run in ``run_dir`` (written there), and the same scenario flown on each Drake plant:
-    divergence from the closed-form run, outcome, and its own collisions judged by Drake geometry."""
-    verification = verify_run(run_dir, params=params)
-    write_json(run_dir / "verify.json", verification)
-    result = {"verify": _verify_digest(verification), "plants": {}}
+def verify_digest(report: VerificationReport) -> dict:
+    """The verification figures report.json keeps per run."""
+    c, replay, tension = report.collisions, report.replay, report.tension
+    return {"passed": report.passed, "failures": list(report.failures), "collision_free": c.collision_free,
+            "min_clearance_m": c.min_clearance_m, "min_clearance_analytic_m": c.min_clearance_analytic_m,
+            "max_step_defect": replay.max_step_defect, "step_defect_tolerance": replay.step_defect_tolerance,
+            "step_consistent": replay.step_consistent, "min_tension_N": tension.min_tension_N, "taut": tension.taut,
+            "slack_duration_s": tension.slack_duration_s}
+
+
+@dataclass(frozen=True)
+class PlantComparison:
+    """A scenario flown on a Drake plant: its outcome, verification and divergence from the closed-form run."""
+
+    divergence: Divergence
+    summary: RunSummary
+    verification: VerificationReport
+    run_dir: str  #: relative to the report folder
+
+    def to_json(self) -> dict:
+        return {"divergence_from_closed_form": self.divergence.to_json(), "reached": self.summary.reached,
+                "final_error_m": self.summary.final_error_m, "verify": verify_digest(self.verification),
+                "run_dir": self.run_dir}
+
+
+@dataclass(frozen=True)
+class ScenarioResult:
+    """One scenario of the report: its closed-form run, verification, files, and its flights on other plants."""
+
+    summary: RunSummary
+    verification: VerificationReport
+    plants: dict[str, PlantComparison]
+    figure: str  #: file names relative to the report folder
+    replay: str
+    run_dir: str
+    source: str  #: the scenario file, relative to the repository (or a packaged data name)
+
+    def to_json(self) -> dict:
+        summary = dataclasses.replace(self.summary, params=None, solver=None)  # report.json has them once
+        return {"summary": summary.to_json(), "figure": self.figure, "replay": self.replay, "run_dir": self.run_dir,
+                "source": self.source, "verify": verify_digest(self.verification),
+                "plants": {model: plant.to_json() for model, plant in self.plants.items()}}
+
+    @property
+    def passed(self) -> bool:
+        """Reached, collision-free, and verified."""
+        return self.summary.reached and self.summary.collision_free and self.verification.passed
+
+
+def verify_and_write(run_dir: Path, params: PhysicalParams) -> VerificationReport:
+    """`verify` of the run in ``run_dir``, its report written there as `pulley-verify verify` writes it."""
+    report = verify_run(run_dir, params=params)
+    write_verification(verification_path(run_dir), report)
+    return report
+
+
+def compare_plants(scenario, run_dir: Path, traj, params: PhysicalParams,
+                   plants: tuple[str, ...]) -> dict[str, PlantComparison]:
+    """The scenario flown on each Drake plant (run directories beside ``run_dir``): divergence from the closed-form
+    run ``traj``, outcome, and its own collisions judged by Drake geometry."""
+    result = {}
     for model in plants:
         plant_dir = run_dir.parent / f"{run_dir.name}_{model}"
         plant_traj, plant_summary = plan(scenario.with_plant(model), plant_dir, params)
-        plant_verification = verify_run(plant_dir, params=params)
-        write_json(plant_dir / "verify.json", plant_verification)
-        result["plants"][model] = {
-            "divergence_from_closed_form": divergence(plant_traj.t, plant_traj.x, traj.t, traj.x),
-            "reached": plant_summary["reached"], "final_error_m": plant_summary["final_error_m"],
-            "verify": _verify_digest(plant_verification), "run_dir": f"runs/{plant_dir.name}"}
+        result[model] = PlantComparison(divergence=divergence(plant_traj.t, plant_traj.x, traj.t, traj.x),
+                                        summary=plant_summary, verification=verify_and_write(plant_dir, params),
+                                        run_dir=f"runs/{plant_dir.name}")
     return result
 
 
-def _verify_digest(report: dict) -> dict:
-    keys = ("passed", "failures", "collision_free", "min_clearance_m", "min_clearance_analytic_m", "max_step_defect",
-            "step_defect_tolerance", "step_consistent", "min_tension_N", "taut", "slack_duration_s")
-    return {key: report.get(key) for key in keys}
+@dataclass
+class Report:
+    """What `build_report` made: the typed scenario results and report.json's data."""
+
+    scenarios: dict[str, ScenarioResult]
+    data: dict  #: report.json
+
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.data["interrupted"])
 
 
 def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Path] | None = None,
                  bench_scenario: Path | None = None, consistency_states: int = 300, progress: bool = True,
-                 plants: tuple[str, ...] = REPORT_PLANTS) -> dict:
-    """Build the report in ``out``; returns what report.json holds."""
+                 plants: tuple[str, ...] = REPORT_PLANTS) -> Report:
+    """Build the report in ``out``; returns the scenario results and what report.json holds."""
     out = Path(out)
     scenario_paths = list(scenarios) if scenarios is not None else paper_scenarios()
     started = time.time()
     data: dict = {"scenarios": {}, "machine": machine(), "versions": versions(), "params": params.to_dict(),
                   "interrupted": False}
+    results: dict[str, ScenarioResult] = {}
     with DeferredInterrupt() as interrupt:
         steps = tqdm(total=len(scenario_paths) + 2, desc="report", unit="part", disable=not progress)
         consistency = check_model(params, n=consistency_states, seed=0)
@@ -94,10 +166,11 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
             write_replay(out / f"{scenario.name}_replay.html", traj.t_fine, traj.x_fine, scenario, params,
                          meshcat=meshcat)
             runs[scenario.name] = (traj, scenario)
-            data["scenarios"][scenario.name] = {"summary": summary, "figure": f"{scenario.name}.png",
-                                                "replay": f"{scenario.name}_replay.html",
-                                                "run_dir": f"runs/{scenario.name}", "source": str(path),
-                                                **verify_and_compare(scenario, run_dir, traj, params, plants)}
+            results[scenario.name] = ScenarioResult(
+                summary=summary, verification=verify_and_write(run_dir, params),
+                plants=compare_plants(scenario, run_dir, traj, params, plants), figure=f"{scenario.name}.png",
+                replay=f"{scenario.name}_replay.html", run_dir=f"runs/{scenario.name}", source=portable_path(path))
+            data["scenarios"][scenario.name] = results[scenario.name].to_json()
             steps.update(1)
         for prefix, title in (("fig4", "Fig. 4: tunnels of decreasing height"),
                               ("fig5", "Fig. 5: tunnels of increasing length")):
@@ -113,8 +186,8 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
         data["sweeps"] = _sweeps(out)
         data["elapsed_s"] = time.time() - started
         write_json(out / "report.json", data)
-        write_text(out / "index.html", render_index(data))
-    return data
+        write_text(out / "index.html", render_index(data, results))
+    return Report(scenarios=results, data=data)
 
 
 def _sweeps(out: Path) -> list[dict]:
@@ -139,111 +212,130 @@ def _cm(value) -> str:
     return "&ndash;" if value is None else f"{value * 100:.1f}"
 
 
-def render_index(data: dict) -> str:
-    """index.html from report.json's data."""
+def _intro(data: dict) -> str:
     m, v = data["machine"], data["versions"]
-    intro = (f"<p>Oh, Byun and Lee, <i>Real-Time Trajectory Generation of a Quadrotor UAV with Load Suspended "
-             f"from a Pulley</i>, regenerated by <code>pulley-verify report</code>. Machine: {H.esc(m['cpu'])}, "
-             f"{m['cores']} cores, {H.esc(m['platform'])}, Python {H.esc(m['python'])}; CasADi {v['casadi']}, "
-             f"Clarabel {v['clarabel']}, Drake {v['drake']}. Built in {data.get('elapsed_s', 0):.0f} s"
-             + ("; <b>interrupted</b>: only the scenarios below were run" if data.get("interrupted") else "")
-             + ".</p>")
-    sections = []
+    return (f"<p>Oh, Byun and Lee, <i>Real-Time Trajectory Generation of a Quadrotor UAV with Load Suspended "
+            f"from a Pulley</i>, regenerated by <code>pulley-verify report</code>. Machine: {H.esc(m['cpu'])}, "
+            f"{m['cores']} cores, {H.esc(m['platform'])}, Python {H.esc(m['python'])}; CasADi {v['casadi']}, "
+            f"Clarabel {v['clarabel']}, Drake {v['drake']}. Built in {data.get('elapsed_s', 0):.0f} s"
+            + ("; <b>interrupted</b>: only the scenarios below were run" if data.get("interrupted") else "")
+            + ".</p>")
+
+
+def _results_section(results: dict[str, ScenarioResult]) -> tuple[str, str]:
     rows = []
-    for name, entry in data["scenarios"].items():
-        s = entry["summary"]
-        per_body = s["min_clearance_per_body_m"]
-        rows.append([H.Raw(f'<a href="{H.esc(entry["replay"])}">{H.esc(name)}</a>'), H.verdict(s["reached"]),
-                     f"{s['final_error_m']:.3f}", H.verdict(s["collision_free"]), H.Raw(_cm(s["min_clearance_m"])),
+    for name, entry in results.items():
+        s = entry.summary
+        per_body = s.min_clearance_per_body_m
+        f_range, tau_range, times = s.input_ranges["f"], s.input_ranges["tau"], s.solve_time_ms
+        rows.append([H.Raw(f'<a href="{H.esc(entry.replay)}">{H.esc(name)}</a>'), H.verdict(s.reached),
+                     f"{s.final_error_m:.3f}", H.verdict(s.collision_free), H.Raw(_cm(s.min_clearance_m)),
                      H.Raw(_cm(per_body.get("load"))), H.Raw(_cm(per_body.get("cable"))),
                      H.Raw(_cm(per_body.get("quadrotor"))),
-                     f"{s['cable_length_range_m'][0]:.2f}-{s['cable_length_range_m'][1]:.2f}",
-                     f"{s['max_tilt_rad'] * 57.29578:.1f}",
-                     f"{s['input_ranges']['f'][0]:.1f}-{s['input_ranges']['f'][1]:.1f}",
-                     f"{s['input_ranges']['tau'][0]:.2f}-{s['input_ranges']['tau'][1]:.2f}",
-                     f"{s['solve_time_ms']['mean']:.1f} / {s['solve_time_ms']['max']:.1f}", s["faults"]])
-    sections.append(("Scenario results", H.table(
+                     f"{s.cable_length_range_m[0]:.2f}-{s.cable_length_range_m[1]:.2f}",
+                     f"{s.max_tilt_rad * 57.29578:.1f}", f"{f_range[0]:.1f}-{f_range[1]:.1f}",
+                     f"{tau_range[0]:.2f}-{tau_range[1]:.2f}", f"{times.mean:.1f} / {times.max:.1f}", s.faults])
+    return ("Scenario results", H.table(
         ["scenario (replay)", "reached", "final error (m)", "collision-free", "min clearance (cm)", "load (cm)",
          "cable (cm)", "quadrotor (cm)", "L range (m)", "max tilt (deg)", "f range (N)", "tau range (N m)",
          "solve mean / max (ms)", "faults"], rows)
         + "<p class='small'>Clearances from exact geometry at every 1 ms plant sample (closed-form plant). "
-          "Each scenario name links to its 3-D replay.</p>"))
+          "Each scenario name links to its 3-D replay.</p>")
+
+
+def _verification_section(results: dict[str, ScenarioResult]) -> tuple[str, str]:
     rows = []
-    plant_names = sorted({model for entry in data["scenarios"].values() for model in entry.get("plants", {})})
-    for name, entry in data["scenarios"].items():
-        v = entry["verify"]
-        row = [name, H.verdict(v["passed"], "pass", "FAIL"), H.verdict(v["collision_free"]),
-               H.Raw(_cm(v["min_clearance_m"])), "–" if v["max_step_defect"] is None else f"{v['max_step_defect']:.1e}",
-               f"{v['min_tension_N']:.2f}"]
+    plant_names = sorted({model for entry in results.values() for model in entry.plants})
+    for name, entry in results.items():
+        v = entry.verification
+        defect = v.replay.max_step_defect
+        row = [name, H.verdict(v.passed, "pass", "FAIL"), H.verdict(v.collisions.collision_free),
+               H.Raw(_cm(v.collisions.min_clearance_m)), "–" if defect is None else f"{defect:.1e}",
+               f"{v.tension.min_tension_N:.2f}"]
         for model in plant_names:
-            plant = entry["plants"].get(model)
+            plant = entry.plants.get(model)
             if plant is None:
                 row += ["", "", ""]
                 continue
-            row += [f"{plant['divergence_from_closed_form']['max_load_position_m']:.2g}",
-                    H.Raw(f"{H.verdict(plant['reached'])} ({plant['final_error_m']:.2f})"),
-                    H.Raw(f"{H.verdict(plant['verify']['collision_free'])} "
-                          f"({_cm(plant['verify']['min_clearance_m'])})")]
+            collisions = plant.verification.collisions
+            row += [f"{plant.divergence.max_load_position_m:.2g}",
+                    H.Raw(f"{H.verdict(plant.summary.reached)} ({plant.summary.final_error_m:.2f})"),
+                    H.Raw(f"{H.verdict(collisions.collision_free)} ({_cm(collisions.min_clearance_m)})")]
         rows.append(row)
     headers = ["scenario", "verify", "collision-free (Drake)", "min clearance (cm)", "max step defect",
                "min tension (N)"]
     for model in plant_names:
         headers += [f"{model}: max |x_L diff| (m)", f"{model}: reached (final error m)",
                     f"{model}: collision-free (cm)"]
-    sections.append(("Verification in Drake", H.table(headers, rows)
-                     + "<p class='small'>verify: Drake SceneGraph distances at every recorded state and 5 samples "
-                       "between, each step replayed on Drake's plant (tolerance 1e-6), tension at every 1 ms "
-                       "sample. drake: the closed loop on Drake's continuous plant of the same model; drake-hifi: "
-                       "on a discrete plant with the pulley a rotating body (coupler constraint), where the MPC's "
-                       "M = tau e_p of equation (5) is a real mismatch (no integral action).</p>"))
-    if "bench" in data:
-        b = data["bench"]
-        rti, sqp = b["rti"], b.get("full_sqp")
-        def outcome(run: dict) -> str:
-            return ("reached" if run["reached"] else "goal NOT reached") + (
-                ", collision-free" if run["collision_free"] else ", COLLISION")
+    return ("Verification in Drake", H.table(headers, rows)
+            + f"<p class='small'>verify: Drake SceneGraph distances at every recorded state and {SUBSAMPLES} samples "
+              f"between, each step replayed on Drake's plant (tolerance {STEP_DEFECT_TOLERANCE:g}), tension at "
+              "every 1 ms sample. drake: the closed loop on Drake's continuous plant of the same model; drake-hifi: "
+              "on a discrete plant with the pulley a rotating body (coupler constraint), where the MPC's "
+              "M = tau e_p of equation (5) is a real mismatch (no integral action).</p>")
 
-        rows = [["RTI (" + b["default_qp_backend"] + ")", PAPER_TABLE_3["rti"]["mean_ms"],
-                 PAPER_TABLE_3["rti"]["max_ms"], f"{rti['mean_ms']:.2f}", f"{rti['max_ms']:.2f}", outcome(rti)]]
-        for backend, run in b["rti_by_backend"].items():
-            if backend != b["default_qp_backend"]:
-                rows.append([f"RTI ({backend})", "", "", f"{run['mean_ms']:.2f}", f"{run['max_ms']:.2f}",
-                             outcome(run)])
-        if sqp:
-            rows.append(["without RTI (full SQP)", PAPER_TABLE_3["full_sqp"]["mean_ms"],
-                         PAPER_TABLE_3["full_sqp"]["max_ms"], f"{sqp['mean_ms']:.1f}", f"{sqp['max_ms']:.1f}",
-                         outcome(sqp)])
-        sections.append(("Table 3: computation time per MPC step (ms)", H.table(
-            ["solver", "paper mean", "paper max", "this machine mean", "this machine max", "closed loop"], rows)
-            + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
-              "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7."
-            + (" Here the converged SQP does not reach the goal while the RTI does: it stalls in front of the "
-               "tunnel, a local minimum of the extended cost (README, Performance)." if sqp and rti["reached"]
-               and not sqp["reached"] else "") + "</p>"))
-    mc = data["model_consistency"]
+
+def _bench_section(b: dict) -> tuple[str, str]:
+    rti, sqp = b["rti"], b.get("full_sqp")
+
+    def outcome(run: dict) -> str:
+        return ("reached" if run["reached"] else "goal NOT reached") + (
+            ", collision-free" if run["collision_free"] else ", COLLISION")
+
+    rows = [["RTI (" + b["default_qp_backend"] + ")", PAPER_TABLE_3["rti"]["mean_ms"],
+             PAPER_TABLE_3["rti"]["max_ms"], f"{rti['mean_ms']:.2f}", f"{rti['max_ms']:.2f}", outcome(rti)]]
+    for backend, run in b["rti_by_backend"].items():
+        if backend != b["default_qp_backend"]:
+            rows.append([f"RTI ({backend})", "", "", f"{run['mean_ms']:.2f}", f"{run['max_ms']:.2f}", outcome(run)])
+    if sqp:
+        rows.append(["without RTI (full SQP)", PAPER_TABLE_3["full_sqp"]["mean_ms"],
+                     PAPER_TABLE_3["full_sqp"]["max_ms"], f"{sqp['mean_ms']:.1f}", f"{sqp['max_ms']:.1f}",
+                     outcome(sqp)])
+    return ("Table 3: computation time per MPC step (ms)", H.table(
+        ["solver", "paper mean", "paper max", "this machine mean", "this machine max", "closed loop"], rows)
+        + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
+          "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7."
+        + (" Here the converged SQP does not reach the goal while the RTI does: it stalls in front of the "
+           "tunnel, a local minimum of the extended cost (README, Performance)." if sqp and rti["reached"]
+           and not sqp["reached"] else "") + "</p>")
+
+
+def _consistency_section(mc: dict) -> tuple[str, str]:
     pairs = [key for key in mc if "_vs_" in key]
     rows = [[pair.replace("_vs_", " vs "), f"{mc[pair]['overall']['max_abs_err']:.1e}",
              f"{mc[pair]['overall']['max_rel_err']:.1e}"] for pair in pairs]
-    sections.append(("Model consistency (check-model)", H.table(["pair", "max abs error", "max rel error"], rows)
-                     + f"<p class='small'>{mc.get('n')} seeded random states; largest relative error "
-                       f"{mc['max_rel_err']:.1e}.</p>"))
-    figures = []
-    for key in ("fig4_overview", "fig5_overview"):
-        if key in data:
-            figures.append(f'<img src="{H.esc(data[key])}" alt="{H.esc(key)}">')
-    for name, entry in data["scenarios"].items():
-        figures.append(f'<h3>{H.esc(name)}</h3><img src="{H.esc(entry["figure"])}" alt="{H.esc(name)}">'
-                       f'<p><a href="{H.esc(entry["replay"])}">3-D replay</a> &middot; '
-                       f'<a href="{H.esc(entry["run_dir"])}/summary.json">summary.json</a></p>')
-    sections.append(("Figures", "".join(figures)))
-    sweeps = data.get("sweeps") or []
-    if sweeps:
-        parts = []
-        for sweep in sweeps:
-            parts.append(f"<h3>{H.esc(sweep['name'])}</h3><p><a href='{H.esc(sweep['summary'])}'>summary</a> &middot; "
-                         f"<a href='{H.esc(sweep['table'])}'>results table</a></p>")
-            parts += [f'<img src="{H.esc(figure)}" alt="{H.esc(sweep["name"])}">' for figure in sweep["figures"]]
-        sections.append(("Sweeps (pulley-verify sweep)", "<p class='small'>Results of the sweeps found in this "
-                         "folder's sweeps/ (written by <code>pulley-verify sweep ocp/sweeps/NAME.toml --out "
-                         "reports/sweeps/NAME</code>).</p>" + "".join(parts)))
-    return H.page("pulley-verify report", sections, intro)
+    return ("Model consistency (check-model)", H.table(["pair", "max abs error", "max rel error"], rows)
+            + f"<p class='small'>{mc.get('n')} seeded random states; largest relative error "
+              f"{mc['max_rel_err']:.1e}.</p>")
+
+
+def _figures_section(data: dict, results: dict[str, ScenarioResult]) -> tuple[str, str]:
+    figures = [f'<img src="{H.esc(data[key])}" alt="{H.esc(key)}">' for key in ("fig4_overview", "fig5_overview")
+               if key in data]
+    for name, entry in results.items():
+        figures.append(f'<h3>{H.esc(name)}</h3><img src="{H.esc(entry.figure)}" alt="{H.esc(name)}">'
+                       f'<p><a href="{H.esc(entry.replay)}">3-D replay</a> &middot; '
+                       f'<a href="{H.esc(entry.run_dir)}/{SUMMARY_FILE}">{SUMMARY_FILE}</a></p>')
+    return ("Figures", "".join(figures))
+
+
+def _sweeps_section(sweeps: list[dict]) -> tuple[str, str]:
+    parts = []
+    for sweep in sweeps:
+        parts.append(f"<h3>{H.esc(sweep['name'])}</h3><p><a href='{H.esc(sweep['summary'])}'>summary</a> &middot; "
+                     f"<a href='{H.esc(sweep['table'])}'>results table</a></p>")
+        parts += [f'<img src="{H.esc(figure)}" alt="{H.esc(sweep["name"])}">' for figure in sweep["figures"]]
+    return ("Sweeps (pulley-verify sweep)", "<p class='small'>Results of the sweeps found in this folder's sweeps/ "
+            "(written by <code>pulley-verify sweep ocp/sweeps/NAME.toml --out reports/sweeps/NAME</code>).</p>"
+            + "".join(parts))
+
+
+def render_index(data: dict, results: dict[str, ScenarioResult]) -> str:
+    """index.html from the scenario results and report.json's data (machine, bench, model consistency, sweeps)."""
+    sections = [_results_section(results), _verification_section(results)]
+    if "bench" in data:
+        sections.append(_bench_section(data["bench"]))
+    sections += [_consistency_section(data["model_consistency"]), _figures_section(data, results)]
+    if data.get("sweeps"):
+        sections.append(_sweeps_section(data["sweeps"]))
+    return H.page("pulley-verify report", sections, _intro(data))

@@ -14,8 +14,8 @@ import numpy as np
 from matplotlib.figure import Figure  # no pyplot: no global state, no display backend
 
 from pulley_verify import state as S
-from pulley_verify.mpc import Trajectory
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import RunSummary, Trajectory
 from pulley_verify.scenario import Scenario
 
 LOAD_COLOUR, QUAD_COLOUR, CABLE_COLOUR, PLATE_COLOUR = "#d4541a", "#2459bf", "0.25", "0.45"
@@ -62,15 +62,15 @@ def draw_path(ax, traj: Trajectory, scenario: Scenario, params: PhysicalParams, 
         ax.set_title(title, fontsize=10)
 
 
-def run_figure(traj: Trajectory, scenario: Scenario, params: PhysicalParams, summary: dict | None = None):
+def run_figure(traj: Trajectory, scenario: Scenario, params: PhysicalParams, summary: RunSummary | None = None):
     """The whole run on one page: path on top; L, inputs, tilt and solve time below."""
     fig = Figure(figsize=(11, 9.5), layout="constrained")
     grid = fig.add_gridspec(3, 2, height_ratios=[1.4, 1, 1])
     ax = fig.add_subplot(grid[0, :])
     title = scenario.name
     if summary:
-        clearance = summary.get("min_clearance_m")
-        title += (f": {'reached' if summary.get('reached') else 'not reached'}"
+        clearance = summary.min_clearance_m
+        title += (f": {'reached' if summary.reached else 'not reached'}"
                   + ("" if clearance is None else f", min clearance {clearance * 100:.1f} cm"))
     draw_path(ax, traj, scenario, params, title=title)
     ax.legend(loc="upper right", fontsize=8)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify.errors import ConfigError
+from pulley_verify.run_record import RunSummary
 from pulley_verify.sweep.spec import Case
 
 #: Outcomes of a case, best first.
@@ -82,34 +83,39 @@ def through_tunnels(t: np.ndarray, x: np.ndarray, scenario) -> bool | None:
 def verify_check(run_dir: Path) -> dict:
     """The case's verification by `pulley_verify.verify.verify_run` (Drake geometry, step replay, tension) on its
     run directory, as table columns."""
-    from pulley_verify.io import write_json
+    from pulley_verify.run_record import verification_path, write_verification
     from pulley_verify.verify import verify_run
 
     report = verify_run(run_dir)
-    write_json(run_dir / "verify.json", report)  # as `pulley-verify verify DIR` writes it
-    contact = report["first_contact"]
-    closest = report["closest"] or {}
-    return {"check": "verify", "collision_free": report["collision_free"], "min_clearance_m": report["min_clearance_m"],
-            "min_clearance_analytic_m": report["min_clearance_analytic_m"],
-            "closest_body": (contact or closest).get("body", ""),
-            "contact": "" if contact is None else (f"{contact['body']} / tunnel {contact['tunnel']} {contact['plate']} "
-                                                   f"plate at t = {contact['t_s']:.2f} s"),
-            "verify_passed": report["passed"], "verify_failures": "; ".join(report["failures"]),
-            "max_step_defect": report["max_step_defect"], "min_tension_N": report["min_tension_N"],
-            "taut": report["taut"]}
+    write_verification(verification_path(run_dir), report)  # as `pulley-verify verify DIR` writes it
+    c = report.collisions
+    contact, event = c.first_contact, c.first_contact or c.closest
+    return {"check": "verify", "collision_free": c.collision_free, "min_clearance_m": c.min_clearance_m,
+            "min_clearance_analytic_m": c.min_clearance_analytic_m,
+            "closest_body": event.body if event else "",
+            "contact": "" if contact is None else (f"{contact.body} / tunnel {contact.tunnel} {contact.plate} "
+                                                   f"plate at t = {contact.t_s:.2f} s"),
+            "verify_passed": report.passed, "verify_failures": "; ".join(report.failures),
+            "max_step_defect": report.replay.max_step_defect, "min_tension_N": report.tension.min_tension_N,
+            "taut": report.tension.taut}
 
 
-def analytic_check(summary: dict) -> dict:
+def analytic_check(summary: RunSummary) -> dict:
     """The case's check by exact analytic clearances of every body at every plant sample (already in ``summary``,
     `pulley_verify.mpc.summarize`)."""
-    per_body = summary.get("min_clearance_per_body_m") or {}
-    finite = {b: v for b, v in per_body.items() if v is not None}
-    return {"check": "analytic", "collision_free": summary["collision_free"],
-            "min_clearance_m": summary["min_clearance_m"], "min_clearance_analytic_m": summary["min_clearance_m"],
+    finite = {b: v for b, v in summary.min_clearance_per_body_m.items() if v is not None}
+    return {"check": "analytic", "collision_free": summary.collision_free,
+            "min_clearance_m": summary.min_clearance_m, "min_clearance_analytic_m": summary.min_clearance_m,
             "closest_body": min(finite, key=finite.get) if finite else ""}
 
 
-def _check(case: Case, run_dir: Path, summary: dict) -> dict:
+def _outcome_fields(summary: RunSummary) -> dict:
+    """The summary's fields `outcome_of` judges (the check's columns then take precedence)."""
+    return {"status": summary.status, "reached": summary.reached, "final_error_m": summary.final_error_m,
+            "collision_free": summary.collision_free, "min_clearance_m": summary.min_clearance_m}
+
+
+def _check(case: Case, run_dir: Path, summary: RunSummary) -> dict:
     if case.check == "analytic":
         return analytic_check(summary)
     try:
@@ -135,13 +141,13 @@ def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
         try:
             trajectory, summary = plan(case.scenario, run_dir, case.params, solver=case.solver)
             check = _check(case, run_dir, summary)
-            outcome, reason = outcome_of({**summary, **check}, check.get("contact", ""))
-            row = {**base, "outcome": outcome, "reason": reason, "reached": summary["reached"], **check,
+            outcome, reason = outcome_of({**_outcome_fields(summary), **check}, check.get("contact", ""))
+            row = {**base, "outcome": outcome, "reason": reason, "reached": summary.reached, **check,
                    "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario),
-                   "final_error_m": summary["final_error_m"],
-                   "status": one_line(summary["status"], 80), "steps": summary["steps"], "faults": summary["faults"],
-                   "qp_fallbacks": summary["qp_fallbacks"],
-                   "cable_length_min_m": summary["cable_length_range_m"][0], "max_tilt_rad": summary["max_tilt_rad"],
+                   "final_error_m": summary.final_error_m,
+                   "status": one_line(summary.status, 80), "steps": summary.steps, "faults": summary.faults,
+                   "qp_fallbacks": summary.qp_fallbacks,
+                   "cable_length_min_m": summary.cable_length_range_m[0], "max_tilt_rad": summary.max_tilt_rad,
                    **_stats(trajectory.solve_time, case.scenario.horizon.dt)}
         except Exception as exc:  # any failure of one case is that case's result, never the sweep's
             row = {**base, "outcome": "failed", "reason": one_line(f"{type(exc).__name__}: {exc}"), "check": ""}

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify.io import write_bytes, write_json, write_text
+from pulley_verify.run_record import SUMMARY_FILE
 from pulley_verify.sweep.evaluate import OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
 from pulley_verify.sweep.summary import LABELS, MAX_LEVELS, axis_groups, current_rows, markdown, summarize_sweep
@@ -159,6 +160,6 @@ def write_report(out: str | Path, spec: SweepSpec, cases: list[Case], invocation
     summary["figures"] = [p.name for p in figures]
     if invocation is not None:
         summary["invocation"] = invocation
-    write_json(out / "summary.json", summary)
+    write_json(out / SUMMARY_FILE, summary)  # the sweep folder names its summary as a run directory does
     write_text(out / "summary.md", markdown(summary))
     return summary

@@ -6,9 +6,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from pulley_verify.io import write_json
 from pulley_verify.mpc import plan
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import RunSummary, Trajectory, write_summary
 from pulley_verify.scenario import Scenario
 from pulley_verify.verify.divergence import divergence
 
@@ -20,7 +20,7 @@ def is_reference(scenario: Scenario) -> bool:
 
 
 def plan_with_reference(scenario: Scenario, out: str | Path | None, params: PhysicalParams, *, solver: str = "rti",
-                        progress: bool = False, reference: bool = True):
+                        progress: bool = False, reference: bool = True) -> tuple[Trajectory, RunSummary]:
     """`plan` on the scenario's plant; unless it is the closed-form plant with the model's parameters (or
     ``reference`` is False) also the closed-form run, and their `divergence` in the summary
     (``divergence_from_closed_form``, also written to out/summary.json)."""
@@ -29,11 +29,10 @@ def plan_with_reference(scenario: Scenario, out: str | Path | None, params: Phys
         base = scenario.replace(plant=dataclasses.replace(scenario.plant, model="closed_form", load_mass_factor=1.0,
                                                           pulley_inertia_factor=1.0))
         ref, ref_summary = plan(base, None, params, solver=solver, progress=progress)
-        summary["divergence_from_closed_form"] = {
-            **divergence(traj.t, traj.x, ref.t, ref.x),
-            "reference_min_clearance_m": ref_summary["min_clearance_m"],
-            "reference_final_error_m": ref_summary["final_error_m"],
-        }
+        gap = dataclasses.replace(divergence(traj.t, traj.x, ref.t, ref.x),
+                                  reference_min_clearance_m=ref_summary.min_clearance_m,
+                                  reference_final_error_m=ref_summary.final_error_m)
+        summary = dataclasses.replace(summary, divergence_from_closed_form=gap)
         if out is not None:
-            write_json(Path(out) / "summary.json", {**summary, "params": params.to_dict(), "solver": solver})
+            write_summary(Path(out), summary)
     return traj, summary

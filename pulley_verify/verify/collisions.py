@@ -20,6 +20,7 @@ from pulley_verify import state as S
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.multibody.scene import PLATE_THICKNESS, QUADROTOR_TOLERANCE, Scene
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import CollisionSummary, ContactEvent
 from pulley_verify.scenario import Scenario, Tunnel
 
 #: Default sub-samples between consecutive recorded states.
@@ -56,12 +57,12 @@ class CollisionReport:
         """True when every sampled distance of every body is positive."""
         return self.min_clearance is None or self.min_clearance > 0.0
 
-    def _event(self, index: int, body: str) -> dict:
+    def _event(self, index: int, body: str) -> ContactEvent:
         tunnel, plate = self.pairs[body][index]
-        return {"t_s": float(self.times[index]), "body": body, "tunnel": tunnel, "plate": plate,
-                "distance_m": float(self.distances[body][index])}
+        return ContactEvent(t_s=float(self.times[index]), body=body, tunnel=tunnel, plate=plate,
+                            distance_m=float(self.distances[body][index]))
 
-    def first_contact(self) -> dict | None:
+    def first_contact(self) -> ContactEvent | None:
         """The first sample where some body touches or penetrates a plate: time, body, tunnel, plate, distance."""
         for i in range(len(self.times)):
             hits = [(self.distances[b][i], b) for b in BODIES if self.distances[b][i] <= 0.0]
@@ -69,7 +70,7 @@ class CollisionReport:
                 return self._event(i, min(hits)[1])
         return None
 
-    def closest(self) -> dict | None:
+    def closest(self) -> ContactEvent | None:
         """The sample and pair of the smallest distance of the run."""
         best = min(((float(d.min()), int(d.argmin()), b) for b, d in self.distances.items() if len(d)),
                    default=None)
@@ -77,23 +78,24 @@ class CollisionReport:
             return None
         return self._event(best[1], best[2])
 
-    def to_dict(self) -> dict:
+    def summary(self) -> CollisionSummary:
+        """What verify.json records of the collision check."""
         analytic = [v for v in self.analytic.values() if v is not None]
-        return {
-            "collision_free": self.collision_free,
-            "min_clearance_m": self.min_clearance,
-            "min_clearance_per_body_m": self.min_per_body(),
-            "first_contact": self.first_contact(),
-            "closest": self.closest(),
-            "clearance_lower_bound_m": self.lower_bound,
-            "min_clearance_analytic_m": min(analytic) if analytic else None,
-            "min_clearance_analytic_per_body_m": self.analytic,
-            "samples": len(self.times),
-            "refined_gaps": self.refined_gaps,
-            "plate_thickness_m": self.plate_thickness,
-            "quadrotor_tolerance_m": self.quadrotor_tolerance,
-            "max_distance_m": self.max_distance,
-        }
+        return CollisionSummary(
+            collision_free=self.collision_free,
+            min_clearance_m=self.min_clearance,
+            min_clearance_per_body_m=self.min_per_body(),
+            first_contact=self.first_contact(),
+            closest=self.closest(),
+            clearance_lower_bound_m=self.lower_bound,
+            min_clearance_analytic_m=min(analytic) if analytic else None,
+            min_clearance_analytic_per_body_m=self.analytic,
+            samples=len(self.times),
+            refined_gaps=self.refined_gaps,
+            plate_thickness_m=self.plate_thickness,
+            quadrotor_tolerance_m=self.quadrotor_tolerance,
+            max_distance_m=self.max_distance,
+        )
 
 
 def sample_indices(intervals: int, substeps: int, subsamples: int) -> np.ndarray:

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import ReplaySummary, WorstStep
 
 #: Largest step defect (inf norm of the state difference over one interval) a consistent run may show.
 STEP_DEFECT_TOLERANCE = 1e-6
@@ -43,14 +44,15 @@ class ConsistencyReport:
     def consistent(self) -> bool:
         return self.max_defect <= self.tolerance
 
-    def to_dict(self) -> dict:
+    def summary(self) -> ReplaySummary:
+        """What verify.json records of the replay."""
         k = int(self.defects.argmax()) if len(self.defects) else None
-        return {"max_step_defect": self.max_defect, "step_defect_tolerance": self.tolerance,
-                "step_consistent": self.consistent,
-                "median_step_defect": float(np.median(self.defects)) if len(self.defects) else 0.0,
-                "worst_step": None if k is None else {"k": k, "t_s": float(self.times[k])},
-                "step_defect_per_block": self.block_max, "replay_plant": self.replay_plant,
-                "inconsistent_steps": int(np.sum(self.defects > self.tolerance))}
+        return ReplaySummary(
+            max_step_defect=self.max_defect, step_defect_tolerance=self.tolerance, step_consistent=self.consistent,
+            median_step_defect=float(np.median(self.defects)) if len(self.defects) else 0.0,
+            worst_step=None if k is None else WorstStep(k=k, t_s=float(self.times[k])),
+            step_defect_per_block=self.block_max, replay_plant=self.replay_plant,
+            inconsistent_steps=int(np.sum(self.defects > self.tolerance)))
 
 
 def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:

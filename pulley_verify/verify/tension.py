@@ -13,6 +13,7 @@ import numpy as np
 
 from pulley_verify.dynamics import build_tension
 from pulley_verify.params import PhysicalParams
+from pulley_verify.run_record import TensionSummary
 
 
 @dataclass
@@ -43,13 +44,14 @@ class TensionReport:
     def taut(self) -> bool:
         return bool(np.all(self.tension > 0.0))
 
-    def to_dict(self) -> dict:
+    def summary(self) -> TensionSummary:
+        """What verify.json records of the tension."""
         intervals = self.slack_intervals()
         i = int(self.tension.argmin())
-        return {"min_tension_N": self.min_tension, "min_tension_t_s": float(self.times[i]),
-                "max_tension_N": float(self.tension.max()), "taut": self.taut,
-                "slack_intervals_s": [list(v) for v in intervals],
-                "slack_duration_s": float(sum(b - a for a, b in intervals))}
+        return TensionSummary(min_tension_N=self.min_tension, min_tension_t_s=float(self.times[i]),
+                              max_tension_N=float(self.tension.max()), taut=self.taut,
+                              slack_intervals_s=tuple(intervals),
+                              slack_duration_s=float(sum(b - a for a, b in intervals)))
 
 
 def tension_along(t: np.ndarray, x: np.ndarray, u: np.ndarray, t_fine: np.ndarray, x_fine: np.ndarray,

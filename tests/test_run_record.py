@@ -1,0 +1,101 @@
+"""The run directory (`pulley_verify.run_record`): the typed records round-trip through JSON; files written before the
+schema existed (the committed reports/runs/, a run directory without ``"schema"``) load; an unknown schema fails
+with one line naming it, and the CLI exits 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pulley_verify.errors import ConfigError
+from pulley_verify.mpc import plan
+from pulley_verify.resources import data_dir
+from pulley_verify.run_record import (
+    SCHEMA,
+    SUMMARY_FILE,
+    TRAJECTORY_FILE,
+    VERIFY_FILE,
+    RunSummary,
+    VerificationReport,
+    load_run,
+    read_verification,
+)
+from pulley_verify.scenario import load_scenario
+from pulley_verify.verify import verify_run
+
+REPORTS = Path(__file__).resolve().parent.parent / "reports" / "runs"
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory, params):
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").replace(duration=1.2)
+    out = tmp_path_factory.mktemp("record") / "fig4a"
+    traj, summary = plan(scenario, out, params)
+    return out, traj, summary
+
+
+@pytest.mark.parametrize("name", ["fig4a", "fig4c_drake-hifi"])
+def test_files_written_before_the_schema_read_as_records_with_the_same_keys(name):
+    """reports/runs/ was written by `plan` and `verify` before the schema (version 1): every key reads into the
+    typed records, and writing them back gives the same JSON."""
+    summary = json.loads((REPORTS / name / SUMMARY_FILE).read_text())
+    verification = json.loads((REPORTS / name / VERIFY_FILE).read_text())
+    assert "schema" not in summary and "schema" not in verification
+    assert RunSummary.from_json(summary).to_json() == summary
+    record = read_verification(REPORTS / name)
+    assert isinstance(record, VerificationReport) and record.to_json() == verification
+    assert list(record.to_json()) == list(verification)  # the key order too
+
+
+def test_a_run_directory_round_trips_and_records_its_schema(short_run):
+    out, traj, summary = short_run
+    data = json.loads((out / SUMMARY_FILE).read_text())
+    assert data["schema"] == SCHEMA
+    run = load_run(out)
+    assert run.schema == SCHEMA and run.summary.to_json() == summary.to_json()
+    np.testing.assert_array_equal(run.trajectory.x_fine, traj.x_fine)
+    assert run.trajectory.fault_messages == traj.fault_messages and run.trajectory.status == traj.status
+
+
+def test_a_run_directory_without_a_schema_loads_as_version_1(short_run, tmp_path):
+    out, _, summary = short_run
+    old = tmp_path / "old"
+    old.mkdir()
+    for path in out.iterdir():
+        (old / path.name).write_bytes(path.read_bytes())
+    data = json.loads((old / SUMMARY_FILE).read_text())
+    del data["schema"]
+    (old / SUMMARY_FILE).write_text(json.dumps(data))
+    run = load_run(old)
+    assert run.schema == 1 and run.summary.to_json() == summary.to_json()
+    assert verify_run(old).passed
+
+
+def test_an_unknown_schema_fails_with_one_line_naming_it(short_run, tmp_path):
+    out, _, _ = short_run
+    future = tmp_path / "future"
+    future.mkdir()
+    for path in out.iterdir():
+        (future / path.name).write_bytes(path.read_bytes())
+    data = json.loads((future / SUMMARY_FILE).read_text())
+    (future / SUMMARY_FILE).write_text(json.dumps({**data, "schema": 99}))
+    with pytest.raises(ConfigError, match="schema = 99: run-directory schema 99 is not one this pulley-verify reads"):
+        load_run(future)
+    result = subprocess.run([sys.executable, "-m", "pulley_verify", "verify", str(future), "--quiet"],
+                            capture_output=True, text=True, timeout=300, check=False)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert "schema 99" in result.stderr and str(future / SUMMARY_FILE) in result.stderr
+
+
+def test_a_missing_required_key_is_named(short_run, tmp_path):
+    out, _, _ = short_run
+    data = json.loads((out / SUMMARY_FILE).read_text())
+    del data["final_error_m"]
+    with pytest.raises(ConfigError, match="final_error_m: required key is missing"):
+        RunSummary.from_json(data, out / SUMMARY_FILE)
+    assert (out / TRAJECTORY_FILE).is_file()
