@@ -24,3 +24,11 @@ class ConfigError(ValueError):
             parts.append(f"{key} = {value!r}" if value is not None else key)
         parts.append(reason)
         super().__init__(": ".join(parts))
+
+
+class NumericalFault(ArithmeticError):  # noqa: N818 (a fault the flight survives, not an error)
+    """One MPC step could not produce a usable solution: a non-finite linearization, a failed QP, a non-finite step.
+
+    The closed loop survives it (the step falls back on the shifted previous solution and is recorded as a fault);
+    any other exception inside a step is a bug and surfaces.
+    """

@@ -20,7 +20,7 @@ from pulley_verify import state as S
 from pulley_verify.cli import main
 from pulley_verify.errors import ConfigError
 from pulley_verify.mpc import run_mpc, summarize
-from pulley_verify.ocp.solver import RtiSolver
+from pulley_verify.ocp.solver import FullSqpSolver, RtiSolver
 from pulley_verify.params import default_params_path
 from pulley_verify.resources import data_dir
 from pulley_verify.run_record import Trajectory
@@ -180,6 +180,24 @@ def test_a_non_finite_linearization_is_a_fault_and_the_flight_goes_on(params, sh
     assert all("linearization is not finite (A)" in m for m in traj.fault_messages)
     summary = summarize(traj, params, short_fig4a)
     assert summary.faults == 2 and np.all(np.isfinite(traj.x))
+
+
+@pytest.mark.parametrize("solver_class", [RtiSolver, FullSqpSolver])
+def test_an_exception_that_is_not_a_numerical_fault_surfaces(params, short_fig4a, solver_class):
+    """Only a `NumericalFault` becomes a per-step fault; a bug inside a step (here a RuntimeError of the
+    linearization, as a failed CasADi call raises) stops the flight with its own exception."""
+    solver = solver_class(params, short_fig4a)
+    original, calls = solver.ocp.linearize, []
+
+    def broken(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("a bug in the linearization")
+        return original(*args)
+
+    solver.ocp.linearize = broken
+    with pytest.raises(RuntimeError, match="a bug in the linearization"):
+        run_mpc(params, short_fig4a, solver_object=solver)
 
 
 @pytest.mark.parametrize("backend", ["clarabel", "hpipm"])

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.errors import NumericalFault
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
@@ -76,7 +77,7 @@ class GaussNewtonSqp:
         stats.linearize += t1 - t0
         bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
         if bad or not np.all(np.isfinite(ws)):
-            raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
+            raise NumericalFault(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
         t2 = time.perf_counter()
         result = self.qp.solve(data)
@@ -145,7 +146,7 @@ class RtiSolver(GaussNewtonSqp):
         ps = self.ocp.node_parameters(t)
         try:
             result, _, _ = self.sqp_iteration(it, ps, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, f"linearization failed: {exc}"), stats
         if not result.solved:
@@ -169,7 +170,7 @@ class RtiSolver(GaussNewtonSqp):
             stats = StepStats()
             result, _, _ = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
+                raise NumericalFault(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
             if np.max(np.abs(result.dz)) < tol:
                 return it
@@ -195,7 +196,7 @@ class FullSqpSolver(GaussNewtonSqp):
         for _ in range(self.max_iter):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status}")
+                raise NumericalFault(f"QP {result.status}")
             step = float(np.max(np.abs(result.dz)))
             if step < self.tol:
                 return self.apply(it, result)
@@ -222,9 +223,12 @@ class FullSqpSolver(GaussNewtonSqp):
             return self.fallback(stats, stats.fault), stats
         try:
             solution = self.solve_nlp(x_hat, t, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
+        if not (np.all(np.isfinite(solution.xs)) and np.all(np.isfinite(solution.us))):
+            stats.total = time.perf_counter() - start
+            return self.fallback(stats, "step is not finite"), stats
         self.solution = solution
         self.iterate = self.shift(solution)
         stats.total = time.perf_counter() - start
