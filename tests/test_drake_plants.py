@@ -134,7 +134,7 @@ def test_plan_cli_on_the_drake_plant_writes_the_divergence(tmp_path, short_scena
 @pytest.mark.slow
 def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_scenario, tmp_path):
     from pulley_verify.mpc import run_mpc
-    from pulley_verify.multibody.mpc_system import fly_diagram
+    from pulley_verify.mpc_diagram import fly_diagram
     from pulley_verify.run_record import load_run, save_run
 
     recorded, stats = fly_diagram(params, short_scenario)
@@ -144,3 +144,25 @@ def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_s
     np.testing.assert_allclose(recorded.x_fine, interface.x_fine, rtol=0, atol=1e-9)
     run = load_run(save_run(tmp_path / "diagram", recorded, short_scenario, params))  # a run verify can read
     assert run.substeps == 60
+
+
+@pytest.mark.slow
+def test_the_diagram_keeps_its_log_in_the_context(params, short_scenario):
+    """Two contexts of one Diagram (a clone taken before the run) never share the controller's log."""
+    from pydrake.systems.analysis import Simulator
+
+    from pulley_verify.mpc_diagram import build_closed_loop_diagram
+
+    scenario = short_scenario.replace(duration=3 * short_scenario.horizon.dt)
+    loop = build_closed_loop_diagram(params, scenario)
+    simulator = Simulator(loop.diagram)
+    context = simulator.get_mutable_context()
+    loop.model.set_state(loop.model.plant.GetMyMutableContextFromRoot(context),
+                         S.hanging_state(scenario.start_load_position, scenario.start_cable_length))
+    before = context.Clone()
+    simulator.Initialize()
+    simulator.AdvanceTo(scenario.duration)
+    controller = loop.controller
+    updates = controller.updates(controller.GetMyContextFromRoot(context))
+    assert [round(e.t / scenario.horizon.dt) for e in updates] == [0, 1, 2]  # the update at the end time is not due
+    assert controller.updates(controller.GetMyContextFromRoot(before)) == ()
