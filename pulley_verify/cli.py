@@ -12,12 +12,9 @@ from pathlib import Path
 
 from pulley_verify.errors import ConfigError
 
-#: Largest relative error per block of xdot that `check-model` accepts between two implementations.
-MODEL_TOLERANCE = 1e-9
-
 
 def _cmd_check_model(args: argparse.Namespace) -> int:
-    from pulley_verify.consistency import PAIRS, check_model
+    from pulley_verify.consistency import MODEL_TOLERANCE, PAIRS, check_model
     from pulley_verify.io import write_json
     from pulley_verify.params import load_params
     from pulley_verify.state import STATE_BLOCKS
@@ -166,7 +163,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_verify(args: argparse.Namespace) -> int:
     from pulley_verify.params import load_params
     from pulley_verify.run_record import verification_path, write_verification
-    from pulley_verify.verify import verify_run
+    from pulley_verify.verify.run import verify_run
 
     if args.subsamples < 4:
         raise ConfigError("must be >= 4", key="--subsamples", value=args.subsamples)
@@ -193,12 +190,17 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pulley_verify.scenario import PLANT_MODELS, QP_BACKENDS
+    from pulley_verify.consistency import DEFAULT_STATES
+    from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS
+    from pulley_verify.scenario import CLOSED_FORM, DRAKE_PLANTS, PLANT_MODELS, QP_BACKENDS
+    from pulley_verify.sweep.spec import DEFAULT_KEEP_RUNS, KEEP_RUNS
+    from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE, SUBSAMPLES
 
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     check = sub.add_parser("check-model", help="closed form vs Drake vs Pinocchio at random states")
-    check.add_argument("--n", type=int, default=1000, help="number of random states (default 1000)")
+    check.add_argument("--n", type=int, default=DEFAULT_STATES,
+                       help=f"number of random states (default {DEFAULT_STATES})")
     check.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     check.add_argument("--json", type=Path, help="write the errors and timings as JSON here")
     check.add_argument("--params", type=Path, help="parameter TOML (default: the packaged models/default.toml)")
@@ -207,12 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("scenario", type=Path, help="scenario TOML (e.g. ocp/fig4a.toml)")
     plan.add_argument("--out", type=Path, required=True, help="run directory to write")
     plan.add_argument("--plant", choices=PLANT_MODELS,
-                      help="plant model (default: the scenario's [plant] model, closed_form)")
+                      help=f"plant model (default: the scenario's [plant] model, {CLOSED_FORM})")
     plan.add_argument("--load-mass-factor", type=float, help="plant's load mass / the model's (default 1)")
     plan.add_argument("--pulley-inertia-factor", type=float, help="plant's pulley inertia / the model's (default 1)")
     plan.add_argument("--no-reference", action="store_true",
                       help="on another plant, skip the closed-form run that the divergence is measured against")
-    plan.add_argument("--solver", default="rti", choices=("rti", "full_sqp"), help="MPC solver (default rti)")
+    plan.add_argument("--solver", default=DEFAULT_SOLVER, choices=tuple(SOLVERS),
+                      help=f"MPC solver (default {DEFAULT_SOLVER})")
     plan.add_argument("--qp-backend", choices=QP_BACKENDS,
                       help="QP solver (default: the scenario's solver.qp_backend, hpipm)")
     plan.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
@@ -223,7 +226,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", type=Path, help="write the figures as JSON here")
     bench.add_argument("--N", type=int, help="horizon intervals (default: the scenario's)")
     bench.add_argument("--dt", type=float, help="interval length in s (default: the scenario's)")
-    bench.add_argument("--backends", default="clarabel,hpipm", help="QP backends of the RTI runs (default both)")
+    bench.add_argument("--backends", default=",".join(QP_BACKENDS),
+                       help=f"QP backends of the RTI runs (default all: {','.join(QP_BACKENDS)})")
     bench.add_argument("--no-full-sqp", action="store_true", help="skip the full-SQP run")
     bench.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -232,8 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--out", type=Path, default=Path("reports"), help="output directory (default reports/)")
     report.add_argument("--scenarios", nargs="+", help="scenario TOMLs (default: the paper's, ocp/fig4*, fig5*)")
     report.add_argument("--no-bench", action="store_true", help="skip the timing benchmark (Table 3)")
-    report.add_argument("--plants", default="drake,drake-hifi",
-                        help="Drake plants each scenario is also flown on (default drake,drake-hifi; none)")
+    report.add_argument("--plants", default=",".join(DRAKE_PLANTS),
+                        help=f"Drake plants each scenario is also flown on (default {','.join(DRAKE_PLANTS)}; "
+                             "none)")
     report.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     report.add_argument("--quiet", action="store_true", help="no progress bar")
     report.set_defaults(run=_cmd_report)
@@ -247,16 +252,18 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--workers", type=int, help="worker processes of the local cluster (default: cores, "
                                                    "at most the number of cases)")
     sweep.add_argument("--retry-failed", action="store_true", help="run again the cases whose outcome is failed")
-    sweep.add_argument("--keep-runs", choices=("none", "failed", "all"),
-                       help="run directories kept under DIR/runs/ (default: the sweep's keep_runs, failed)")
+    sweep.add_argument("--keep-runs", choices=KEEP_RUNS,
+                       help="run directories kept under DIR/runs/ (default: the sweep's keep_runs, "
+                            f"{DEFAULT_KEEP_RUNS})")
     sweep.add_argument("--quiet", action="store_true", help="no progress bar")
     sweep.set_defaults(run=_cmd_sweep)
     verify = sub.add_parser("verify", help="replay of a run in Drake: collisions, step consistency, cable tension")
     verify.add_argument("directory", type=Path, metavar="DIR", help="run directory written by plan")
     verify.add_argument("--json", type=Path, help="write the report here (default RUN/verify.json)")
-    verify.add_argument("--subsamples", type=int, default=5,
-                        help="fine samples posed between recorded states (default 5, at least 4)")
-    verify.add_argument("--tolerance", type=float, default=1e-6, help="largest step defect accepted (default 1e-6)")
+    verify.add_argument("--subsamples", type=int, default=SUBSAMPLES,
+                        help=f"fine samples posed between recorded states (default {SUBSAMPLES}, at least 4)")
+    verify.add_argument("--tolerance", type=float, default=STEP_DEFECT_TOLERANCE,
+                        help=f"largest step defect accepted (default {STEP_DEFECT_TOLERANCE:g})")
     verify.add_argument("--params", type=Path, help="parameter TOML (default: the run's, from summary.json)")
     verify.add_argument("--quiet", action="store_true", help="no progress bar")
     verify.set_defaults(run=_cmd_verify)

@@ -9,7 +9,6 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import ClosedFormModel, hover_input
-from pulley_verify.multibody import DrakeModel, PinocchioModel
 from pulley_verify.params import PhysicalParams
 
 IMPLEMENTATIONS = ("closed_form", "drake", "pinocchio")
@@ -18,6 +17,10 @@ PAIRS = (("closed_form", "drake"), ("closed_form", "pinocchio"), ("drake", "pino
 #: smaller than this (e.g. L'' = 8.6e-6 m/s^2, a difference of terms of size 10) is compared absolutely at
 #: 1e-9 * 1e-3 = 1e-12, which is round-off of its terms; larger blocks are compared relatively.
 RELATIVE_FLOOR = 1e-3
+#: Largest relative error per block of xdot that `check-model` accepts between two implementations.
+MODEL_TOLERANCE = 1e-9
+#: Random states `check_model` compares by default.
+DEFAULT_STATES = 1000
 
 
 @dataclass(frozen=True)
@@ -87,7 +90,7 @@ def block_errors(a: np.ndarray, b: np.ndarray) -> dict[str, tuple[float, float]]
 
 
 @dataclass
-class ConsistencyReport:
+class ModelConsistencyReport:
     """Result of `check_model`: per pair and block, the largest absolute and relative xdot error."""
 
     n: int
@@ -107,8 +110,11 @@ class ConsistencyReport:
 
 def evaluate_all(params: PhysicalParams, xs: np.ndarray, us: np.ndarray, models: dict | None = None):
     """xdot of every implementation at every (x, u), and the mean time per evaluation."""
-    models = models or {"closed_form": ClosedFormModel(params), "drake": DrakeModel(params),
-                        "pinocchio": PinocchioModel(params)}
+    if models is None:
+        from pulley_verify.multibody import DrakeModel, PinocchioModel  # Drake and Pinocchio only when compared
+
+        models = {"closed_form": ClosedFormModel(params), "drake": DrakeModel(params),
+                  "pinocchio": PinocchioModel(params)}
     results, timing = {}, {}
     for name, model in models.items():
         out = np.empty_like(xs)
@@ -136,13 +142,13 @@ def compare(results: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, flo
     return errors
 
 
-def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0) -> ConsistencyReport:
+def check_model(params: PhysicalParams, n: int = DEFAULT_STATES, seed: int = 0) -> ModelConsistencyReport:
     """Compare the three implementations at ``n`` seeded random states."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     xs, us = random_states(params, n, seed)
     results, timing = evaluate_all(params, xs, us)
-    return ConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
+    return ModelConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
                              rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]))
 
 

@@ -12,7 +12,7 @@ from pulley_verify import state as S
 from pulley_verify.errors import ConfigError
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.interrupt import DeferredInterrupt
-from pulley_verify.ocp.solver import SOLVERS, StepStats
+from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
@@ -36,7 +36,7 @@ def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
                               value=position.tolist())
 
 
-def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", progress: bool = False,
+def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT_SOLVER, progress: bool = False,
             plant=None, solver_object=None) -> Trajectory:
     """Fly ``scenario`` in closed loop with the named solver; the plant defaults to ``scenario.plant``.
 
@@ -147,7 +147,7 @@ def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) 
 
 
 def plan(scenario: Scenario, out: str | Path | None = None, params: PhysicalParams | None = None, *,
-         solver: str = "rti", progress: bool = False, plant=None) -> tuple[Trajectory, RunSummary]:
+         solver: str = DEFAULT_SOLVER, progress: bool = False, plant=None) -> tuple[Trajectory, RunSummary]:
     """Closed-loop run of ``scenario``; with ``out`` writes the run directory there
     (`pulley_verify.run_record.write_run`).
 

@@ -23,7 +23,7 @@ from pulley_verify import state as S
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_plant import DRAKE_ACCURACY
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
-from pulley_verify.ocp.solver import SOLVERS, StepStats
+from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams
 from pulley_verify.plant import plant_params
 from pulley_verify.run_record import Trajectory
@@ -79,7 +79,8 @@ class ClosedLoopDiagram:
     logger: object  #: the `VectorLogSink` of the plant's state, every plant step
 
 
-def build_closed_loop_diagram(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti") -> ClosedLoopDiagram:
+def build_closed_loop_diagram(params: PhysicalParams, scenario: Scenario, *,
+                              solver: str = DEFAULT_SOLVER) -> ClosedLoopDiagram:
     """The closed loop of ``scenario`` as one Diagram: continuous plant of `plant_params`, MPC of ``params``."""
     model = DrakeModel(plant_params(params, scenario))
     builder = DiagramBuilder()
@@ -96,7 +97,7 @@ def build_closed_loop_diagram(params: PhysicalParams, scenario: Scenario, *, sol
     return ClosedLoopDiagram(diagram=builder.Build(), model=model, controller=controller, logger=logger)
 
 
-def fly_diagram(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti",
+def fly_diagram(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT_SOLVER,
                 accuracy: float = DRAKE_ACCURACY) -> tuple[Trajectory, list[StepStats]]:
     """Closed loop of ``scenario`` flown by one `Simulator` of `build_closed_loop_diagram`.
 

@@ -3,19 +3,21 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import build_dynamics, rk4_step_function
 from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import Scenario
+from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, PlantSettings, Scenario
 
 
 class ClosedFormPlant:
     """RK4 of (1)-(6) at ``step`` (s); `advance` holds u over one MPC interval ``dt`` and returns the fine states."""
 
-    name = "closed_form"
+    name = CLOSED_FORM
 
     def __init__(self, params: PhysicalParams, dt: float, step: float, *, locked_pulley: bool = False) -> None:
         substeps = round(dt / step)
@@ -54,21 +56,34 @@ def plant_params(params: PhysicalParams, scenario: Scenario) -> PhysicalParams:
     return params.replace(m_L=params.m_L * settings.load_mass_factor, I_p=params.I_p * settings.pulley_inertia_factor)
 
 
-def make_plant(params: PhysicalParams, scenario: Scenario):
-    """The plant named by ``scenario.plant.model`` ("closed_form", "drake", "drake-hifi"), at its step, with the
-    parametric mismatch of `plant_params`. Each has ``advance(x, u)``, ``renormalize(x)``, ``step``, ``substeps``
-    and ``name``."""
-    settings, dt = scenario.plant, scenario.horizon.dt
-    physical = plant_params(params, scenario)
-    if settings.model == "closed_form":
-        return ClosedFormPlant(physical, dt, settings.step, locked_pulley=settings.lock_pulley)
-    if settings.lock_pulley:
-        raise ConfigError("a locked pulley is only available with the closed_form plant", key="plant.model",
-                          value=settings.model)
-    from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
+def _closed_form_plant(params: PhysicalParams, dt: float, settings: PlantSettings) -> ClosedFormPlant:
+    return ClosedFormPlant(params, dt, settings.step, locked_pulley=settings.lock_pulley)
 
-    if settings.model == "drake":
-        return DrakePlant(physical, dt, settings.step)
-    if settings.model == "drake-hifi":
-        return HifiPlant(physical, dt, settings.step)
-    raise ConfigError("unknown plant model", key="plant.model", value=settings.model)
+
+def _drake_plant(params: PhysicalParams, dt: float, settings: PlantSettings):
+    from pulley_verify.multibody.drake_plant import DrakePlant
+
+    return DrakePlant(params, dt, settings.step)
+
+
+def _hifi_plant(params: PhysicalParams, dt: float, settings: PlantSettings):
+    from pulley_verify.multibody.drake_plant import HifiPlant
+
+    return HifiPlant(params, dt, settings.step)
+
+
+#: Plant factories by the name a scenario's ``[plant] model`` gives (`pulley_verify.scenario.PLANT_MODELS`, in its
+#: order): (params, dt, settings) -> plant. Unpacking the names fails at import if the two lists disagree in length.
+_CLOSED_FORM, _DRAKE, _DRAKE_HIFI = PLANT_MODELS
+PLANTS: dict[str, Callable] = {_CLOSED_FORM: _closed_form_plant, _DRAKE: _drake_plant, _DRAKE_HIFI: _hifi_plant}
+
+
+def make_plant(params: PhysicalParams, scenario: Scenario):
+    """The plant named by ``scenario.plant.model`` (`PLANTS`), at its step, with the parametric mismatch of
+    `plant_params`. Each has ``advance(x, u)``, ``renormalize(x)``, ``step``, ``substeps`` and ``name``."""
+    settings = scenario.plant
+    settings.check_locked_pulley()
+    if settings.model not in PLANTS:
+        raise ConfigError(f"unknown plant model (one of {', '.join(PLANTS)})", key="plant.model",
+                          value=settings.model)
+    return PLANTS[settings.model](plant_params(params, scenario), scenario.horizon.dt, settings)

@@ -103,11 +103,12 @@ class Bounds:
     tilt: float
 
 
-#: Plant models a scenario can name in ``[plant] model`` (see `pulley_verify.plant.make_plant`).
 #: The plant of the model itself: (1)-(6) integrated by RK4 (`pulley_verify.plant.ClosedFormPlant`).
 CLOSED_FORM = "closed_form"
 #: Plant models a scenario may fly (built by `pulley_verify.plant.PLANTS`).
 PLANT_MODELS = (CLOSED_FORM, "drake", "drake-hifi")
+#: The plants other than the model's own (Drake's), which `report` also flies each scenario on.
+DRAKE_PLANTS = tuple(model for model in PLANT_MODELS if model != CLOSED_FORM)
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,12 @@ class PlantSettings:
     lock_pulley: bool
     load_mass_factor: float = 1.0  #: the plant's m_L = this x the model's (parametric mismatch)
     pulley_inertia_factor: float = 1.0  #: the plant's I_p = this x the model's
+
+    def check_locked_pulley(self, *, file: str | Path | None = None, key: str = "plant.model") -> None:
+        """Raise `ConfigError` for a locked pulley on any plant but the closed form (only its model has a brake)."""
+        if self.lock_pulley and self.model != CLOSED_FORM:
+            raise ConfigError(f"a locked pulley is only available with the {CLOSED_FORM} plant", file=file, key=key,
+                              value=self.model)
 
 
 @dataclass(frozen=True)
@@ -198,9 +205,7 @@ class Scenario:
         if not changes:
             return self
         plant = dataclasses.replace(self.plant, **changes)
-        if plant.lock_pulley and plant.model != "closed_form":
-            raise ConfigError("a locked pulley is only available with the closed_form plant", key="--plant",
-                              value=plant.model)
+        plant.check_locked_pulley(key="--plant")
         return self.replace(plant=plant)
 
     def to_toml(self) -> str:
@@ -297,90 +302,115 @@ def _build(root: Table, path: Path) -> Scenario:
     start_length = start.number("cable_length", required=True, positive=True)
     goal_position = goal.vector("load_position", 3, required=True)
     goal_length = goal.number("cable_length", required=True, positive=True)
-    tunnels = []
+    tunnels = _read_tunnels(root, path)
+    horizon = _read_horizon(root.table("horizon"))
+    cost = _read_cost(root.table("cost"), path)
+    weights = _section(root, "weights", Weights, lambda table, name: table.number(name, nonnegative=True))
+    potential = _read_potential(root.table("potential"))
+    bounds = _read_bounds(root.table("bounds"), path)
+    plant = _read_plant(root.table("plant"))
+    solver = _read_solver(root.table("solver"))
+    measurement = _read_measurement(root.table("measurement"))
+    for table in (root, start, goal):
+        table.finish()
+    low, high = bounds.cable_length
+    for key, value in (("start.cable_length", start_length), ("goal.cable_length", goal_length)):
+        if not low <= value <= high:
+            raise ConfigError(f"outside the cable-length bounds [{low}, {high}]", file=path, key=key, value=value)
+    plant.check_locked_pulley(file=path)
+    if plant.step > horizon.dt:
+        raise ConfigError(f"must not exceed horizon.dt = {horizon.dt}", file=path, key="plant.step", value=plant.step)
+    return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
+                    start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
+                    tunnels=tunnels, horizon=horizon, cost=cost, weights=weights, potential=potential, bounds=bounds,
+                    plant=plant, solver=solver, measurement=measurement, source=str(path))
+
+
+def _read_tunnels(root: Table, path: Path) -> tuple[Tunnel, ...]:
     if not root.has("tunnels"):
         raise ConfigError("required key is missing (use tunnels = [] for free flight)", file=path, key="tunnels")
+    tunnels = []
     for t in root.tables("tunnels"):
         tunnels.append(Tunnel(x=_interval(t, "x"), y=_interval(t, "y"), z=_interval(t, "z"),
                               velocity=tuple(t.vector("velocity", 3, default=(0.0, 0.0, 0.0)).tolist())))
         t.finish()
-    horizon = root.table("horizon")
-    horizon_values = Horizon(N=horizon.integer("N", minimum=2, maximum=1000),
-                             dt=horizon.number("dt", positive=True, maximum=10.0),
-                             rk4_steps=horizon.integer("rk4_steps", minimum=1, maximum=100))
+    return tuple(tunnels)
+
+
+def _read_horizon(horizon: Table) -> Horizon:
+    values = Horizon(N=horizon.integer("N", minimum=2, maximum=1000),
+                     dt=horizon.number("dt", positive=True, maximum=10.0),
+                     rk4_steps=horizon.integer("rk4_steps", minimum=1, maximum=100))
     horizon.finish()
+    return values
 
-    def number_reader(table: Table, name: str):
-        return table.number(name, nonnegative=True)
 
-    cost = root.table("cost")
-    cost_values = CostSettings(mode=cost.string("mode", choices=("extended", "strict")),
-                               **{f.name: cost.number(f.name, nonnegative=True)
-                                  for f in dataclasses.fields(CostSettings) if f.name != "mode"})
+def _read_cost(cost: Table, path: Path) -> CostSettings:
+    values = CostSettings(mode=cost.string("mode", choices=("extended", "strict")),
+                          **{f.name: cost.number(f.name, nonnegative=True)
+                             for f in dataclasses.fields(CostSettings) if f.name != "mode"})
     cost.finish()
-    if cost_values.tension_softness <= 0:
-        raise ConfigError("must be > 0", file=path, key="cost.tension_softness", value=cost_values.tension_softness)
-    if cost_values.huber_delta <= 0 or cost_values.window_softness <= 0:
+    if values.tension_softness <= 0:
+        raise ConfigError("must be > 0", file=path, key="cost.tension_softness", value=values.tension_softness)
+    if values.huber_delta <= 0 or values.window_softness <= 0:
         raise ConfigError("must be > 0", file=path, key="cost.huber_delta / cost.window_softness",
-                          value=(cost_values.huber_delta, cost_values.window_softness))
-    weights = _section(root, "weights", Weights, number_reader)
-    potential = root.table("potential")
+                          value=(values.huber_delta, values.window_softness))
+    return values
+
+
+def _read_potential(potential: Table) -> Potential:
     alpha = potential.integer("alpha", minimum=2, maximum=64)
     if alpha % 2:
         raise potential.error("alpha", "must be an even integer (an odd power is not a potential)", alpha)
-    potential_values = Potential(alpha=alpha, beta=potential.number("beta", positive=True),
-                                 gamma=potential.number("gamma", positive=True))
+    values = Potential(alpha=alpha, beta=potential.number("beta", positive=True),
+                       gamma=potential.number("gamma", positive=True))
     potential.finish()
-    bounds = root.table("bounds")
-    bounds_values = Bounds(cable_length=_interval(bounds, "cable_length", positive=True),
-                           cable_length_tightening=bounds.number("cable_length_tightening", nonnegative=True),
-                           thrust=_interval(bounds, "thrust"), moment=bounds.number("moment", positive=True),
-                           pulley_torque=bounds.number("pulley_torque", positive=True),
-                           tilt=bounds.number("tilt", positive=True, maximum=1.5))
+    return values
+
+
+def _read_bounds(bounds: Table, path: Path) -> Bounds:
+    values = Bounds(cable_length=_interval(bounds, "cable_length", positive=True),
+                    cable_length_tightening=bounds.number("cable_length_tightening", nonnegative=True),
+                    thrust=_interval(bounds, "thrust"), moment=bounds.number("moment", positive=True),
+                    pulley_torque=bounds.number("pulley_torque", positive=True),
+                    tilt=bounds.number("tilt", positive=True, maximum=1.5))
     bounds.finish()
-    if bounds_values.thrust[0] < 0:
+    if values.thrust[0] < 0:
         raise ConfigError("the lower thrust bound must be >= 0 (rotors push)", file=path, key="bounds.thrust",
-                          value=list(bounds_values.thrust))
-    plant = root.table("plant")
-    plant_values = PlantSettings(model=plant.string("model", choices=PLANT_MODELS),
-                                 step=plant.number("step", positive=True, maximum=0.1),
-                                 lock_pulley=plant.boolean("lock_pulley", False),
-                                 load_mass_factor=plant.number("load_mass_factor", 1.0, positive=True),
-                                 pulley_inertia_factor=plant.number("pulley_inertia_factor", 1.0, positive=True))
+                          value=list(values.thrust))
+    return values
+
+
+def _read_plant(plant: Table) -> PlantSettings:
+    values = PlantSettings(model=plant.string("model", choices=PLANT_MODELS),
+                           step=plant.number("step", positive=True, maximum=0.1),
+                           lock_pulley=plant.boolean("lock_pulley", False),
+                           load_mass_factor=plant.number("load_mass_factor", 1.0, positive=True),
+                           pulley_inertia_factor=plant.number("pulley_inertia_factor", 1.0, positive=True))
     plant.finish()
-    solver = root.table("solver")
-    solver_values = SolverSettings(max_consecutive_faults=solver.integer("max_consecutive_faults", minimum=1),
-                                   qp_tolerance=solver.number("qp_tolerance", positive=True),
-                                   qp_max_iter=solver.integer("qp_max_iter", minimum=1),
-                                   goal_tolerance=solver.number("goal_tolerance", positive=True),
-                                   qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
-                                   qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
-                                   codegen=solver.string("codegen", choices=CODEGEN_MODES))
+    return values
+
+
+def _read_solver(solver: Table) -> SolverSettings:
+    values = SolverSettings(max_consecutive_faults=solver.integer("max_consecutive_faults", minimum=1),
+                            qp_tolerance=solver.number("qp_tolerance", positive=True),
+                            qp_max_iter=solver.integer("qp_max_iter", minimum=1),
+                            goal_tolerance=solver.number("goal_tolerance", positive=True),
+                            qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
+                            qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
+                            codegen=solver.string("codegen", choices=CODEGEN_MODES))
     solver.finish()
-    measurement = root.table("measurement")
-    measurement_values = Measurement(
+    return values
+
+
+def _read_measurement(measurement: Table) -> Measurement:
+    values = Measurement(
         **{name: measurement.number(name, nonnegative=True) for name in (
             "position_noise", "velocity_noise", "angle_noise", "rate_noise", "length_noise", "length_rate_noise")},
         delay_steps=measurement.integer("delay_steps", minimum=0, maximum=100),
         seed=measurement.integer("seed", minimum=0))
     measurement.finish()
-    for table in (root, start, goal):
-        table.finish()
-    low, high = bounds_values.cable_length
-    for key, value in (("start.cable_length", start_length), ("goal.cable_length", goal_length)):
-        if not low <= value <= high:
-            raise ConfigError(f"outside the cable-length bounds [{low}, {high}]", file=path, key=key, value=value)
-    if plant_values.lock_pulley and plant_values.model != "closed_form":
-        raise ConfigError("a locked pulley is only available with the closed_form plant", file=path,
-                          key="plant.model", value=plant_values.model)
-    if plant_values.step > horizon_values.dt:
-        raise ConfigError(f"must not exceed horizon.dt = {horizon_values.dt}", file=path, key="plant.step",
-                          value=plant_values.step)
-    return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
-                    start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
-                    tunnels=tuple(tunnels), horizon=horizon_values, cost=cost_values, weights=weights,
-                    potential=potential_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
-                    measurement=measurement_values, source=str(path))
+    return values
 
 
 def paper_scenarios() -> list[Path]:

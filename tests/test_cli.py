@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+from pulley_verify.consistency import MODEL_TOLERANCE
 from pulley_verify.params import default_params_path
 
 
@@ -22,9 +23,9 @@ def test_check_model_writes_json_and_passes(tmp_path):
     data = json.loads(out.read_text())
     for pair in ("closed_form_vs_drake", "closed_form_vs_pinocchio", "drake_vs_pinocchio"):
         assert set(data[pair]) == {"x_L", "p", "Phi", "v_L", "omega", "Omega", "L", "Ldot", "overall"}
-        assert data[pair]["overall"]["max_rel_err"] < 1e-9
+        assert data[pair]["overall"]["max_rel_err"] < MODEL_TOLERANCE
         assert data[pair]["overall"]["max_abs_err"] >= 0.0
-    assert data["n"] == 40 and data["passed"] is True
+    assert data["n"] == 40 and data["passed"] is True and data["tolerance"] == MODEL_TOLERANCE
 
 
 def test_bad_parameter_file_exits_2_with_one_line(tmp_path):

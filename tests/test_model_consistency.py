@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from pulley_verify import state as S
-from pulley_verify.consistency import block_errors, check_model, compare, evaluate_all, random_states
+from pulley_verify.consistency import MODEL_TOLERANCE, block_errors, check_model, compare, evaluate_all, random_states
 from pulley_verify.dynamics import MODEL_TERMS, ClosedFormModel, hover_input
 from pulley_verify.multibody import DrakeModel
 from pulley_verify.multibody.drake_simulation import simulate_open_loop
 
-TOLERANCE = 1e-9  # relative, per block of xdot (see consistency.RELATIVE_FLOOR)
+TOLERANCE = MODEL_TOLERANCE  # relative, per block of xdot (see consistency.RELATIVE_FLOOR), as check-model judges
 
 
 @pytest.fixture(scope="module")

@@ -26,7 +26,7 @@ from pulley_verify.run_record import (
     read_verification,
 )
 from pulley_verify.scenario import load_scenario
-from pulley_verify.verify import verify_run
+from pulley_verify.verify.run import verify_run
 
 REPORTS = Path(__file__).resolve().parent.parent / "reports" / "runs"
 

@@ -15,7 +15,7 @@ from pulley_verify.multibody.scene import Scene
 from pulley_verify.scenario import Tunnel
 
 TUNNEL = Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.2, 1.8))
-#: m, Drake's capsule-box and sphere-box signed distance vs an exact reference (DESIGN measures about 2e-4).
+#: m, Drake's capsule-box and sphere-box signed distance vs an exact reference (measured within about 2e-4).
 DRAKE_TOLERANCE = 2e-4
 
 

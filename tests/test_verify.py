@@ -20,8 +20,8 @@ from pulley_verify.plant import ClosedFormPlant
 from pulley_verify.resources import data_dir
 from pulley_verify.run_record import Trajectory, save_run
 from pulley_verify.scenario import load_scenario
-from pulley_verify.verify import verify_run
 from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE
+from pulley_verify.verify.run import verify_run
 
 #: Step defect of a run flown on the closed-form plant (RK4, 1 ms): measured about 1e-10 on every paper scenario.
 INTEGRATION_ERROR = 1e-8

@@ -1,10 +1,11 @@
 """A union of capsules that contains a solid disc (a short cylinder) and exceeds it by at most a stated tolerance.
 
-Drake's box-box and convex-box signed distances are wrong in some symmetric poses (see DESIGN, "Known pitfalls"),
-while sphere-box and capsule-box are accurate; verification therefore models the quadrotor's rotor disc (radius R,
-height h, axis along body z) by capsules. The cover is *safe*: it contains the whole solid cylinder C, so a distance
-measured to it never exceeds the distance to C, and every point of it lies within ``tolerance`` of C, so it is never
-smaller by more than that. Both facts are established when the cover is built, not assumed:
+Drake's box-box and convex-box signed distances are wrong in some symmetric poses (a box centred on a plate's
+y = 0 plane: 0.775 m reported where the true distance is 0.333 m, FCL issue 508; hover at the origin is such a pose),
+while sphere-box is exact and capsule-box within about 2e-4 m; verification therefore models the quadrotor's rotor
+disc (radius R, height h, axis along body z) by capsules. The cover is *safe*: it contains the whole solid cylinder
+C, so a distance measured to it never exceeds the distance to C, and every point of it lies within ``tolerance`` of
+C, so it is never smaller by more than that. Both facts are established when the cover is built, not assumed:
 
 - overshoot: the signed distance to C is convex, so over a capsule (axis segment plus a ball of radius rho) it is at
   most ``max(sd(end_0), sd(end_1)) + rho``; every capsule is sized so this is <= ``tolerance``;

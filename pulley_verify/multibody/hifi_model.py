@@ -13,7 +13,8 @@ Differences from `DrakeModel` (which is the paper's model (1)-(6) exactly):
 So the rotor terms the paper drops (axial coupling I_p e_p . Omega', gyroscopic (I_p L' / r) Omega x e_p) are
 present, and the motor's reaction is balanced inside the system: hanging still is an equilibrium with M = 0, where
 the paper's (5) needs M = tau e_p. An MPC built on (5) therefore applies a pitch moment of about m_L g r too much on
-this plant (see DESIGN, "Known pitfalls"). Time stepping is Drake's discrete (SAP) scheme at ``time_step``.
+this plant, a real model mismatch that verification measures. Time stepping is Drake's discrete (SAP) scheme at
+``time_step``.
 """
 
 from __future__ import annotations

@@ -235,4 +235,7 @@ class FullSqpSolver(GaussNewtonSqp):
         return solution.us[0].copy(), stats
 
 
-SOLVERS = {"rti": RtiSolver, "full_sqp": FullSqpSolver}
+#: The MPC solvers by name (`plan --solver`, a sweep's ``solver``).
+SOLVERS = {RtiSolver.name: RtiSolver, FullSqpSolver.name: FullSqpSolver}
+#: The solver of the paper's real-time MPC.
+DEFAULT_SOLVER = RtiSolver.name

@@ -42,14 +42,13 @@ from pulley_verify.run_record import (
     verification_path,
     write_verification,
 )
-from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, load_scenario, paper_scenarios
-from pulley_verify.verify import verify_run
-from pulley_verify.verify.collisions import SUBSAMPLES
-from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE
+from pulley_verify.scenario import DRAKE_PLANTS, load_scenario, paper_scenarios
 from pulley_verify.verify.divergence import divergence
+from pulley_verify.verify.run import verify_run
+from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE, SUBSAMPLES
 
 #: Drake plants each scenario is also flown on (`plan --plant`), compared with the closed-form plant's run.
-REPORT_PLANTS = tuple(model for model in PLANT_MODELS if model != CLOSED_FORM)
+REPORT_PLANTS = DRAKE_PLANTS
 
 
 def verify_digest(report: VerificationReport) -> dict:

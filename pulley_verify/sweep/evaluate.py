@@ -84,7 +84,7 @@ def verify_check(run_dir: Path) -> dict:
     """The case's verification by `pulley_verify.verify.verify_run` (Drake geometry, step replay, tension) on its
     run directory, as table columns."""
     from pulley_verify.run_record import verification_path, write_verification
-    from pulley_verify.verify import verify_run
+    from pulley_verify.verify.run import verify_run
 
     report = verify_run(run_dir)
     write_verification(verification_path(run_dir), report)  # as `pulley-verify verify DIR` writes it

@@ -28,6 +28,7 @@ import numpy as np
 
 from pulley_verify.config import Table, check_number, read_toml
 from pulley_verify.errors import ConfigError
+from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS
 from pulley_verify.params import PhysicalParams, default_params_path, load_params, load_params_data
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import Scenario, load_scenario, load_scenario_data, with_defaults
@@ -36,7 +37,8 @@ from pulley_verify.scenario import Scenario, load_scenario, load_scenario_data, 
 SWEEPS_DIR = "sweeps"
 #: Which closed-loop runs a sweep keeps as run directories (``DIR/runs/<case_id>/``).
 KEEP_RUNS = ("none", "failed", "all")
-SOLVERS = ("rti", "full_sqp")
+#: The kept runs of a sweep that does not say.
+DEFAULT_KEEP_RUNS = "failed"
 #: How a case is checked: "verify" (`pulley_verify.verify.verify_run`: Drake geometry, step replay, cable tension)
 #: or "analytic" (the exact clearances of `pulley_verify.mpc.summarize` only; faster).
 CHECKS = ("verify", "analytic")
@@ -251,10 +253,10 @@ def load_sweep(path: str | Path) -> SweepSpec:
         # a [params] table would be ambiguous with params.* keys: overrides go in [overrides]
         raise root.error("params", "expected a parameter file name (override values under [overrides] as "
                                    "\"params.pulley.radius\" = ...)", params_name)
-    solver = root.string("solver", "rti", choices=SOLVERS)
+    solver = root.string("solver", DEFAULT_SOLVER, choices=tuple(SOLVERS))
     check = root.string("check", "verify", choices=CHECKS)
     seeds = root.integer("seeds", 1, minimum=1, maximum=10_000)
-    keep_runs = root.string("keep_runs", "failed", choices=KEEP_RUNS)
+    keep_runs = root.string("keep_runs", DEFAULT_KEEP_RUNS, choices=KEEP_RUNS)
     overrides_table = root.table("overrides")
     grid_table = root.table("grid")
     random_table = root.table("random")

@@ -1,6 +1,4 @@
-"""Verification of recorded runs in Drake: collisions from geometry, step consistency (model mismatch), cable
-tension, and the divergence of closed loops flown on different plants."""
-
-from pulley_verify.verify.run import verify_run
-
-__all__ = ["verify_run"]
+"""Verification of recorded runs in Drake: collisions from geometry (`collisions`), step consistency (`consistency`),
+cable tension (`tension`), all three on a run directory (`run.verify_run`), and the divergence of closed loops flown
+on different plants (`divergence`, `closed_loop`). Import the modules themselves: this package imports nothing, so
+its light `settings` load without Drake."""

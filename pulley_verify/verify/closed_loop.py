@@ -7,26 +7,28 @@ import dataclasses
 from pathlib import Path
 
 from pulley_verify.mpc import plan
+from pulley_verify.ocp.solver import DEFAULT_SOLVER
 from pulley_verify.params import PhysicalParams
 from pulley_verify.run_record import RunSummary, Trajectory, write_summary
-from pulley_verify.scenario import Scenario
+from pulley_verify.scenario import CLOSED_FORM, Scenario
 from pulley_verify.verify.divergence import divergence
 
 
 def is_reference(scenario: Scenario) -> bool:
     """Whether ``scenario`` flies the closed-form plant with the model's own parameters."""
     p = scenario.plant
-    return p.model == "closed_form" and p.load_mass_factor == 1.0 and p.pulley_inertia_factor == 1.0
+    return p.model == CLOSED_FORM and p.load_mass_factor == 1.0 and p.pulley_inertia_factor == 1.0
 
 
-def plan_with_reference(scenario: Scenario, out: str | Path | None, params: PhysicalParams, *, solver: str = "rti",
+def plan_with_reference(scenario: Scenario, out: str | Path | None, params: PhysicalParams, *,
+                        solver: str = DEFAULT_SOLVER,
                         progress: bool = False, reference: bool = True) -> tuple[Trajectory, RunSummary]:
     """`plan` on the scenario's plant; unless it is the closed-form plant with the model's parameters (or
     ``reference`` is False) also the closed-form run, and their `divergence` in the summary
     (``divergence_from_closed_form``, also written to out/summary.json)."""
     traj, summary = plan(scenario, out, params, solver=solver, progress=progress)
     if reference and not is_reference(scenario):
-        base = scenario.replace(plant=dataclasses.replace(scenario.plant, model="closed_form", load_mass_factor=1.0,
+        base = scenario.replace(plant=dataclasses.replace(scenario.plant, model=CLOSED_FORM, load_mass_factor=1.0,
                                                           pulley_inertia_factor=1.0))
         ref, ref_summary = plan(base, None, params, solver=solver, progress=progress)
         gap = dataclasses.replace(divergence(traj.t, traj.x, ref.t, ref.x),

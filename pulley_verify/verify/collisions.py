@@ -22,11 +22,10 @@ from pulley_verify.multibody.scene import PLATE_THICKNESS, QUADROTOR_TOLERANCE, 
 from pulley_verify.params import PhysicalParams
 from pulley_verify.run_record import CollisionSummary, ContactEvent
 from pulley_verify.scenario import Scenario, Tunnel
+from pulley_verify.verify.settings import MAX_DISTANCE, SUBSAMPLES
 
-#: Default sub-samples between consecutive recorded states.
-SUBSAMPLES = 5
-#: m, default distance beyond which a body's clearance is not computed exactly (reported as "farther than this").
-MAX_DISTANCE = 0.5
+__all__ = ["MAX_DISTANCE", "SUBSAMPLES", "CollisionReport", "check_collisions", "point_speeds", "sample_indices"]
+
 
 
 @dataclass

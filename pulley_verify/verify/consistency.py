@@ -21,13 +21,14 @@ from tqdm import tqdm
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
 from pulley_verify.run_record import ReplaySummary, WorstStep
+from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE
 
-#: Largest step defect (inf norm of the state difference over one interval) a consistent run may show.
-STEP_DEFECT_TOLERANCE = 1e-6
+__all__ = ["STEP_DEFECT_TOLERANCE", "StepConsistencyReport", "replay_defects", "state_difference"]
+
 
 
 @dataclass
-class ConsistencyReport:
+class StepConsistencyReport:
     """Per-interval defects of a replay (inf norm), their per-block maxima and the tolerance they are judged by."""
 
     times: np.ndarray  #: (T - 1,) s, start of each interval
@@ -63,7 +64,7 @@ def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,
-                   tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False) -> ConsistencyReport:
+                   tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False) -> StepConsistencyReport:
     """Replay every interval of (t, x, u) in ``plant`` (default: `DrakePlant` of ``params``) and measure defects."""
     if plant is None:
         from pulley_verify.multibody.drake_plant import DrakePlant
@@ -75,5 +76,5 @@ def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: Physical
         diffs[k] = state_difference(plant.advance_to(x[k], u[k], float(t[k + 1] - t[k])), x[k + 1])
     block_max = {name: float(np.abs(diffs[:, sl]).max()) if len(diffs) else 0.0
                  for name, sl in S.STATE_BLOCKS.items()}
-    return ConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
+    return StepConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
                              block_max=block_max, tolerance=tolerance, replay_plant=plant.name)

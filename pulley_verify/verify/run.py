@@ -7,8 +7,9 @@ from pathlib import Path
 
 from pulley_verify.params import PhysicalParams
 from pulley_verify.run_record import ReplaySummary, VerificationReport, VerificationTiming, load_run
-from pulley_verify.verify.collisions import MAX_DISTANCE, SUBSAMPLES, check_collisions, sample_indices
-from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE, replay_defects
+from pulley_verify.verify.collisions import check_collisions, sample_indices
+from pulley_verify.verify.consistency import replay_defects
+from pulley_verify.verify.settings import MAX_DISTANCE, STEP_DEFECT_TOLERANCE, SUBSAMPLES
 from pulley_verify.verify.tension import tension_along
 
 #: Why a run with a locked pulley has no step replay.
