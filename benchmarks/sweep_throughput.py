@@ -60,6 +60,7 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "sweep_throughput.json")
     args = parser.parse_args()
     from pulley_verify.io import write_json
+    from pulley_verify.resources import portable_path
     from pulley_verify.sweep.runner import run_sweep
     from pulley_verify.sweep.spec import load_sweep, resolve_spec_path
 
@@ -90,7 +91,7 @@ def main() -> int:
     for row in results:
         by_check.setdefault(row["check"], {})[row["workers"]] = row["runs_per_minute"]
     speedup = {check: (rates[2] / rates[1] if 1 in rates and 2 in rates else None) for check, rates in by_check.items()}
-    report = {"spec": str(base.source), "results": results, "speedup_2_over_1": speedup,
+    report = {"spec": portable_path(base.source), "results": results, "speedup_2_over_1": speedup,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform(),
                           "processor": platform.processor() or platform.machine()}}
     write_json(args.json, report)

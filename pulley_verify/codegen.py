@@ -48,7 +48,9 @@ class CompiledGroup:
     sizes: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"compiled": self.compiled, "cache_hit": self.cache_hit, "library": str(self.library or ""),
+        # the library's file name: its folder is the machine's cache (`cache_dir`), not part of a result
+        return {"compiled": self.compiled, "cache_hit": self.cache_hit,
+                "library": self.library.name if self.library else "",
                 "generate_s": self.generate_seconds, "compile_s": self.compile_seconds,
                 "fallback_reason": self.fallback_reason, **self.sizes}
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from pulley_verify.resources import portable_path
 from pulley_verify.sweep.evaluate import OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
 
@@ -142,7 +143,7 @@ def summarize_sweep(spec: SweepSpec, cases: list[Case], rows: list[dict]) -> dic
     counts = Counter(row["outcome"] for row in rows)
     checks = sorted({row.get("check") for row in rows if row.get("check")})
     return {
-        "sweep": spec.name, "description": spec.description, "spec": str(spec.source), "base": spec.base_name,
+        "sweep": spec.name, "description": spec.description, "spec": portable_path(spec.source), "base": spec.base_name,
         "solver": spec.solver, "cases": len(cases), "rows": len(rows), "missing": len(cases) - len(rows),
         "outcomes": {o: counts[o] for o in OUTCOMES},
         "pass_rate": counts["passed"] / len(rows) if rows else None,

@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 from pulley_verify.params import PhysicalParams
+from pulley_verify.resources import portable_path
 from pulley_verify.run_record import ReplaySummary, VerificationReport, VerificationTiming, load_run
 from pulley_verify.verify.collisions import check_collisions, sample_indices
 from pulley_verify.verify.consistency import replay_defects
@@ -52,7 +53,7 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
         failures.append("slack cable")
     summary = run.summary
     return VerificationReport(
-        run=str(run.directory), scenario=summary.scenario if summary else scenario.name,
+        run=portable_path(run.directory), scenario=summary.scenario if summary else scenario.name,
         plant=summary.plant if summary and summary.plant else {"name": scenario.plant.model},
         status=traj.status, duration_s=float(traj.t[-1] - traj.t[0]), steps=len(traj.u), subsamples=subsamples,
         passed=not failures, failures=tuple(failures), collisions=collisions.summary(), replay=replay,
