@@ -100,10 +100,8 @@ def test_jacobians_vanish_outside_their_structural_patterns(params, scenario):
     assert np.all(lin["Jx_N"][~ocp.patterns["Jx_N"]] == 0.0)
 
 
-def test_compiled_functions_equal_casadis_virtual_machine(params, scenario, tmp_path, monkeypatch):
+def test_compiled_functions_equal_casadis_virtual_machine(params, scenario, tmp_path, monkeypatch, c_compiler):
     monkeypatch.setenv("PULLEY_VERIFY_CACHE", str(tmp_path))
-    if codegen.find_compiler() is None:
-        pytest.skip("no C compiler on this machine")
     compiled = Transcription(params, _compiled_mode(scenario, "always"))
     interpreted = Transcription(params, _compiled_mode(scenario, "never"))
     assert compiled.compiled and not interpreted.compiled
@@ -121,10 +119,9 @@ def test_compiled_functions_equal_casadis_virtual_machine(params, scenario, tmp_
     assert compiled.cost(xs, us, ps, ws) == pytest.approx(interpreted.cost(xs, us, ps, ws), rel=1e-12)
 
 
-def test_compiled_libraries_are_cached_and_compilation_falls_back_cleanly(params, scenario, tmp_path, monkeypatch):
+def test_compiled_libraries_are_cached_and_compilation_falls_back_cleanly(params, scenario, tmp_path, monkeypatch,
+                                                                          c_compiler):
     monkeypatch.setenv("PULLEY_VERIFY_CACHE", str(tmp_path))
-    if codegen.find_compiler() is None:
-        pytest.skip("no C compiler on this machine")
     first = Transcription(params, _compiled_mode(scenario, "auto"))
     assert all(group.compiled and not group.cache_hit and group.compile_seconds > 0 for group in first.codegen)
     second = Transcription(params, _compiled_mode(scenario, "auto"))

@@ -7,7 +7,6 @@ except under CI (``CI`` set), where its absence is a failure.
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -79,11 +78,8 @@ def _screenshot(page: Path, png: Path, size: str, profile: Path) -> np.ndarray:
     return mpimg.imread(png)[..., :3]
 
 
-def test_pages_render_in_headless_chromium(report_dir, tmp_path):
-    if _chromium() is None:
-        if os.environ.get("CI"):
-            pytest.fail("CI must have chromium (.ci/run installs Debian's chromium)")
-        pytest.skip("chromium is not installed (apt-get install chromium)")
+def test_pages_render_in_headless_chromium(report_dir, tmp_path, tool_required):
+    tool_required(_chromium(), "chromium", ".ci/run installs Debian's chromium: apt-get install chromium")
     index = _screenshot(report_dir / "index.html", tmp_path / "index.png", "1280,2400", tmp_path / "profile")
     assert index.std() > 0.05  # text, tables and figures, not a blank page
     # the figures were loaded: the load's orange path colour appears in the page's pixels
