@@ -62,15 +62,19 @@ def test_a_run_directory_round_trips_and_records_its_schema(short_run):
     assert run.trajectory.fault_messages == traj.fault_messages and run.trajectory.status == traj.status
 
 
+def copy_with_summary(run: Path, destination: Path, change) -> Path:
+    """A copy of a run directory whose summary.json is ``change(data)``."""
+    destination.mkdir()
+    for path in run.iterdir():
+        (destination / path.name).write_bytes(path.read_bytes())
+    data = json.loads((destination / SUMMARY_FILE).read_text())
+    (destination / SUMMARY_FILE).write_text(json.dumps(change(data)))
+    return destination
+
+
 def test_a_run_directory_without_a_schema_loads_as_version_1(short_run, tmp_path):
     out, _, summary = short_run
-    old = tmp_path / "old"
-    old.mkdir()
-    for path in out.iterdir():
-        (old / path.name).write_bytes(path.read_bytes())
-    data = json.loads((old / SUMMARY_FILE).read_text())
-    del data["schema"]
-    (old / SUMMARY_FILE).write_text(json.dumps(data))
+    old = copy_with_summary(out, tmp_path / "old", lambda data: {k: v for k, v in data.items() if k != "schema"})
     run = load_run(old)
     assert run.schema == 1 and run.summary.to_json() == summary.to_json()
     assert verify_run(old).passed
@@ -78,12 +82,7 @@ def test_a_run_directory_without_a_schema_loads_as_version_1(short_run, tmp_path
 
 def test_an_unknown_schema_fails_with_one_line_naming_it(short_run, tmp_path):
     out, _, _ = short_run
-    future = tmp_path / "future"
-    future.mkdir()
-    for path in out.iterdir():
-        (future / path.name).write_bytes(path.read_bytes())
-    data = json.loads((future / SUMMARY_FILE).read_text())
-    (future / SUMMARY_FILE).write_text(json.dumps({**data, "schema": 99}))
+    future = copy_with_summary(out, tmp_path / "future", lambda data: {**data, "schema": 99})
     with pytest.raises(ConfigError, match="schema = 99: run-directory schema 99 is not one this pulley-verify reads"):
         load_run(future)
     result = subprocess.run([sys.executable, "-m", "pulley_verify", "verify", str(future), "--quiet"],
