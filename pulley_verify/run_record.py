@@ -113,7 +113,9 @@ def _decode(hint: Any, value: Any, file, key: str) -> Any:
         if not isinstance(value, list):
             raise ConfigError("must be a JSON list", file=file, key=key, value=value)
         items = args[:1] * len(value) if len(args) == 2 and args[1] is Ellipsis else args
-        return tuple(_decode(a, v, file, key) for a, v in zip(items, value, strict=False))
+        if len(items) != len(value):
+            raise ConfigError(f"must be a list of {len(items)} entries", file=file, key=key, value=value)
+        return tuple(_decode(a, v, file, key) for a, v in zip(items, value, strict=True))
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError("must be a JSON object", file=file, key=key, value=value)

@@ -97,4 +97,7 @@ def test_a_missing_required_key_is_named(short_run, tmp_path):
     del data["final_error_m"]
     with pytest.raises(ConfigError, match="final_error_m: required key is missing"):
         RunSummary.from_json(data, out / SUMMARY_FILE)
+    data = {**json.loads((out / SUMMARY_FILE).read_text()), "cable_length_range_m": [0.4, 0.9, 1.0]}
+    with pytest.raises(ConfigError, match=r"cable_length_range_m = \[0.4, 0.9, 1.0\]: must be a list of 2 entries"):
+        RunSummary.from_json(data, out / SUMMARY_FILE)
     assert (out / TRAJECTORY_FILE).is_file()
