@@ -4,6 +4,7 @@ Layout of ``out`` (default ``reports/``):
 
     index.html                 the report (open it in a browser; no network needed)
     report.json                every figure of the tables, machine-readable
+    RESULTS.md                 the same figures as Markdown (`pulley_verify.report.results`)
     fig4_overview.png, fig5_overview.png
     <scenario>.png             the run in the style of the paper's Fig. 4 / 5
     <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
@@ -33,6 +34,7 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.report import html as H
 from pulley_verify.report.figures import overview_figure, run_figure, save_figure
 from pulley_verify.report.replay import write_replay
+from pulley_verify.report.results import write_results
 from pulley_verify.resources import portable_path
 from pulley_verify.run_record import (
     SUMMARY_FILE,
@@ -185,6 +187,7 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
         data["sweeps"] = _sweeps(out)
         data["elapsed_s"] = time.time() - started
         write_json(out / "report.json", data)
+        write_results(out)  # RESULTS.md: the measured figures the README and docs/ link to
         write_text(out / "index.html", render_index(data, results))
     return Report(scenarios=results, data=data)
 
@@ -295,7 +298,7 @@ def _bench_section(b: dict) -> tuple[str, str]:
         + f"<p class='small'>{H.esc(b['scenario'])}, N = {b['N']}, dt = {b['dt']} s, one closed loop each; "
           "paper: MATMPC, compiled C, qpOASES, Intel i7-1165G7."
         + (" Here the converged SQP does not reach the goal while the RTI does: it stalls in front of the "
-           "tunnel, a local minimum of the extended cost (README, Performance)." if sqp and rti["reached"]
+           "tunnel, a local minimum of the extended cost (docs/performance.md)." if sqp and rti["reached"]
            and not sqp["reached"] else "") + "</p>")
 
 

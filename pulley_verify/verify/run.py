@@ -20,7 +20,8 @@ REPLAY_SKIPPED_LOCKED = "locked pulley: the Drake plant has no brake on the cabl
 def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, subsamples: int = SUBSAMPLES,
                defect_tolerance: float = STEP_DEFECT_TOLERANCE, max_distance: float = MAX_DISTANCE,
                progress: bool = False) -> VerificationReport:
-    """The verification report of a run directory (see README, "verify"); ``passed`` is False when a check fails.
+    """The verification report of a run directory (docs/verification.md, keys in docs/outputs.md); ``passed`` is
+    False when a check fails.
 
     Raises `ConfigError` for a directory that is not a readable run.
     """
