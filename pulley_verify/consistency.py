@@ -14,7 +14,6 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import ClosedFormModel, hover_input
-from pulley_verify.multibody import DrakeModel, PinocchioModel
 from pulley_verify.params import PhysicalParams
 
 IMPLEMENTATIONS = ("closed_form", "drake", "pinocchio")
@@ -23,6 +22,10 @@ PAIRS = (("closed_form", "drake"), ("closed_form", "pinocchio"), ("drake", "pino
 #: smaller than this (e.g. L'' = 8.6e-6 m/s^2, a difference of terms of size 10) is compared absolutely at
 #: 1e-9 * 1e-3 = 1e-12, which is round-off of its terms; larger blocks are compared relatively.
 RELATIVE_FLOOR = 1e-3
+#: Largest relative error per block of xdot that `check-model` accepts between two implementations.
+MODEL_TOLERANCE = 1e-9
+#: Random states `check_model` compares by default.
+DEFAULT_STATES = 1000
 
 
 @dataclass(frozen=True)
@@ -101,7 +104,7 @@ def block_errors(a: np.ndarray, b: np.ndarray) -> dict[str, tuple[float, float]]
 
 
 @dataclass
-class ConsistencyReport:
+class ModelConsistencyReport:
     """Result of `check_model`: per pair and block, the largest absolute and relative xdot error."""
 
     n: int
@@ -123,6 +126,8 @@ class ConsistencyReport:
 
 def implementations(params: PhysicalParams, dynamics: str = "paper") -> dict:
     """The three implementations of a model: the closed form, Drake and Pinocchio (with a rotor body if "exact")."""
+    from pulley_verify.multibody import DrakeModel, PinocchioModel  # Drake and Pinocchio only when compared
+
     if dynamics == "exact":
         from pulley_verify.multibody.rotor_model import RotorDrakeModel, RotorPinocchioModel
 
@@ -162,7 +167,8 @@ def compare(results: dict[str, np.ndarray]) -> dict[str, dict[str, dict[str, flo
     return errors
 
 
-def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0, dynamics: str = "paper") -> ConsistencyReport:
+def check_model(params: PhysicalParams, n: int = DEFAULT_STATES, seed: int = 0,
+                dynamics: str = "paper") -> ModelConsistencyReport:
     """Compare the three implementations of the ``dynamics`` model at ``n`` seeded random states and disturbances."""
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
@@ -171,8 +177,8 @@ def check_model(params: PhysicalParams, n: int = 1000, seed: int = 0, dynamics: 
         us[:, S.MOMENT] -= hover_input(params)[S.MOMENT]
     ds = random_disturbances(n, seed)
     results, timing = evaluate_all(params, xs, us, implementations(params, dynamics), ds)
-    return ConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
-                             rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]), dynamics=dynamics)
+    return ModelConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
+                                  rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]), dynamics=dynamics)
 
 
 def dropped_rotor_terms(params: PhysicalParams, xs: np.ndarray, xdots: np.ndarray) -> dict[str, dict[str, float]]:

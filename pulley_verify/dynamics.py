@@ -20,6 +20,7 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
+from pulley_verify.scenario import MODEL_DYNAMICS as SCENARIO_MODELS
 
 #: Terms of the model that `build_dynamics` can omit or flip, for ablation studies and for showing that the
 #: model-consistency tests detect a wrong model.
@@ -51,8 +52,8 @@ def euler_rate_matrix_sym(phi_theta_psi):
     return ca.vertcat(ca.horzcat(1, sf * tt, cf * tt), ca.horzcat(0, cf, -sf), ca.horzcat(0, sf / ct, cf / ct))
 
 
-#: The models the MPC can use (``[model] dynamics``): the paper's (1)-(6), or `exact_rotor_accelerations`.
-MODEL_DYNAMICS = ("paper", "exact")
+#: The models the MPC can use (``[model] dynamics``): `_accelerations` (the paper's) or `exact_rotor_accelerations`.
+MODEL_DYNAMICS = SCENARIO_MODELS
 
 
 def _disturbance_parts(d):
@@ -336,3 +337,15 @@ class ModelIntegrator:
     def advance(self, x: np.ndarray, inputs: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The state (20,) after ``len(inputs)`` steps (see `states`)."""
         return self.states(x, inputs, d)[-1] if len(inputs) else np.array(x, dtype=float)
+
+
+def held_inputs(u: np.ndarray, previous: np.ndarray | None, latency_steps: int, substeps: int) -> np.ndarray:
+    """The input (substeps, 5) on each plant step of an interval: ``previous`` for ``latency_steps``, then ``u``."""
+    if not 0 <= latency_steps < substeps:
+        raise ValueError(f"latency_steps must be in [0, {substeps}), got {latency_steps}")
+    inputs = np.repeat(np.asarray(u, dtype=float)[None, :], substeps, axis=0)
+    if latency_steps:
+        if previous is None:
+            raise ValueError("an input latency needs the previous input")
+        inputs[:latency_steps] = previous
+    return inputs

@@ -18,12 +18,12 @@ from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from pulley_verify import state as S
+from pulley_verify.dynamics import held_inputs
 from pulley_verify.errors import ConfigError
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
 from pulley_verify.multibody.hifi_model import HifiModel
 from pulley_verify.params import PhysicalParams
-from pulley_verify.plant import held_inputs
 
 #: Default target accuracy of the continuous plant's RK5 (Drake's relative error measure per step).
 DRAKE_ACCURACY = 1e-12

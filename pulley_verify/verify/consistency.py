@@ -21,13 +21,15 @@ from tqdm import tqdm
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
 from pulley_verify.state import state_difference
+from pulley_verify.run_record import ReplaySummary, WorstStep
+from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE
 
-#: Largest step defect (inf norm of the state difference over one interval) a consistent run may show.
-STEP_DEFECT_TOLERANCE = 1e-6
+__all__ = ["STEP_DEFECT_TOLERANCE", "StepConsistencyReport", "replay_defects", "state_difference"]
+
 
 
 @dataclass
-class ConsistencyReport:
+class StepConsistencyReport:
     """Per-interval defects of a replay (inf norm), their per-block maxima and the tolerance they are judged by."""
 
     times: np.ndarray  #: (T - 1,) s, start of each interval
@@ -44,19 +46,20 @@ class ConsistencyReport:
     def consistent(self) -> bool:
         return self.max_defect <= self.tolerance
 
-    def to_dict(self) -> dict:
+    def summary(self) -> ReplaySummary:
+        """What verify.json records of the replay."""
         k = int(self.defects.argmax()) if len(self.defects) else None
-        return {"max_step_defect": self.max_defect, "step_defect_tolerance": self.tolerance,
-                "step_consistent": self.consistent,
-                "median_step_defect": float(np.median(self.defects)) if len(self.defects) else 0.0,
-                "worst_step": None if k is None else {"k": k, "t_s": float(self.times[k])},
-                "step_defect_per_block": self.block_max, "replay_plant": self.replay_plant,
-                "inconsistent_steps": int(np.sum(self.defects > self.tolerance))}
+        return ReplaySummary(
+            max_step_defect=self.max_defect, step_defect_tolerance=self.tolerance, step_consistent=self.consistent,
+            median_step_defect=float(np.median(self.defects)) if len(self.defects) else 0.0,
+            worst_step=None if k is None else WorstStep(k=k, t_s=float(self.times[k])),
+            step_defect_per_block=self.block_max, replay_plant=self.replay_plant,
+            inconsistent_steps=int(np.sum(self.defects > self.tolerance)))
 
 
 def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,
                    tolerance: float = STEP_DEFECT_TOLERANCE, progress: bool = False, latency_steps: int = 0,
-                   u_before: np.ndarray | None = None) -> ConsistencyReport:
+                   u_before: np.ndarray | None = None) -> StepConsistencyReport:
     """Replay every interval of (t, x, u) in ``plant`` (default: `DrakePlant` of ``params``) and measure defects.
 
     With an input latency of ``latency_steps`` plant steps, interval k holds u[k - 1] (``u_before`` for k = 0) for
@@ -78,5 +81,5 @@ def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: Physical
         diffs[k] = state_difference(replayed, x[k + 1])
     block_max = {name: float(np.abs(diffs[:, sl]).max()) if len(diffs) else 0.0
                  for name, sl in S.STATE_BLOCKS.items()}
-    return ConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
+    return StepConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
                              block_max=block_max, tolerance=tolerance, replay_plant=plant.name)

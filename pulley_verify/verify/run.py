@@ -1,4 +1,4 @@
-"""`verify`: a recorded run judged by Drake geometry, a replay in Drake, and the cable tension; one JSON report.
+"""`verify`: a recorded run judged by Drake geometry, a replay in Drake, and the cable tension; one report.
 
 The run is judged on the plant that flew it (`plant_that_flew`): the step replay runs that plant (with its own
 parameters: the load-mass and pulley-inertia factors of ``[plant]``, and the input latency), and the tension is the
@@ -15,12 +15,17 @@ from pathlib import Path
 
 from pulley_verify.params import PhysicalParams
 from pulley_verify.plant import plant_params
+from pulley_verify.resources import portable_path
+from pulley_verify.run_record import (JudgedOn, ModelMismatch, ReplaySummary, VerificationReport, VerificationTiming,
+                                      load_run)
 from pulley_verify.scenario import Scenario, check_input_latency
-from pulley_verify.verify.collisions import MAX_DISTANCE, SUBSAMPLES, check_collisions, sample_indices
-from pulley_verify.verify.consistency import STEP_DEFECT_TOLERANCE, replay_defects
-from pulley_verify.verify.run_dir import load_run
+from pulley_verify.verify.collisions import check_collisions, sample_indices
+from pulley_verify.verify.consistency import replay_defects
+from pulley_verify.verify.settings import MAX_DISTANCE, STEP_DEFECT_TOLERANCE, SUBSAMPLES
 from pulley_verify.verify.tension import tension_along
 
+#: Why a run with a locked pulley has no step replay.
+REPLAY_SKIPPED_LOCKED = "locked pulley: the Drake plant has no brake on the cable length"
 #: The physics of each plant model, as a closed-form model (`pulley_verify.dynamics.MODEL_DYNAMICS`).
 PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact"}
 
@@ -52,7 +57,7 @@ def model_plant(params: PhysicalParams, dynamics: str, dt: float, step: float):
 
 def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, subsamples: int = SUBSAMPLES,
                defect_tolerance: float = STEP_DEFECT_TOLERANCE, max_distance: float = MAX_DISTANCE,
-               progress: bool = False, model: str | None = None) -> dict:
+               progress: bool = False, model: str | None = None) -> VerificationReport:
     """The verification report of a run directory (docs/verification.md, keys in docs/outputs.md); ``passed`` is
     False when a check fails.
 
@@ -67,55 +72,51 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
     latency_steps = check_input_latency(scenario.measurement.input_latency, run.dt, scenario.plant.step,
                                         run.directory / "scenario.toml")
     u_before = traj.u_before if traj.u_before is not None else traj.u[0]
-    timing = {}
+    tension_model = PLANT_DYNAMICS.get(scenario.plant.model, "paper")
     clock = time.perf_counter()
     indices = sample_indices(len(traj.t) - 1, run.substeps, subsamples)
     collisions = check_collisions(traj.t_fine, traj.x_fine, indices, scenario, run.params,
                                   max_distance=max_distance, progress=progress)
-    timing["collisions"] = time.perf_counter() - clock
+    collisions_s = time.perf_counter() - clock
     clock = time.perf_counter()
     mismatch = None
     if scenario.plant.lock_pulley:  # Drake's plant has no locked pulley: no replay
-        consistency = None
+        replay = ReplaySummary(max_step_defect=None, step_defect_tolerance=defect_tolerance, step_consistent=None,
+                               replay_skipped=REPLAY_SKIPPED_LOCKED)
     else:
-        replay = dict(tolerance=defect_tolerance, progress=progress, latency_steps=latency_steps, u_before=u_before)
-        consistency = replay_defects(traj.t, traj.x, traj.u, physical,
-                                     plant=plant_that_flew(run.params, scenario, run.dt), **replay)
-        mismatch = replay_defects(traj.t, traj.x, traj.u, run.params,
-                                  plant=model_plant(run.params, dynamics, run.dt, scenario.plant.step), **replay)
-    timing["replay"] = time.perf_counter() - clock
+        options = dict(tolerance=defect_tolerance, progress=progress, latency_steps=latency_steps, u_before=u_before)
+        replay = replay_defects(traj.t, traj.x, traj.u, physical, plant=plant_that_flew(run.params, scenario, run.dt),
+                                **options).summary()
+        against_model = replay_defects(traj.t, traj.x, traj.u, run.params,
+                                       plant=model_plant(run.params, dynamics, run.dt, scenario.plant.step),
+                                       **options).summary()
+        mismatch = ModelMismatch(model=dynamics, replay_plant=against_model.replay_plant,
+                                 max_step_defect=against_model.max_step_defect,
+                                 median_step_defect=against_model.median_step_defect,
+                                 step_defect_per_block=against_model.step_defect_per_block)
+    replay_s = time.perf_counter() - clock
     clock = time.perf_counter()
     tension = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, run.substeps, physical,
-                            locked_pulley=scenario.plant.lock_pulley,
-                            dynamics=PLANT_DYNAMICS.get(scenario.plant.model, "paper"),
-                            latency_steps=latency_steps, u_before=u_before)
-    timing["tension"] = time.perf_counter() - clock
+                            locked_pulley=scenario.plant.lock_pulley, dynamics=tension_model,
+                            latency_steps=latency_steps, u_before=u_before).summary()
+    tension_s = time.perf_counter() - clock
     failures = []
     if not collisions.collision_free:
         failures.append("collision")
-    if consistency is not None and not consistency.consistent:
+    if replay.step_consistent is False:
         failures.append("step defect over tolerance")
     if not tension.taut:
         failures.append("slack cable")
-    consistency_dict = consistency.to_dict() if consistency is not None else {
-        "max_step_defect": None, "step_defect_tolerance": defect_tolerance, "step_consistent": None,
-        "replay_skipped": "locked pulley: the Drake plant has no brake on the cable length"}
-    mismatch_dict = None if mismatch is None else {
-        "model": dynamics, "replay_plant": mismatch.replay_plant, "max_step_defect": mismatch.max_defect,
-        "median_step_defect": mismatch.to_dict()["median_step_defect"],
-        "step_defect_per_block": mismatch.block_max}
-    timing["total"] = time.perf_counter() - start
-    plant = run.summary.get("plant", {"name": scenario.plant.model})
-    return {
-        "run": str(run.directory), "scenario": run.summary.get("scenario", scenario.name), "plant": plant,
-        "judged_on": {"plant": scenario.plant.model, "load_mass_factor": scenario.plant.load_mass_factor,
-                      "pulley_inertia_factor": scenario.plant.pulley_inertia_factor,
-                      "input_latency_s": scenario.measurement.input_latency,
-                      "tension_model": PLANT_DYNAMICS.get(scenario.plant.model, "paper"),
-                      "m_L": physical.m_L, "I_p": physical.I_p},
-        "status": traj.status,
-        "duration_s": float(traj.t[-1] - traj.t[0]), "steps": len(traj.u), "subsamples": subsamples,
-        "passed": not failures, "failures": failures,
-        **collisions.to_dict(), **consistency_dict, "model_mismatch": mismatch_dict, **tension.to_dict(),
-        "timing_s": timing,
-    }
+    summary = run.summary
+    judged_on = JudgedOn(plant=scenario.plant.model, load_mass_factor=scenario.plant.load_mass_factor,
+                         pulley_inertia_factor=scenario.plant.pulley_inertia_factor,
+                         input_latency_s=scenario.measurement.input_latency, tension_model=tension_model,
+                         m_L=physical.m_L, I_p=physical.I_p)
+    return VerificationReport(
+        run=portable_path(run.directory), scenario=summary.scenario if summary else scenario.name,
+        plant=summary.plant if summary and summary.plant else {"name": scenario.plant.model},
+        status=traj.status, duration_s=float(traj.t[-1] - traj.t[0]), steps=len(traj.u), subsamples=subsamples,
+        passed=not failures, failures=tuple(failures), collisions=collisions.summary(), replay=replay,
+        tension=tension, timing_s=VerificationTiming(collisions=collisions_s, replay=replay_s, tension=tension_s,
+                                                     total=time.perf_counter() - start),
+        judged_on=judged_on, model_mismatch=mismatch)
