@@ -112,8 +112,8 @@ def test_the_smoke_sweep_on_a_separate_scheduler_writes_one_row_per_case_and_a_r
     for figure in ("feasibility.png", "success_vs_mismatch.png", "success_vs_noise.png", "solve_times.png"):
         assert (out / figure).read_bytes().startswith(b"\x89PNG")
     assert "| gap \\ length |" in (out / "summary.md").read_text(encoding="utf-8")
-    # a kept run (every case that did not pass) is a run directory that `verify` reads
-    kept = {p.name for p in (out / "runs").iterdir()}
+    # a kept run (every case that did not pass) is a run directory that `verify` reads (no runs/: every case passed)
+    kept = {p.name for p in (out / "runs").iterdir()} if (out / "runs").is_dir() else set()
     assert kept == {r["case_id"] for r in rows if r["outcome"] != "passed"}
     if kept:
         run_dir = out / "runs" / sorted(kept)[0]
