@@ -98,19 +98,82 @@ def graph_to_function(graph: dict) -> ca.Function:
                        [e["name"] for e in graph["outputs"]])
 
 
-def function_by_io(functions: dict, outputs: list[str], with_u: bool | None = None):
-    """The function whose output names are ``outputs`` (and which takes ``u`` or not), or None."""
-    for function in functions.values():
-        names_out = [function.name_out(i) for i in range(function.n_out())]
-        names_in = [function.name_in(i) for i in range(function.n_in())]
-        if names_out == outputs and (with_u is None or ("u" in names_in) == with_u):
-            return function
-    return None
+def function_by_io(functions: dict, first_output: str, with_u: bool | None = None):
+    """The function whose first output is named ``first_output`` (and which takes ``u`` or not) with the fewest
+    outputs (the value, not its linearization), or None."""
+    found = [f for f in functions.values() if f.n_out() and f.name_out(0) == first_output
+             and (with_u is None or ("u" in [f.name_in(i) for i in range(f.n_in())]) == with_u)]
+    return min(found, key=lambda f: f.n_out()) if found else None
 
 
 def call_by_name(function, values: dict):
-    """Call ``function`` with the symbols named like its inputs."""
-    return function(*[values[function.name_in(i)] for i in range(function.n_in())])
+    """Output 0 of ``function`` called with the values named like its inputs."""
+    missing = [function.name_in(i) for i in range(function.n_in()) if function.name_in(i) not in values]
+    if missing:
+        raise ValueError(f"{function.name()} takes inputs {missing} that the peer benchmark does not know")
+    result = function(*[values[function.name_in(i)] for i in range(function.n_in())])
+    return result[0] if isinstance(result, (list, tuple)) else result
+
+
+#: inputs of the residual and row functions derived from the frozen windows ws (n_w, N + 1) of the iterate, and how
+#: (the transcription's documented convention: w at the node, w_mid the larger of the node's and the next one's)
+WINDOW_INPUTS = ("w", "w_mid")
+
+
+def window_inputs(functions: dict) -> list[str]:
+    """The window-derived input names the OCP's residual and row functions take, in `WINDOW_INPUTS` order."""
+    used = set()
+    for function in functions.values():
+        used.update(function.name_in(i) for i in range(function.n_in()))
+    unknown = used - {"x", "u", "p", *WINDOW_INPUTS}
+    if unknown:
+        raise ValueError(f"the OCP's functions take inputs {sorted(unknown)} that the peer benchmark does not know")
+    return [name for name in WINDOW_INPUTS if name in used]
+
+
+def window_values(name: str, ws: np.ndarray) -> np.ndarray:
+    """The values (n_w, N + 1) of the window-derived input ``name`` from the node windows ``ws`` (n_w, N + 1)."""
+    if name == "w":
+        return ws
+    if name == "w_mid":
+        return np.concatenate([np.maximum(ws[:, :-1], ws[:, 1:]), ws[:, -1:]], axis=1)
+    raise ValueError(f"unknown window input {name!r}")
+
+
+class OcpFunctions:
+    """The OCP's functions by role, found by their input and output names (so a changed transcription is followed):
+    stage and terminal residuals (first output ``r``, with and without ``u``), windows (``w``), soft inequality rows
+    (``g``, stage and terminal; None when the OCP has none), the dynamics ``f`` and the RK4 step ``F``.
+
+    The stage parameter vector of a peer solver is ``[p (n_p); one (n_w) block per window input]``."""
+
+    def __init__(self, functions: dict, n_p: int) -> None:
+        self.f, self.F, self.n_p = functions["f"], functions["F"], n_p
+        self.stage = function_by_io(functions, "r", with_u=True)
+        self.terminal = function_by_io(functions, "r", with_u=False)
+        if self.stage is None or self.terminal is None:
+            raise ValueError("the OCP has no stage or terminal residual (functions whose first output is 'r')")
+        self.window = function_by_io(functions, "w")
+        self.rows = function_by_io(functions, "g", with_u=True)
+        self.rows_terminal = function_by_io(functions, "g", with_u=False)
+        self.n_w = self.window.nnz_out(0) if self.window is not None else 0
+        used = {n: f for n, f in (("stage", self.stage), ("terminal", self.terminal), ("rows", self.rows),
+                                  ("rows_terminal", self.rows_terminal)) if f is not None}
+        self.window_inputs = window_inputs(used)
+        self.ng = self.rows.nnz_out(0) if self.rows is not None else 0
+        self.n_parameters = n_p + self.n_w * len(self.window_inputs)
+
+    def symbols(self, x, u, parameters) -> dict:
+        """Inputs by name from a state, an input and a stage parameter vector (symbolic or numeric)."""
+        values = {"x": x, "u": u, "p": parameters[:self.n_p]}
+        for i, name in enumerate(self.window_inputs):
+            start = self.n_p + i * self.n_w
+            values[name] = parameters[start:start + self.n_w]
+        return values
+
+    def stage_parameters(self, ps: np.ndarray, ws: np.ndarray) -> np.ndarray:
+        """(n_parameters, N + 1): node parameters ``ps`` and the window inputs from the frozen windows ``ws``."""
+        return np.vstack([ps, *[window_values(name, ws) for name in self.window_inputs]])
 
 
 # --- the OCP of a Transcription (project side) ---------------------------------------------------------------------

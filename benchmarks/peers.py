@@ -39,7 +39,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ocp_export import call_by_name, export_ocp, function_by_io, symbolic_functions, write_export
+from ocp_export import OcpFunctions, call_by_name, export_ocp, soft_row_prices, symbolic_functions, write_export
 from pulley_verify import state as S
 from pulley_verify.bench import machine, versions
 from pulley_verify.codegen import cache_dir
@@ -189,16 +189,12 @@ class IpoptMpc:
 
     def __init__(self, symbolic: Transcription, reference: Transcription) -> None:
         tr, self.reference = symbolic, reference
-        functions = symbolic_functions(tr)
         N, nx, nu = tr.N, S.NX, S.NU
         self.N = N
-        stage = function_by_io(functions, ["r"], with_u=True)
-        terminal = function_by_io(functions, ["r"], with_u=False)
-        rows = function_by_io(functions, ["g"], with_u=True)
         n_p = np.asarray(reference.node_parameters(0.0)).shape[0]
-        n_w = stage.nnz_in(stage.index_in("w")) if "w" in stage.name_in() else 0
+        self.fns = fns = OcpFunctions(symbolic_functions(tr), n_p)
         X, U = ca.SX.sym("X", nx, N + 1), ca.SX.sym("U", nu, N)
-        P, W, x_hat = ca.SX.sym("P", n_p, N + 1), ca.SX.sym("W", n_w, N + 1), ca.SX.sym("x_hat", nx)
+        P, x_hat = ca.SX.sym("P", fns.n_parameters, N + 1), ca.SX.sym("x_hat", nx)
         cost, variables, lower, upper = 0, [ca.vec(X), ca.vec(U)], [], []
         b = tr.bounds
         x_low, x_high = np.full((nx, N + 1), -np.inf), np.full((nx, N + 1), np.inf)
@@ -208,26 +204,29 @@ class IpoptMpc:
         constraints = [X[:, 0] - x_hat, ca.vec(tr.F.map(N)(X[:, :N], U) - X[:, 1:])]
         g_low, g_high = [np.zeros(nx * (N + 1))], [np.zeros(nx * (N + 1))]
         for k in range(N):
-            values = {"x": X[:, k], "u": U[:, k], "p": P[:, k], "w": W[:, k]}
-            cost += 0.5 * ca.sumsqr(call_by_name(stage, values))
-        cost += 0.5 * ca.sumsqr(call_by_name(terminal, {"x": X[:, N], "p": P[:, N], "w": W[:, N]}))
-        if rows is not None:
-            prices = next(v for v in vars(tr).values() if type(v).__name__ == "SoftRowWeights")
-            ng = rows.nnz_out(0)
+            cost += 0.5 * ca.sumsqr(call_by_name(fns.stage, fns.symbols(X[:, k], U[:, k], P[:, k])))
+        cost += 0.5 * ca.sumsqr(call_by_name(fns.terminal, fns.symbols(X[:, N], ca.DM.zeros(nu), P[:, N])))
+        ng = fns.ng
+        if fns.rows_terminal is not None and fns.rows_terminal.nnz_out(0) != ng:
+            raise ValueError(f"terminal rows have {fns.rows_terminal.nnz_out(0)} entries, the stage rows {ng} (the "
+                             "Linearization contract has ng rows at every node)")
+        if ng:
+            prices = soft_row_prices(tr)
             slack = ca.SX.sym("s", ng, N + 1)
             variables.append(ca.vec(slack))
             lower.append(np.zeros(ng * (N + 1)))
             upper.append(np.full(ng * (N + 1), np.inf))
             for k in range(N + 1):
-                u_k = U[:, k] if k < N else ca.DM.zeros(nu)
-                values = {"x": X[:, k], "u": u_k, "p": P[:, k], "w": W[:, k]}
-                constraints.append(call_by_name(rows, values) - slack[:, k])
+                values = fns.symbols(X[:, k], U[:, k] if k < N else ca.DM.zeros(nu), P[:, k])
+                row = fns.rows if k < N or fns.rows_terminal is None else fns.rows_terminal
+                constraints.append(call_by_name(row, values) - slack[:, k])
                 g_low.append(np.full(ng, -np.inf))
                 g_high.append(np.zeros(ng))
-                cost += ca.dot(prices.l1, slack[:, k]) + 0.5 * ca.dot(prices.l2, slack[:, k] ** 2)
-        self.n_slack = 0 if rows is None else ng * (N + 1)
+                cost += ca.dot(np.asarray(prices["l1"]), slack[:, k]) \
+                    + 0.5 * ca.dot(np.asarray(prices["l2"]), slack[:, k] ** 2)
+        self.n_slack = ng * (N + 1)
         z = ca.vertcat(*variables)
-        parameters = ca.vertcat(x_hat, ca.vec(P), ca.vec(W))
+        parameters = ca.vertcat(x_hat, ca.vec(P))
         options = {"print_time": False, "ipopt": {"print_level": 0, "sb": "yes", "warm_start_init_point": "yes",
                                                  "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9,
                                                  "mu_init": 1e-4}}
@@ -276,7 +275,7 @@ class IpoptMpc:
         xs_guess = xs_guess.copy()
         xs_guess[0] = x_hat
         ws = self.reference.windows(xs_guess, ps)
-        p = np.concatenate([x_hat, ps.ravel(order="F"), np.asarray(ws).ravel(order="F")])
+        p = np.concatenate([x_hat, self.fns.stage_parameters(ps, np.asarray(ws)).ravel(order="F")])
         result = self.solver(x0=self.z, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.lam_x, lam_g0=self.lam_g)
         info = self.solver.stats()
@@ -313,6 +312,9 @@ def flight_statistics(traj, records: list[dict] | None) -> dict:
     if feedback is not None and np.size(feedback):
         out["feedback_ms"] = float(np.mean(feedback) * 1e3)
         out["feedback_p99_ms"] = float(np.percentile(np.asarray(feedback) * 1e3, 99))
+    if records and "time_tot" in records[0]:
+        outside = [r["total"] - r["time_tot"] for r in records]
+        out["outside_acados_ms"] = float(np.mean(outside) * 1e3)  # Python around the solve: sets, gets, shift
     if records:
         keys = sorted({k for r in records for k in r if isinstance(r[k], (int, float))})
         for key in keys:
@@ -355,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="interleaved flights per configuration")
     parser.add_argument("--ipopt-repeats", type=int, default=1, help="IPOPT flights (0: skip IPOPT)")
     parser.add_argument("--no-acados", action="store_true", help="time the rest only")
+    parser.add_argument("--calibration-rounds", type=int, default=2,
+                        help="interleaved flights per cond_N candidate when measuring the best block size")
     parser.add_argument("--duration", type=float, default=None, help="s of flight (default: the scenario's)")
     parser.add_argument("--json", default=str(HERE / "results" / "peers.json"))
     parser.add_argument("--png", default=str(HERE / "results" / "peers.png"))
@@ -394,9 +398,13 @@ def main(argv: list[str] | None = None) -> int:
                 acados_build = worker.request(cmd="build", configs=[
                     {"name": f"erk_hpipm_{c}", "integrator": "ERK", "qp_solver": hpipm, "cond_N": c}
                     for c in candidates])
-                for cond in candidates:  # the best block size, measured on one closed loop each
-                    traj = run_mpc(params, scenario, solver_object=AcadosMpc(worker, f"erk_hpipm_{cond}", reference))
-                    calibration[cond] = float(np.median(traj.solve_time) * 1e3)
+                # the best block size: closed loops of each cond_N, interleaved over rounds, mean of the medians
+                for round_index in range(args.calibration_rounds):
+                    for cond in (candidates if round_index % 2 == 0 else candidates[::-1]):
+                        traj = run_mpc(params, scenario,
+                                       solver_object=AcadosMpc(worker, f"erk_hpipm_{cond}", reference))
+                        calibration.setdefault(cond, []).append(float(np.median(traj.solve_time) * 1e3))
+                calibration = {c: float(np.mean(v)) for c, v in calibration.items()}
                 best_cond = min(calibration, key=calibration.get)
                 log("partial condensing, median ms per step by cond_N (ERK): "
                     + ", ".join(f"{c}: {v:.2f}" for c, v in calibration.items()) + f"; best cond_N = {best_cond}")

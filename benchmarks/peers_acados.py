@@ -24,7 +24,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ocp_export import call_by_name, check_errors, function_by_io, load_export
+from ocp_export import OcpFunctions, call_by_name, check_errors, load_export
 
 #: acados' statistics read after each solve (those this version has; CPU seconds)
 TIMERS = ("time_tot", "time_lin", "time_sim", "time_qp", "time_qp_solver_call", "time_reg")
@@ -33,29 +33,17 @@ NO_LOWER = -1e9
 
 
 class ExportedOcp:
-    """The project's OCP rebuilt from the export: functions, sizes, bounds, parameters."""
+    """The project's OCP rebuilt from the export: functions by role, sizes, bounds, parameters."""
 
     def __init__(self, path: str) -> None:
         self.meta, self.functions, checks = load_export(path)
         self.check_errors = check_errors(self.functions, checks)
         m = self.meta
         self.N, self.dt, self.nx, self.nu = m["N"], m["dt"], m["nx"], m["nu"]
-        self.f, self.F = self.functions["f"], self.functions["F"]
-        self.stage = function_by_io(self.functions, ["r"], with_u=True)
-        self.terminal = function_by_io(self.functions, ["r"], with_u=False)
-        self.window = function_by_io(self.functions, ["w"])
-        self.rows = function_by_io(self.functions, ["g"], with_u=True)
-        self.rows_terminal = function_by_io(self.functions, ["g"], with_u=False)
-        if self.stage is None or self.terminal is None:
-            raise ValueError("the export has no stage or terminal residual (functions with output 'r')")
-        self.n_p = len(m["node_parameters"])
-        self.n_w = self.stage.nnz_in(self.stage.index_in("w")) if "w" in self._inputs(self.stage) else 0
-        self.ng = self.rows.nnz_out(0) if self.rows is not None else 0
-        self.window_map = self.window.map(self.N + 1) if self.window is not None and self.n_w else None
-
-    @staticmethod
-    def _inputs(function) -> list[str]:
-        return [function.name_in(i) for i in range(function.n_in())]
+        self.ocp = OcpFunctions(self.functions, len(m["node_parameters"]))
+        self.ng, self.n_w = self.ocp.ng, self.ocp.n_w
+        window = self.ocp.window
+        self.window_map = window.map(self.N + 1) if window is not None and self.ocp.window_inputs else None
 
     def windows(self, xs: np.ndarray, ps: np.ndarray) -> np.ndarray:
         """(n_w, N + 1) windows at the node states ``xs`` (N + 1, nx), frozen for the linearization."""
@@ -73,27 +61,27 @@ def build_ocp(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: int
     """The acados OCP of the exported problem (AcadosOcp), with the given integrator and QP solver."""
     from acados.acados_template import AcadosModel, AcadosOcp
 
-    m, N, nx, nu = problem.meta, problem.N, problem.nx, problem.nu
+    m, N, nx, nu, fns = problem.meta, problem.N, problem.nx, problem.nu, problem.ocp
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
-    p = ca.SX.sym("p", problem.n_p + problem.n_w)
-    values = {"x": x, "u": u, "p": p[:problem.n_p], "w": p[problem.n_p:]}
+    p = ca.SX.sym("p", fns.n_parameters)
+    values = fns.symbols(x, u, p)
     model = AcadosModel()
     model.name = f"pulley_{integrator.lower()}_{qp_solver.split('_')[0].lower()}_{cond_N}"  # unique per solver
     model.x, model.u, model.p = x, u, p
     if integrator == "DISCRETE":
-        model.disc_dyn_expr = problem.F(x, u)
+        model.disc_dyn_expr = fns.F(x, u)
     else:
         xdot = ca.SX.sym("xdot", nx)
         model.xdot = xdot
-        model.f_expl_expr = problem.f(x, u)
+        model.f_expl_expr = fns.f(x, u)
         model.f_impl_expr = xdot - model.f_expl_expr
-    model.cost_y_expr = call_by_name(problem.stage, values)
-    model.cost_y_expr_e = call_by_name(problem.terminal, values)
+    model.cost_y_expr = call_by_name(fns.stage, values)
+    model.cost_y_expr_e = call_by_name(fns.terminal, values)
     ocp = AcadosOcp()
     ocp.model = model
     ocp.dims.N = N
     ocp.code_export_directory = str(directory / "c_generated_code")
-    nr, nr_e = problem.stage.nnz_out(0), problem.terminal.nnz_out(0)
+    nr, nr_e = fns.stage.nnz_out(0), fns.terminal.nnz_out(0)
     # acados scales each stage cost by its time step (not the terminal one): W = I / dt gives 1/2 |r|^2
     ocp.cost.cost_type, ocp.cost.cost_type_e = "NONLINEAR_LS", "NONLINEAR_LS"
     ocp.cost.W, ocp.cost.yref = np.eye(nr) / problem.dt, np.zeros(nr)
@@ -109,21 +97,19 @@ def build_ocp(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: int
         prices = m["soft_rows"]
         l1, l2 = np.asarray(prices["l1"]), np.asarray(prices["l2"])
         ng = problem.ng
-        model.con_h_expr = call_by_name(problem.rows, values)
+        model.con_h_expr = call_by_name(fns.rows, values)
         c.lh, c.uh, c.idxsh = np.full(ng, NO_LOWER), np.zeros(ng), np.arange(ng)
         ocp.cost.zl, ocp.cost.zu = l1 / problem.dt, l1 / problem.dt
         ocp.cost.Zl, ocp.cost.Zu = l2 / problem.dt, l2 / problem.dt
-        terminal_rows = problem.rows_terminal
-        if terminal_rows is None:
-            terminal_rows = ca.Function("rows_e", [x, p], [ca.substitute(model.con_h_expr, u, ca.DM.zeros(nu))],
-                                        ["x", "p"], ["g"])
-            values_e = {"x": x, "p": p}
-        else:
-            values_e = values
-        model.con_h_expr_e = call_by_name(terminal_rows, values_e)
-        c.lh_e, c.uh_e, c.idxsh_e = np.full(ng, NO_LOWER), np.zeros(ng), np.arange(ng)
-        ocp.cost.zl_e, ocp.cost.zu_e, ocp.cost.Zl_e, ocp.cost.Zu_e = l1, l1, l2, l2
-    ocp.parameter_values = np.zeros(problem.n_p + problem.n_w)
+        if fns.rows_terminal is not None:
+            model.con_h_expr_e = call_by_name(fns.rows_terminal, values)
+        else:  # the stage rows without input (Gu[N] = 0)
+            model.con_h_expr_e = ca.substitute(model.con_h_expr, u, ca.DM.zeros(nu))
+        ng_e = model.con_h_expr_e.numel()
+        c.lh_e, c.uh_e, c.idxsh_e = np.full(ng_e, NO_LOWER), np.zeros(ng_e), np.arange(ng_e)
+        ocp.cost.zl_e, ocp.cost.zu_e = l1[:ng_e], l1[:ng_e]
+        ocp.cost.Zl_e, ocp.cost.Zu_e = l2[:ng_e], l2[:ng_e]
+    ocp.parameter_values = np.zeros(fns.n_parameters)
     o = ocp.solver_options
     o.tf = N * problem.dt
     o.nlp_solver_type = "SQP_RTI"
@@ -134,7 +120,7 @@ def build_ocp(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: int
     o.qp_solver = qp_solver
     if qp_solver.startswith("PARTIAL_CONDENSING"):
         o.qp_solver_cond_N = cond_N
-    o.qp_solver_iter_max = 100
+    o.qp_solver_iter_max = m.get("qp_max_iter", 100)
     tolerance = m.get("qp_tolerance", 1e-7)
     o.qp_tol_stat = o.qp_tol_eq = o.qp_tol_ineq = o.qp_tol_comp = tolerance
     o.print_level = 0
@@ -159,7 +145,7 @@ class Controller:
     def _set_iterate_and_parameters(self) -> None:
         s, N = self.solver, self.problem.N
         ws = self.problem.windows(self.xs, self.ps)
-        parameters = np.vstack([self.ps, ws])
+        parameters = self.problem.ocp.stage_parameters(self.ps, ws)
         for k in range(N + 1):
             s.set(k, "p", parameters[:, k])
             s.set(k, "x", self.xs[k])

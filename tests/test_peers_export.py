@@ -17,8 +17,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from benchmarks.ocp_export import (check_errors, export_ocp, function_by_io, function_to_graph, graph_to_function,
-                                   load_export, write_export)
+from benchmarks.ocp_export import (OcpFunctions, check_errors, export_ocp, function_by_io, function_to_graph,
+                                   graph_to_function, load_export, window_values, write_export)
 from pulley_verify import state as S
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.scenario import load_scenario
@@ -91,9 +91,9 @@ def test_stored_checks_pass_and_the_ocp_pieces_are_found(exported):
     errors = check_errors(functions, checks)
     assert set(errors) == set(functions)
     assert max(errors.values()) <= 1e-12
-    assert function_by_io(functions, ["r"], with_u=True).name() == "stage_residual"
-    assert function_by_io(functions, ["r"], with_u=False).name() == "terminal_residual"
-    assert function_by_io(functions, ["w"]).name() == "window"
+    assert function_by_io(functions, "r", with_u=True).name() == "stage_residual"
+    assert function_by_io(functions, "r", with_u=False).name() == "terminal_residual"
+    assert function_by_io(functions, "w").name() == "window"
     assert meta["N"] == reference.N and meta["dt"] == reference.dt and meta["nr"] == reference.nr
     np.testing.assert_array_equal(np.asarray(meta["node_parameters"]), reference.node_parameters(0.0))
     for field in ("u_low", "u_high", "x_index", "x_low", "x_high"):
@@ -101,10 +101,31 @@ def test_stored_checks_pass_and_the_ocp_pieces_are_found(exported):
     np.testing.assert_array_equal(np.asarray(meta["u_des"]), reference.u_des())
 
 
+def test_stage_parameters_carry_the_windows_the_functions_take(exported):
+    reference, path = exported
+    meta, functions, _ = load_export(path)
+    ocp = OcpFunctions(functions, len(meta["node_parameters"]))
+    rng = np.random.default_rng(11)
+    xs = S.hanging_state(reference.scenario.start_load_position, reference.scenario.start_cable_length) \
+        + 0.05 * rng.standard_normal((reference.N + 1, S.NX))
+    ps = reference.node_parameters(0.0)
+    ws = reference.windows(xs, ps)
+    stage = ocp.stage_parameters(ps, ws)
+    assert stage.shape == (ocp.n_parameters, reference.N + 1)
+    k = 3
+    values = ocp.symbols(xs[k], reference.u_des(), stage[:, k])
+    np.testing.assert_array_equal(values["p"], ps[:, k])
+    if "w" in ocp.window_inputs:
+        np.testing.assert_array_equal(values["w"], ws[:, k])
+    if "w_mid" in ocp.window_inputs:
+        np.testing.assert_array_equal(values["w_mid"], np.maximum(ws[:, k], ws[:, k + 1]))
+    np.testing.assert_array_equal(window_values("w_mid", np.array([[0.0, 1.0, 0.5]])), [[1.0, 1.0, 0.5]])
+
+
 def test_soft_rows_are_exported_when_the_transcription_has_them(exported):
     reference, path = exported
     meta, functions, _ = load_export(path)
-    rows = function_by_io(functions, ["g"], with_u=True)
+    rows = function_by_io(functions, "g", with_u=True)
     prices = [v for v in vars(reference).values() if type(v).__name__ == "SoftRowWeights"]
     if rows is None:  # this transcription has no inequality rows: then it holds no prices either
         assert meta["soft_rows"] is None or len(meta["soft_rows"]["l1"]) == 0
