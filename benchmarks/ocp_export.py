@@ -91,7 +91,7 @@ def graph_to_function(graph: dict) -> ca.Function:
         else:
             work[outs[0]] = ca.SX.binary(getattr(ca, op), work[args[0]], work[args[1]])
     outputs = []
-    for entry, nonzeros in zip(graph["outputs"], output_nz):
+    for entry, nonzeros in zip(graph["outputs"], output_nz, strict=True):
         sparsity = _sparsity_from_dict(entry["sparsity"])
         outputs.append(ca.SX(sparsity, ca.vertcat(*nonzeros)) if nonzeros else ca.SX(sparsity))
     return ca.Function(graph["name"], inputs, outputs, [e["name"] for e in graph["inputs"]],
@@ -297,7 +297,7 @@ def check_errors(functions: dict[str, ca.Function], checks: dict) -> dict[str, f
         worst = 0.0
         for sample in samples:
             values = _as_list(functions[name](*[np.asarray(a) for a in sample["inputs"]]))
-            for value, expected in zip(values, sample["outputs"]):
+            for value, expected in zip(values, sample["outputs"], strict=True):
                 got = np.asarray(ca.DM(value).full()).ravel(order="F")
                 worst = max(worst, float(np.max(np.abs(got - np.asarray(expected)), initial=0.0)))
         errors[name] = worst

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt_module
+import hashlib
 import json
 import os
 import subprocess
@@ -38,8 +39,8 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
 from ocp_export import OcpFunctions, call_by_name, export_ocp, soft_row_prices, symbolic_functions, write_export
+
 from pulley_verify import state as S
 from pulley_verify.bench import machine, versions
 from pulley_verify.codegen import cache_dir
@@ -54,7 +55,7 @@ ROOT = Path(__file__).resolve().parent.parent
 HERE = Path(__file__).resolve().parent
 ACADOS_PACKAGE = "comma-deps-acados"
 #: cond_N candidates tried for the best partial-condensing block size (N itself is always tried)
-COND_N_CANDIDATES = (20, 10, 8, 5, 4, 2)
+COND_N_CANDIDATES = (20, 10, 5, 2)
 
 
 # --- the acados venv ------------------------------------------------------------------------------------------------
@@ -116,7 +117,7 @@ class AcadosWorker:
     """The acados subprocess (`peers_acados.py`), one JSON request and reply per line."""
 
     def __init__(self, python: Path, export: Path, log_path: Path) -> None:
-        self.log = open(log_path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self.log = open(log_path, "w", encoding="utf-8")  # closed in close()
         cache = cache_dir() / "acados-solvers"
         self.process = subprocess.Popen([str(python), str(HERE / "peers_acados.py"), str(export), str(cache)],
                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.log, text=True,
@@ -149,12 +150,22 @@ class AcadosWorker:
 class AcadosMpc:
     """A solver object for `run_mpc` whose steps are solved by the acados subprocess."""
 
-    def __init__(self, worker: AcadosWorker, config: str, transcription: Transcription) -> None:
+    def __init__(self, worker: AcadosWorker, config: str, transcription: Transcription, start_plan=None) -> None:
         self.name, self.worker, self.transcription = config, worker, transcription
+        self.ocp = transcription  # what run_mpc may read about the problem (e.g. blocked passages)
+        self.start_plan = start_plan
         self.worker.request(cmd="reset", config=config)
         self.records: list[dict] = []
         self.solution = None
         self._last_ps = None
+
+    def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
+        """Before the clock: start from the project's own converged start plan (when its closed loop has one), so
+        that both loops fly from the same iterate."""
+        plan = self.start_plan(x_hat, t) if self.start_plan is not None else None
+        if plan is not None:
+            self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
+        return StepStats()
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         ps = self.transcription.node_parameters(t)
@@ -178,6 +189,27 @@ class _Horizon:
         self.xs = xs
 
 
+class StartPlan:
+    """The project's converged start plan (its RTI solver's ``prepare``, where its closed loop has one), computed
+    once per start state and handed to the peers so that every loop starts from the same iterate."""
+
+    def __init__(self, params, scenario, transcription: Transcription) -> None:
+        self.params, self.scenario, self.transcription = params, scenario, transcription
+        self._plans: dict[bytes, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    def __call__(self, x_hat: np.ndarray, t: float = 0.0):
+        key = np.asarray(x_hat, dtype=float).tobytes() + np.float64(t).tobytes()
+        if key not in self._plans:
+            solver = RtiSolver(self.params, self.scenario, transcription=self.transcription)
+            plan = None
+            if hasattr(solver, "prepare"):
+                solver.prepare(x_hat, t)
+                if solver.iterate is not None:
+                    plan = (solver.iterate.xs.copy(), solver.iterate.us.copy())
+            self._plans[key] = plan
+        return self._plans[key]
+
+
 # --- plain CasADi IPOPT ---------------------------------------------------------------------------------------------
 class IpoptMpc:
     """The NLP solved by CasADi's ``nlpsol("ipopt")`` at every step, warm-started from the shifted solution.
@@ -189,6 +221,7 @@ class IpoptMpc:
 
     def __init__(self, symbolic: Transcription, reference: Transcription) -> None:
         tr, self.reference = symbolic, reference
+        self.ocp = reference  # what run_mpc may read about the problem (e.g. blocked passages)
         N, nx, nu = tr.N, S.NX, S.NU
         self.N = N
         n_p = np.asarray(reference.node_parameters(0.0)).shape[0]
@@ -262,9 +295,17 @@ class IpoptMpc:
         g[nx:nx * (N + 1)] = shift_blocks(lam_g[nx:nx * (N + 1)], nx, N)
         return np.concatenate(parts), g
 
-    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
-        stats = StepStats()
-        start = time.perf_counter()
+    def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
+        """Before the clock: the NLP solved at the start state; its solution (not shifted) is the first guess."""
+        self.z = None
+        z, lam_g, lam_x, info = self._solve(x_hat, t)
+        self.z, self.lam_g, self.lam_x = z, lam_g, lam_x
+        stats = StepStats(sqp_iterations=int(info.get("iter_count", 0)))
+        if not info.get("success", False):
+            stats.fault = f"IPOPT {info.get('return_status', '')}"
+        return stats
+
+    def _solve(self, x_hat: np.ndarray, t: float):
         ps = np.asarray(self.reference.node_parameters(t))
         if self.z is None:
             xs0 = np.tile(x_hat, (self.N + 1, 1))
@@ -278,12 +319,17 @@ class IpoptMpc:
         p = np.concatenate([x_hat, self.fns.stage_parameters(ps, np.asarray(ws)).ravel(order="F")])
         result = self.solver(x0=self.z, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.lbg, ubg=self.ubg,
                              lam_x0=self.lam_x, lam_g0=self.lam_g)
-        info = self.solver.stats()
-        z = np.asarray(result["x"]).ravel()
+        return (np.asarray(result["x"]).ravel(), np.asarray(result["lam_g"]).ravel(),
+                np.asarray(result["lam_x"]).ravel(), self.solver.stats())
+
+    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        stats = StepStats()
+        start = time.perf_counter()
+        z, lam_g, lam_x, info = self._solve(x_hat, t)
         xs, us = self._split(z)
         u0 = us[0].copy()
-        self.z, self.lam_g = self._shift(z, np.asarray(result["lam_g"]).ravel())
-        self.lam_x = np.asarray(result["lam_x"]).ravel()
+        self.z, self.lam_g = self._shift(z, lam_g)
+        self.lam_x = lam_x
         stats.total = time.perf_counter() - start
         evaluations = sum(info.get(k, 0.0) for k in ("t_wall_nlp_f", "t_wall_nlp_g", "t_wall_nlp_grad_f",
                                                      "t_wall_nlp_jac_g", "t_wall_nlp_hess_l"))
@@ -357,6 +403,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="interleaved flights per configuration")
     parser.add_argument("--ipopt-repeats", type=int, default=1, help="IPOPT flights (0: skip IPOPT)")
     parser.add_argument("--no-acados", action="store_true", help="time the rest only")
+    parser.add_argument("--cond-candidates", default=",".join(map(str, COND_N_CANDIDATES)),
+                        help="cond_N values tried besides N for the best block size (comma-separated; '' for N only)")
     parser.add_argument("--calibration-rounds", type=int, default=2,
                         help="interleaved flights per cond_N candidate when measuring the best block size")
     parser.add_argument("--duration", type=float, default=None, help="s of flight (default: the scenario's)")
@@ -376,8 +424,10 @@ def main(argv: list[str] | None = None) -> int:
     reference = Transcription(params, scenario)
     symbolic = Transcription(params, scenario.replace(solver=replace(scenario.solver, codegen="never")))
     N = reference.N
-    export_path = cache_dir() / "peers" / f"{scenario.name}-export.json"
-    write_export(export_ocp(symbolic, reference), export_path)
+    start_plan = StartPlan(params, scenario, reference)
+    exported = export_ocp(symbolic, reference)
+    digest = hashlib.sha256(json.dumps(exported, sort_keys=True).encode()).hexdigest()[:16]
+    export_path = write_export(exported, cache_dir() / "peers" / f"{scenario.name}-{digest}.json")
     log(f"{scenario.name}: N = {N}, dt = {reference.dt} s, {scenario.duration} s closed loop; OCP exported to "
         f"{export_path}")
 
@@ -390,9 +440,10 @@ def main(argv: list[str] | None = None) -> int:
         python, acados_note = ensure_acados_venv(log)
         if python is not None:
             try:
-                worker = AcadosWorker(python, export_path, cache_dir() / "peers" / "acados.log")
+                worker = AcadosWorker(python, export_path, export_path.with_suffix(f".{os.getpid()}.log"))
                 hpipm = "PARTIAL_CONDENSING_HPIPM"
-                candidates = sorted({N, *[c for c in COND_N_CANDIDATES if c < N]}, reverse=True)
+                tried = [int(c) for c in args.cond_candidates.split(",") if c.strip()]
+                candidates = sorted({N, *[c for c in tried if 0 < c < N]}, reverse=True)
                 log("building the acados solvers (about 25-80 s each when not cached): ERK with HPIPM at cond_N "
                     + ", ".join(map(str, candidates)))
                 acados_build = worker.request(cmd="build", configs=[
@@ -402,7 +453,8 @@ def main(argv: list[str] | None = None) -> int:
                 for round_index in range(args.calibration_rounds):
                     for cond in (candidates if round_index % 2 == 0 else candidates[::-1]):
                         traj = run_mpc(params, scenario,
-                                       solver_object=AcadosMpc(worker, f"erk_hpipm_{cond}", reference))
+                                       solver_object=AcadosMpc(worker, f"erk_hpipm_{cond}", reference,
+                                                               start_plan))
                         calibration.setdefault(cond, []).append(float(np.median(traj.solve_time) * 1e3))
                 calibration = {c: float(np.mean(v)) for c, v in calibration.items()}
                 best_cond = min(calibration, key=calibration.get)
@@ -457,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
                 mpc = RtiSolver(params, variant, transcription=reference if config["backend"] == default_backend
                                 else None)
             elif config["kind"] == "acados":
-                mpc = AcadosMpc(worker, config["config"], reference)
+                mpc = AcadosMpc(worker, config["config"], reference, start_plan)
             else:
                 mpc = ipopt_template if not flights[name] else IpoptMpc(symbolic, reference)
             traj = run_mpc(params, variant if config["kind"] == "project" else scenario, solver_object=mpc)
@@ -511,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "scenario": scenario.name, "N": N, "dt": reference.dt, "duration_s": scenario.duration,
         "repeats": args.repeats, "ipopt_repeats": args.ipopt_repeats, "default_qp_backend": default_backend,
-        "date": dt_module.datetime.now(dt_module.timezone.utc).isoformat(timespec="seconds"),
+        "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
         "machine": {**machine(), "load_average": [round(v, 2) for v in load]}, "versions": versions(),
         "acados": {"available": worker is not None, "note": acados_note, "build": acados_build,
                    "cond_N_calibration_median_ms": calibration, "best_cond_N": best_cond, "fastest": fastest},
@@ -566,17 +618,23 @@ def plot(report: dict, trajectories: dict, path: Path) -> None:
 
     table = report["table"]
     names = list(table)
-    fig, (ax_bar, ax_box) = plt.subplots(1, 2, figsize=(13, 0.45 * len(names) + 2.0), sharey=True)
+    fig, (ax_bar, ax_box) = plt.subplots(1, 2, figsize=(14, 0.5 * len(names) + 2.0),
+                                         gridspec_kw={"width_ratios": [1.1, 1.0]})
     y = np.arange(len(names))
-    ax_bar.barh(y - 0.2, [table[n]["mean_ms"] for n in names], height=0.4, label="mean", color="tab:blue")
-    ax_bar.barh(y + 0.2, [table[n]["p99_ms"] for n in names], height=0.4, label="p99", color="tab:orange")
-    ax_bar.set_yticks(y, names)
-    ax_bar.invert_yaxis()
+    means, p99s = [table[n]["mean_ms"] for n in names], [table[n]["p99_ms"] for n in names]
+    ax_bar.barh(y - 0.2, means, height=0.4, label="mean", color="tab:blue")
+    ax_bar.barh(y + 0.2, p99s, height=0.4, label="p99", color="tab:orange")
+    for yi, mean, p99 in zip(y, means, p99s, strict=True):
+        ax_bar.text(mean, yi - 0.2, f" {mean:.1f}", va="center", fontsize=7)
+        ax_bar.text(p99, yi + 0.2, f" {p99:.1f}", va="center", fontsize=7)
     ax_bar.set_xscale("log")
     ax_bar.set_xlabel("ms per MPC step (median over repeats)")
     ax_bar.legend(loc="lower right")
-    ax_box.boxplot([trajectories[n].solve_time * 1e3 for n in names], orientation="horizontal", positions=y, widths=0.6,
-                   whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+    ax_box.boxplot([trajectories[n].solve_time * 1e3 for n in names], orientation="horizontal", positions=y,
+                   widths=0.6, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
+    for axis in (ax_bar, ax_box):
+        axis.set_yticks(y, names if axis is ax_bar else [""] * len(names))
+        axis.set_ylim(len(names) - 0.5, -0.5)
     ax_box.set_xscale("log")
     ax_box.set_xlabel("ms per MPC step, first flight (box: quartiles, whiskers: p1-p99)")
     m = report["machine"]

@@ -8,7 +8,9 @@ then serves MPC steps to `peers.py` over a line protocol: one JSON request per l
 line on the original stdout (acados' build output goes to stderr). The project process flies the closed loop (its
 own plant and sensor); each reply carries the input u_0, the planned horizon and this process's timings of the step.
 
-Requests: ``{"cmd": "build", "configs": [{"name", "integrator", "qp_solver", "cond_N", "two_phase"}, ...]}``, ``{"cmd": "reset", "config": NAME}``,
+Requests: ``{"cmd": "build", "configs": [{"name", "integrator", "qp_solver", "cond_N", "two_phase"}, ...]}``,
+``{"cmd": "reset", "config": NAME}``,
+``{"cmd": "start", "xs": [[...]], "us": [[...]]}`` (first iterate),
 ``{"cmd": "step", "x": [...], "ps": [[...]] or null (= the same as before)}``, ``{"cmd": "quit"}``.
 """
 
@@ -23,7 +25,6 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-
 from ocp_export import OcpFunctions, call_by_name, check_errors, load_export
 
 #: acados' statistics read after each solve (those this version has; CPU seconds)
@@ -134,20 +135,25 @@ class Controller:
     def __init__(self, problem: ExportedOcp, solver, two_phase: bool = False) -> None:
         self.problem, self.solver, self.two_phase = problem, solver, two_phase
         self.ps = np.asarray(problem.meta["node_parameters"], dtype=float)
-        self.xs = self.us = None
+        self.xs = self.us = self.parameters = None
+        self.prepared = False
 
     def reset(self) -> None:
         """Forget the iterate (the next step starts from the measurement and the hover input)."""
         self.solver.reset()
-        self.xs = self.us = None
+        self.xs = self.us = self.parameters = None
         self.prepared = False
 
     def _set_iterate_and_parameters(self) -> None:
         s, N = self.solver, self.problem.N
         ws = self.problem.windows(self.xs, self.ps)
         parameters = self.problem.ocp.stage_parameters(self.ps, ws)
+        changed = np.ones(N + 1, dtype=bool) if self.parameters is None else \
+            np.any(parameters != self.parameters, axis=0)
+        self.parameters = parameters
         for k in range(N + 1):
-            s.set(k, "p", parameters[:, k])
+            if changed[k]:  # only the stages whose parameters (mostly the frozen windows) changed
+                s.set(k, "p", parameters[:, k])
             s.set(k, "x", self.xs[k])
         for k in range(N):
             s.set(k, "u", self.us[k])
@@ -165,7 +171,7 @@ class Controller:
         for name in TIMERS:
             try:
                 out[name] = float(np.ravel(self.solver.get_stats(name))[0])
-            except Exception:  # a timer this acados version does not have  # noqa: BLE001
+            except Exception:  # acados raises Exception for a timer this version does not have
                 continue
         out["qp_iter"] = int(np.sum(self.solver.get_stats("qp_iter")))
         return out
@@ -197,7 +203,9 @@ class Controller:
         s, N = self.solver, self.problem.N
         start = time.perf_counter()
         if not self.prepared:  # first step: prepare at the measurement
-            self.xs, self.us = np.tile(x_hat, (N + 1, 1)), np.tile(self.problem.meta["u_des"], (N, 1))
+            if self.xs is None:
+                self.xs, self.us = np.tile(x_hat, (N + 1, 1)), np.tile(self.problem.meta["u_des"], (N, 1))
+            self.xs[0] = x_hat
             self._set_iterate_and_parameters()
             s.options_set("rti_phase", 1)
             s.solve()
@@ -270,6 +278,9 @@ def main() -> int:
         elif command == "reset":
             active = controllers[request["config"]][0]
             active.reset()
+            reply = {"ok": True}
+        elif command == "start":  # the first iterate: a converged start plan (N + 1, nx), (N, nu)
+            active.xs, active.us = np.asarray(request["xs"], dtype=float), np.asarray(request["us"], dtype=float)
             reply = {"ok": True}
         elif command == "step":
             ps = np.asarray(request["ps"], dtype=float) if request.get("ps") is not None else None

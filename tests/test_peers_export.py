@@ -17,8 +17,17 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from benchmarks.ocp_export import (OcpFunctions, check_errors, export_ocp, function_by_io, function_to_graph,
-                                   graph_to_function, load_export, window_values, write_export)
+from benchmarks.ocp_export import (
+    OcpFunctions,
+    check_errors,
+    export_ocp,
+    function_by_io,
+    function_to_graph,
+    graph_to_function,
+    load_export,
+    window_values,
+    write_export,
+)
 from pulley_verify import state as S
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.scenario import load_scenario
@@ -81,7 +90,7 @@ def test_rebuilt_functions_equal_the_projects_at_random_points(exported):
         assert rebuilt.name_in() == original.name_in() and rebuilt.name_out() == original.name_out()
         for _ in range(5):
             args = random_inputs(original, rng, reference)
-            for got, want in zip(rebuilt.call(args), original.call(args)):
+            for got, want in zip(rebuilt.call(args), original.call(args), strict=True):
                 np.testing.assert_allclose(dense(got), dense(want), rtol=1e-12, atol=1e-12, err_msg=name)
 
 
@@ -155,7 +164,7 @@ def test_graph_round_trip_of_every_operation_kind():
     rng = np.random.default_rng(3)
     for _ in range(20):
         args = [rng.standard_normal(3), rng.standard_normal(2)]
-        for got, want in zip(rebuilt.call(args), original.call(args)):
+        for got, want in zip(rebuilt.call(args), original.call(args), strict=True):
             np.testing.assert_allclose(dense(got), dense(want), rtol=1e-14, atol=1e-14)
 
 
