@@ -147,6 +147,16 @@ class AcadosWorker:
         self.process.stdin.flush()
 
 
+class FlightBudgetError(RuntimeError):
+    """A peer configuration took longer than its flight budget (``--budget``); its flight stops there."""
+
+
+def check_budget(mpc) -> None:
+    deadline = getattr(mpc, "deadline", None)
+    if deadline is not None and time.perf_counter() > deadline:
+        raise FlightBudgetError(f"{mpc.name}: over the flight budget after {len(mpc.records)} steps")
+
+
 class AcadosMpc:
     """A solver object for `run_mpc` whose steps are solved by the acados subprocess."""
 
@@ -168,6 +178,7 @@ class AcadosMpc:
         return StepStats()
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        check_budget(self)
         ps = self.transcription.node_parameters(t)
         send = None if (self._last_ps is not None and (ps is self._last_ps or np.array_equal(ps, self._last_ps))) \
             else np.asarray(ps).tolist()
@@ -323,6 +334,7 @@ class IpoptMpc:
                 np.asarray(result["lam_x"]).ravel(), self.solver.stats())
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        check_budget(self)
         stats = StepStats()
         start = time.perf_counter()
         z, lam_g, lam_x, info = self._solve(x_hat, t)
@@ -378,6 +390,17 @@ def flight_statistics(traj, records: list[dict] | None) -> dict:
     return out
 
 
+def record_statistics(records: list[dict], status: str) -> dict:
+    """Per-step figures (ms) of a flight stopped early, from the steps it flew."""
+    ms = np.array([r["total"] for r in records]) * 1e3
+    if not ms.size:
+        ms = np.full(1, np.nan)
+    return {"steps": len(records), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "linearize_ms": float("nan"),
+            "assemble_ms": 0.0, "qp_ms": float("nan"), "qp_iterations_mean": float("nan"), "faults": 0,
+            "status": status}
+
+
 def median_over_repeats(flights: list[dict]) -> dict:
     """Each numeric figure's median over the repeats of one configuration."""
     out = {"repeats": len(flights)}
@@ -408,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calibration-rounds", type=int, default=2,
                         help="interleaved flights per cond_N candidate when measuring the best block size")
     parser.add_argument("--duration", type=float, default=None, help="s of flight (default: the scenario's)")
+    parser.add_argument("--budget", type=float, default=120.0,
+                        help="s of wall time per peer flight; a slower configuration is stopped there and flown once")
     parser.add_argument("--json", default=str(HERE / "results" / "peers.json"))
     parser.add_argument("--png", default=str(HERE / "results" / "peers.png"))
     args = parser.parse_args(argv)
@@ -497,11 +522,14 @@ def main(argv: list[str] | None = None) -> int:
     names = list(configs)
     flights: dict[str, list] = {name: [] for name in names}
     trajectories: dict[str, object] = {}
+    over_budget: dict[str, str] = {}
     for repeat in range(args.repeats):
         order = names[repeat % len(names):] + names[:repeat % len(names)]
         for name in order:
             config = configs[name]
             if config["kind"] == "ipopt" and len(flights[name]) >= args.ipopt_repeats:
+                continue
+            if name in over_budget:
                 continue
             records = None
             if config["kind"] == "project":
@@ -512,7 +540,15 @@ def main(argv: list[str] | None = None) -> int:
                 mpc = AcadosMpc(worker, config["config"], reference, start_plan)
             else:
                 mpc = ipopt_template if not flights[name] else IpoptMpc(symbolic, reference)
-            traj = run_mpc(params, variant if config["kind"] == "project" else scenario, solver_object=mpc)
+            if config["kind"] != "project":
+                mpc.deadline = time.perf_counter() + args.budget
+            try:
+                traj = run_mpc(params, variant if config["kind"] == "project" else scenario, solver_object=mpc)
+            except FlightBudgetError as exc:
+                over_budget[name] = str(exc)
+                flights[name].append(record_statistics(mpc.records, f"stopped: {exc}"))
+                log(f"repeat {repeat + 1}/{args.repeats} {exc} (flown once, not repeated)")
+                continue
             records = getattr(mpc, "records", None)
             flights[name].append(flight_statistics(traj, records))
             trajectories.setdefault(name, traj)
@@ -526,7 +562,8 @@ def main(argv: list[str] | None = None) -> int:
     table = {}
     for name in names:
         row = median_over_repeats(flights[name])
-        row["load_path_difference_m"] = load_path_difference(trajectories[name], reference_traj)
+        row["load_path_difference_m"] = (load_path_difference(trajectories[name], reference_traj)
+                                         if name in trajectories else None)
         table[name] = row
     ratios = {}
     ours = table[default_name]
@@ -597,7 +634,7 @@ def format_table(report: dict) -> str:
             return f"{v:5.2f}" if v is not None else "    -"
         lines.append(f"{name:44s} {r['mean_ms']:7.2f} {r['median_ms']:7.2f} {r['p99_ms']:7.2f} {r['max_ms']:7.2f}  "
                      f"{f(lin)} {f(r['assemble_ms'])} {f(qp)} {f(call)} {f(r.get('feedback_ms'))} {its:6.1f} "
-                     f"{r['load_path_difference_m']:9.1e}")
+                     f"{r['load_path_difference_m']:9.1e}" if r["load_path_difference_m"] is not None else f"{'-':>9s}")
     lines.append("ms per MPC step; lin / asm / QP / call: mean split (acados: its own CPU timers time_lin, time_qp, "
                  "time_qp_solver_call); fb: mean feedback latency (measurement to u_0); |dx_L|: max load-path "
                  "difference to the default pulley-verify RTI")

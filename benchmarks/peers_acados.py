@@ -17,6 +17,7 @@ Requests: ``{"cmd": "build", "configs": [{"name", "integrator", "qp_solver", "co
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import sys
@@ -29,8 +30,10 @@ from ocp_export import OcpFunctions, call_by_name, check_errors, load_export
 
 #: acados' statistics read after each solve (those this version has; CPU seconds)
 TIMERS = ("time_tot", "time_lin", "time_sim", "time_qp", "time_qp_solver_call", "time_reg")
-#: a lower bound standing in for minus infinity on the soft rows (acados' ACADOS_INFTY is 1e10)
-NO_LOWER = -1e9
+#: the lower bound of the soft rows (one-sided, g <= 0). acados 0.2 has no masks for absent bounds, so it is a real
+#: constraint for HPIPM: at acados' own ACADOS_NEG_INFTY (-1e9) HPIPM stopped at its iteration limit in every QP of
+#: fig4a with rows; at -1e4 (rows are in m or N) it took 7-16 iterations to the same solution
+NO_LOWER = -1e4
 
 
 class ExportedOcp:
@@ -235,7 +238,9 @@ def solver_for(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: in
     """A built acados solver (cached on disk by a hash of the export and options) and what building cost."""
     from acados.acados_template import AcadosOcpSolver
 
-    key = hashlib.sha256(f"{problem.digest()}/{integrator}/{qp_solver}/{cond_N}".encode()).hexdigest()[:16]
+    formulation = inspect.getsource(build_ocp) + repr(NO_LOWER)  # a changed formulation is rebuilt
+    key = hashlib.sha256(f"{problem.digest()}/{integrator}/{qp_solver}/{cond_N}/{formulation}".encode()
+                         ).hexdigest()[:16]
     directory = cache / f"{integrator.lower()}-{qp_solver.lower()}-{cond_N}-{key}"
     directory.mkdir(parents=True, exist_ok=True)
     ocp = build_ocp(problem, integrator, qp_solver, cond_N, directory)
