@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt_module
 import hashlib
+import inspect
 import json
 import os
 import subprocess
@@ -147,6 +148,11 @@ class AcadosWorker:
         self.process.stdin.flush()
 
 
+def is_state(value) -> bool:
+    """True for a state vector (20,), False for a time (s)."""
+    return np.ndim(value) == 1 and np.size(value) == S.NX
+
+
 class FlightBudgetError(RuntimeError):
     """A peer configuration took longer than its flight budget (``--budget``); its flight stops there."""
 
@@ -169,13 +175,19 @@ class AcadosMpc:
         self.solution = None
         self._last_ps = None
 
-    def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
-        """Before the clock: start from the project's own converged start plan (when its closed loop has one), so
-        that both loops fly from the same iterate."""
-        plan = self.start_plan(x_hat, t) if self.start_plan is not None else None
-        if plan is not None:
-            self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
+    def prepare(self, x_hat_or_t, t: float = 0.0) -> StepStats:
+        """Called by `run_mpc` where its loop has such a call. With a state: before the clock, start from the
+        project's own converged start plan, so that both loops fly from the same iterate. With a time (the
+        project's two-phase loop preparing its next step): nothing, the peer prepares inside its own step."""
+        if is_state(x_hat_or_t):
+            plan = self.start_plan(np.asarray(x_hat_or_t), t) if self.start_plan is not None else None
+            if plan is not None:
+                self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
         return StepStats()
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """The whole step (the project's two-phase loop calls this; the peer's phases are inside its step)."""
+        return self.step(x_hat, t)
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         check_budget(self)
@@ -213,7 +225,9 @@ class StartPlan:
         if key not in self._plans:
             solver = RtiSolver(self.params, self.scenario, transcription=self.transcription)
             plan = None
-            if hasattr(solver, "prepare"):
+            # a loop that starts from a converged plan has prepare(x_hat, t) (a two-phase loop's prepare(t) is
+            # the preparation phase of a step instead, and there is no start plan to share)
+            if "x_hat" in inspect.signature(solver.prepare).parameters if hasattr(solver, "prepare") else False:
                 solver.prepare(x_hat, t)
                 if solver.iterate is not None:
                     plan = (solver.iterate.xs.copy(), solver.iterate.us.copy())
@@ -306,15 +320,22 @@ class IpoptMpc:
         g[nx:nx * (N + 1)] = shift_blocks(lam_g[nx:nx * (N + 1)], nx, N)
         return np.concatenate(parts), g
 
-    def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
-        """Before the clock: the NLP solved at the start state; its solution (not shifted) is the first guess."""
+    def prepare(self, x_hat_or_t, t: float = 0.0) -> StepStats:
+        """With a state (before the clock): the NLP solved there; its solution (not shifted) is the first guess.
+        With a time (the project's two-phase loop preparing its next step): nothing to prepare."""
+        if not is_state(x_hat_or_t):
+            return StepStats()
         self.z = None
-        z, lam_g, lam_x, info = self._solve(x_hat, t)
+        z, lam_g, lam_x, info = self._solve(np.asarray(x_hat_or_t), t)
         self.z, self.lam_g, self.lam_x = z, lam_g, lam_x
         stats = StepStats(sqp_iterations=int(info.get("iter_count", 0)))
         if not info.get("success", False):
             stats.fault = f"IPOPT {info.get('return_status', '')}"
         return stats
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """The whole step (the project's two-phase loop calls this)."""
+        return self.step(x_hat, t)
 
     def _solve(self, x_hat: np.ndarray, t: float):
         ps = np.asarray(self.reference.node_parameters(t))
