@@ -197,9 +197,13 @@ class AcadosMpc:
         self._last_ps = ps
         reply = self.worker.request(cmd="step", x=np.asarray(x_hat).tolist(), ps=send)
         timers = reply["acados"]
-        stats = StepStats(linearize=timers.get("time_lin", 0.0), qp=timers.get("time_qp", 0.0),
-                          total=reply["total"], qp_iterations=timers.get("qp_iter", 0), sqp_iterations=1,
+        # one phase: time_*; two phases: preparation_time_* (linearization) and feedback_time_* (the QP)
+        stats = StepStats(linearize=timers.get("time_lin", timers.get("preparation_time_lin", 0.0)),
+                          qp=timers.get("time_qp", timers.get("feedback_time_qp", 0.0)), total=reply["total"],
+                          qp_iterations=timers.get("qp_iter", timers.get("feedback_qp_iter", 0)), sqp_iterations=1,
                           qp_status=str(reply["status"]))
+        if hasattr(stats, "feedback"):  # a project with two-phase steps records both phases per step
+            stats.feedback, stats.preparation = reply["feedback"], reply["total"] - reply["feedback"]
         if reply["status"] not in (0, 2):  # 2: QP max iterations, acados still returns its iterate
             stats.fault = f"acados status {reply['status']}"
         self.records.append({"total": reply["total"], "feedback": reply["feedback"], **timers})
@@ -368,6 +372,8 @@ class IpoptMpc:
                                                      "t_wall_nlp_jac_g", "t_wall_nlp_hess_l"))
         stats.linearize, stats.qp = evaluations, info.get("t_wall_total", stats.total) - evaluations
         stats.sqp_iterations = stats.qp_iterations = int(info.get("iter_count", 0))
+        if hasattr(stats, "feedback"):  # one phase: the feedback latency is the whole step
+            stats.feedback = stats.total
         stats.qp_status = info.get("return_status", "")
         if not info.get("success", False) and stats.qp_status != "Solved_To_Acceptable_Level":
             stats.fault = f"IPOPT {stats.qp_status}"
@@ -604,11 +610,11 @@ def main(argv: list[str] | None = None) -> int:
             "pulley-verify default / acados fastest (p99)": ours["p99_ms"] / acados_rows[fastest]["p99_ms"],
         })
         two_phase = table[f"acados ERK, HPIPM cond_N={N}, two-phase"]
-        feedback = {"acados two-phase feedback, from Python (ms)": two_phase.get("feedback_ms"),
-                    "acados two-phase feedback, acados time_tot (ms)": two_phase.get("feedback_time_tot_ms"),
-                    "pulley-verify feedback (ms)": ours.get("feedback_ms")}
+        feedback = {"acados two-phase feedback, from Python": two_phase.get("feedback_ms"),
+                    "acados two-phase feedback, acados' time_tot": two_phase.get("feedback_time_tot_ms"),
+                    "pulley-verify feedback": ours.get("feedback_ms")}
     else:
-        fastest, feedback = None, {"pulley-verify feedback (ms)": ours.get("feedback_ms")}
+        fastest, feedback = None, {"pulley-verify feedback": ours.get("feedback_ms")}
     if ours.get("feedback_ms") is None:
         feedback["note"] = ("this pulley-verify has no feedback_time per step: its feedback latency is the whole "
                             "step")
@@ -630,6 +636,7 @@ def main(argv: list[str] | None = None) -> int:
         "flights": flights, "wall_s": time.perf_counter() - started,
     }
     write_json(args.json, report)
+    Path(args.json).with_suffix(".md").write_text(markdown_table(report), encoding="utf-8")
     print(format_table(report))
     try:
         plot(report, trajectories, Path(args.png))
@@ -662,10 +669,43 @@ def format_table(report: dict) -> str:
     for key, value in report["ratios"].items():
         lines.append(f"  {key}: {value:.2f}x")
     for key, value in report["feedback"].items():
-        lines.append(f"  {key}: {value if isinstance(value, str) or value is None else f'{value:.2f}'}")
+        lines.append(f"  {key}: {value if isinstance(value, str) or value is None else f'{value:.2f} ms'}")
     if not report["acados"]["available"]:
         lines.append(f"  acados skipped: {report['acados']['note']}")
     return "\n".join(lines)
+
+
+def markdown_table(report: dict) -> str:
+    """The table and ratios as Markdown (docs/peers.md quotes it), with the machine and the date."""
+    m = report["machine"]
+
+    def f(value, digits=2):
+        return "-" if value is None or (isinstance(value, float) and np.isnan(value)) else f"{value:.{digits}f}"
+
+    lines = [f"{report['scenario']}, N = {report['N']}, dt = {report['dt']} s, {report['duration_s']} s closed loop, "
+             f"{report['repeats']} interleaved repeats (IPOPT: {report['ipopt_repeats']}); {m['cpu']}, {m['cores']} "
+             f"cores, load average {m['load_average'][0]} at the end; {report['date']}.", "",
+             "| configuration | mean | median | p99 | max | linearize | assemble | QP | QP solver call | feedback | "
+             "QP iterations | max &#124;dx_L&#124; (m) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in report["table"].items():
+        diff = r["load_path_difference_m"]
+        lines.append(
+            f"| {name} | {f(r['mean_ms'])} | {f(r['median_ms'])} | {f(r['p99_ms'])} | {f(r['max_ms'])} | "
+            f"{f(r.get('time_lin_ms', r['linearize_ms']))} | {f(r['assemble_ms'])} | "
+            f"{f(r.get('time_qp_ms', r['qp_ms']))} | "
+            f"{f(r.get('time_qp_solver_call_ms', r.get('feedback_time_qp_solver_call_ms')))} | "
+            f"{f(r.get('feedback_ms'))} | {f(r.get('qp_iter_mean', r['qp_iterations_mean']), 1)} | "
+            f"{'-' if diff is None else f'{diff:.1e}'} |")
+    lines += ["", "ms per MPC step. " + TABLE_NOTE, ""]
+    lines += [f"- {key}: **{value:.2f}x**" for key, value in report["ratios"].items()]
+    lines += [f"- {key}: {value if isinstance(value, str) else f(value) + ' ms'}"
+              for key, value in report["feedback"].items()]
+    return "\n".join(lines) + "\n"
+
+
+TABLE_NOTE = ("linearize / assemble / QP / QP solver call: mean split per step (acados: its own CPU timers "
+              "time_lin, time_qp, time_qp_solver_call); feedback: mean latency from the measurement to u_0; max "
+              "|dx_L|: largest load-position difference to the default pulley-verify RTI over the flight.")
 
 
 def plot(report: dict, trajectories: dict, path: Path) -> None:
