@@ -518,7 +518,9 @@ def main(argv: list[str] | None = None) -> int:
                      "cond_N": best_cond},
                     {"name": "erk_qpoases", "integrator": "ERK", "qp_solver": "FULL_CONDENSING_QPOASES"},
                     {"name": "erk_hpipm_two_phase", "integrator": "ERK", "qp_solver": hpipm, "cond_N": N,
-                     "two_phase": True}])
+                     "two_phase": True},
+                    {"name": "erk_hpipm_direct", "integrator": "ERK", "qp_solver": hpipm, "cond_N": N,
+                     "direct": True}])
                 acados_build["configs"].update(more["configs"])
                 worst = max(acados_build["check_errors"].values())
                 log(f"acados side: casadi {acados_build['casadi']}, export check max error {worst:.1e}; "
@@ -539,6 +541,7 @@ def main(argv: list[str] | None = None) -> int:
             f"acados RK4 map, HPIPM cond_N={best_cond}": {"kind": "acados", "config": f"rk4_hpipm_{best_cond}"},
             "acados ERK, qpOASES full condensing": {"kind": "acados", "config": "erk_qpoases"},
             f"acados ERK, HPIPM cond_N={N}, two-phase": {"kind": "acados", "config": "erk_hpipm_two_phase"},
+            f"acados ERK, HPIPM cond_N={N}, C-level sets": {"kind": "acados", "config": "erk_hpipm_direct"},
         })
     if args.ipopt_repeats > 0:
         t0 = time.perf_counter()
@@ -578,6 +581,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             records = getattr(mpc, "records", None)
             flights[name].append(flight_statistics(traj, records))
+            if name in trajectories:  # every repeat flies the same loop: a difference is a bug, not noise
+                flights[name][-1]["repeat_difference_m"] = load_path_difference(traj, trajectories[name])
             trajectories.setdefault(name, traj)
             log(f"repeat {repeat + 1}/{args.repeats} {name}: mean {flights[name][-1]['mean_ms']:.2f} ms, "
                 f"p99 {flights[name][-1]['p99_ms']:.2f} ms")
@@ -589,6 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     table = {}
     for name in names:
         row = median_over_repeats(flights[name])
+        row["repeat_difference_m"] = max((f.get("repeat_difference_m", 0.0) for f in flights[name]), default=0.0)
         row["load_path_difference_m"] = (load_path_difference(trajectories[name], reference_traj)
                                          if name in trajectories else None)
         table[name] = row
@@ -686,7 +692,8 @@ def markdown_table(report: dict) -> str:
              f"{report['repeats']} interleaved repeats (IPOPT: {report['ipopt_repeats']}); {m['cpu']}, {m['cores']} "
              f"cores, load average {m['load_average'][0]} at the end; {report['date']}.", "",
              "| configuration | mean | median | p99 | max | linearize | assemble | QP | QP solver call | feedback | "
-             "QP iterations | max &#124;dx_L&#124; (m) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "outside acados | QP iterations | max &#124;dx_L&#124; (m) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in report["table"].items():
         diff = r["load_path_difference_m"]
         lines.append(
@@ -694,7 +701,8 @@ def markdown_table(report: dict) -> str:
             f"{f(r.get('time_lin_ms', r['linearize_ms']))} | {f(r['assemble_ms'])} | "
             f"{f(r.get('time_qp_ms', r['qp_ms']))} | "
             f"{f(r.get('time_qp_solver_call_ms', r.get('feedback_time_qp_solver_call_ms')))} | "
-            f"{f(r.get('feedback_ms'))} | {f(r.get('qp_iter_mean', r['qp_iterations_mean']), 1)} | "
+            f"{f(r.get('feedback_ms'))} | {f(r.get('outside_acados_ms'))} | "
+            f"{f(r.get('qp_iter_mean', r['qp_iterations_mean']), 1)} | "
             f"{'-' if diff is None else f'{diff:.1e}'} |")
     lines += ["", "ms per MPC step. " + TABLE_NOTE, ""]
     lines += [f"- {key}: **{value:.2f}x**" for key, value in report["ratios"].items()]
@@ -704,8 +712,9 @@ def markdown_table(report: dict) -> str:
 
 
 TABLE_NOTE = ("linearize / assemble / QP / QP solver call: mean split per step (acados: its own CPU timers "
-              "time_lin, time_qp, time_qp_solver_call); feedback: mean latency from the measurement to u_0; max "
-              "|dx_L|: largest load-position difference to the default pulley-verify RTI over the flight.")
+              "time_lin, time_qp, time_qp_solver_call); feedback: mean latency from the measurement to u_0; outside "
+              "acados: the step from Python minus acados' time_tot (parameters, iterate, shift); max |dx_L|: largest "
+              "load-position difference to the default pulley-verify RTI over the flight.")
 
 
 def plot(report: dict, trajectories: dict, path: Path) -> None:

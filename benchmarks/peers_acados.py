@@ -22,6 +22,7 @@ import json
 import os
 import sys
 import time
+from ctypes import CDLL, c_char_p, c_int, c_void_p
 from pathlib import Path
 
 import casadi as ca
@@ -132,11 +133,48 @@ def build_ocp(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: int
     return ocp
 
 
+class DirectAccess:
+    """Per-stage sets and gets of the iterate and parameters through acados' C functions (``ocp_nlp_out_set``,
+    ``ocp_nlp_out_get``, ``<model>_acados_update_params``) with their argument types bound once, on rows of
+    preallocated arrays: what acados_template's ``set``/``get`` call, without their per-call checks, dimension
+    queries and allocations."""
+
+    def __init__(self, solver) -> None:
+        # a wrapper of its own: acados_template rebinds the argument types of its wrapper's functions on each call
+        lib = CDLL(solver.shared_lib._name)
+        self.out_set, self.out_get = lib.ocp_nlp_out_set, lib.ocp_nlp_out_get
+        for function in (self.out_set, self.out_get):
+            function.argtypes = [c_void_p, c_void_p, c_void_p, c_int, c_char_p, c_void_p]
+        self.update_params = getattr(lib, f"{solver.model_name}_acados_update_params")
+        self.update_params.argtypes = [c_void_p, c_int, c_void_p, c_int]
+        self.update_params.restype = c_int
+        self.handles = (solver.nlp_config, solver.nlp_dims, solver.nlp_out)
+        self.capsule = solver.capsule
+
+    def set_rows(self, field: bytes, rows: np.ndarray) -> None:
+        rows = np.ascontiguousarray(rows, dtype=np.float64)
+        base, stride = rows.ctypes.data, rows.strides[0]
+        for k in range(rows.shape[0]):
+            self.out_set(*self.handles, k, field, base + k * stride)
+
+    def get_rows(self, field: bytes, out: np.ndarray) -> np.ndarray:
+        base, stride = out.ctypes.data, out.strides[0]
+        for k in range(out.shape[0]):
+            self.out_get(*self.handles, k, field, base + k * stride)
+        return out
+
+    def set_parameters(self, stage: int, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        if self.update_params(self.capsule, stage, values.ctypes.data, values.size) != 0:
+            raise RuntimeError(f"acados refused the parameters of stage {stage}")
+
+
 class Controller:
     """One acados solver flying as RTI: embed the measurement, solve, take u_0, shift the iterate."""
 
-    def __init__(self, problem: ExportedOcp, solver, two_phase: bool = False) -> None:
+    def __init__(self, problem: ExportedOcp, solver, two_phase: bool = False, direct: bool = False) -> None:
         self.problem, self.solver, self.two_phase = problem, solver, two_phase
+        self.direct = DirectAccess(solver) if direct else None
         self.ps = np.asarray(problem.meta["node_parameters"], dtype=float)
         self.xs = self.us = self.parameters = None
         self.prepared = False
@@ -144,6 +182,8 @@ class Controller:
     def reset(self) -> None:
         """Forget the iterate (the next step starts from the measurement and the hover input)."""
         self.solver.reset()
+        # both phases in one solve (a two-phase controller sharing this solver leaves rti_phase at 1)
+        self.solver.options_set("rti_phase", 0)
         self.xs = self.us = self.parameters = None
         self.prepared = False
 
@@ -154,6 +194,13 @@ class Controller:
         changed = np.ones(N + 1, dtype=bool) if self.parameters is None else \
             np.any(parameters != self.parameters, axis=0)
         self.parameters = parameters
+        if self.direct is not None:
+            columns = np.ascontiguousarray(parameters.T)
+            for k in np.flatnonzero(changed):
+                self.direct.set_parameters(int(k), columns[k])
+            self.direct.set_rows(b"x", self.xs)
+            self.direct.set_rows(b"u", self.us)
+            return
         for k in range(N + 1):
             if changed[k]:  # only the stages whose parameters (mostly the frozen windows) changed
                 s.set(k, "p", parameters[:, k])
@@ -164,8 +211,12 @@ class Controller:
     def _shift(self) -> tuple[np.ndarray, np.ndarray]:
         """The solution, and the iterate shifted by one interval (last node repeated), set as the next guess."""
         s, N = self.solver, self.problem.N
-        xs = np.array([s.get(k, "x") for k in range(N + 1)])
-        us = np.array([s.get(k, "u") for k in range(N)])
+        if self.direct is not None:
+            xs = self.direct.get_rows(b"x", np.empty((N + 1, self.problem.nx)))
+            us = self.direct.get_rows(b"u", np.empty((N, self.problem.nu)))
+        else:
+            xs = np.array([s.get(k, "x") for k in range(N + 1)])
+            us = np.array([s.get(k, "u") for k in range(N)])
         self.xs, self.us = np.vstack([xs[1:], xs[-1:]]), np.vstack([us[1:], us[-1:]])
         return xs, us
 
@@ -278,7 +329,8 @@ def main() -> int:
                 if key not in solvers:
                     solvers[key] = solver_for(problem, *key, cache)
                 solver, info = solvers[key]
-                controllers[config["name"]] = (Controller(problem, solver, config.get("two_phase", False)), config)
+                controllers[config["name"]] = (Controller(problem, solver, config.get("two_phase", False),
+                                                          config.get("direct", False)), config)
                 reply["configs"][config["name"]] = info
         elif command == "reset":
             active = controllers[request["config"]][0]
