@@ -306,7 +306,7 @@ def solver_for(problem: ExportedOcp, integrator: str, qp_solver: str, cond_N: in
     finally:
         os.chdir(cwd)
     marker.write_text("ok\n")
-    return solver, {"build_s": time.perf_counter() - start, "cache_hit": cached, "directory": str(directory)}
+    return solver, {"build_s": time.perf_counter() - start, "cache_hit": cached, "directory": directory.name}
 
 
 def main() -> int:
