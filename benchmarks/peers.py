@@ -706,8 +706,15 @@ def markdown_table(report: dict) -> str:
             f"{'-' if diff is None else f'{diff:.1e}'} |")
     lines += ["", "ms per MPC step. " + TABLE_NOTE, ""]
     lines += [f"- {key}: **{value:.2f}x**" for key, value in report["ratios"].items()]
-    lines += [f"- {key}: {value if isinstance(value, str) else f(value) + ' ms'}"
+    lines += [f"- {key}: {value if isinstance(value, str) else f(value) + ('' if value is None else ' ms')}"
               for key, value in report["feedback"].items()]
+    calibration = report["acados"].get("cond_N_calibration_median_ms") or {}
+    if calibration:
+        lines.append("- partial-condensing block size, median ms per step by cond_N (ERK, interleaved calibration "
+                     "flights): " + ", ".join(f"{c}: {v:.2f}" for c, v in calibration.items())
+                     + f"; best cond_N = {report['acados']['best_cond_N']}")
+    if not report["acados"]["available"]:
+        lines.append(f"- acados skipped: {report['acados']['note']}")
     return "\n".join(lines) + "\n"
 
 
