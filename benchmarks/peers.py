@@ -743,7 +743,7 @@ def plot(report: dict, trajectories: dict, path: Path) -> None:
         ax_bar.text(p99, yi + 0.2, f" {p99:.1f}", va="center", fontsize=7)
     ax_bar.set_xscale("log")
     ax_bar.set_xlabel("ms per MPC step (median over repeats)")
-    ax_bar.legend(loc="lower right")
+    ax_bar.legend(loc="upper right")
     ax_box.boxplot([trajectories[n].solve_time * 1e3 for n in names], orientation="horizontal", positions=y,
                    widths=0.6, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
     for axis in (ax_bar, ax_box):
