@@ -1,7 +1,7 @@
 """The fast QP path against independent formulations: the cvxpy reference, dense patterns, CasADi's VM.
 
-Tolerances: the backends solve to 1e-7 (gap and feasibility) and the reference to 1e-10, so steps agree to 1e-6
-relative to the step's size; the structural and dense patterns give the same matrices exactly; compiled C and the
+Tolerances: in the comparisons the backends solve to 1e-11 and the reference to 1e-13, so steps, slacks and
+multipliers agree to 1e-6 relative to the size of their vector; the structural and dense patterns give the same matrices exactly; compiled C and the
 VM agree to 1e-12 (relative, floating-point reassociation by the compiler).
 """
 
@@ -15,6 +15,7 @@ import pytest
 from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc
+from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
 from pulley_verify.ocp.solver import RtiSolver
@@ -23,6 +24,9 @@ from pulley_verify.resources import data_dir
 from pulley_verify.scenario import QP_BACKENDS, load_scenario
 
 STEP_TOLERANCE = 1e-6
+#: the backends' tolerance in the comparisons with the reference: tight, so multipliers of inactive constraints
+#: (of the order of the barrier parameter) are below the comparison's tolerance
+QP_TOLERANCE = 1e-11
 
 
 @pytest.fixture(scope="module")
@@ -52,24 +56,84 @@ def _with_backend(scenario, backend):
     return scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend))
 
 
+def _compare(solution, reference, what):
+    """Two `StagewiseSolution`s, field by field, to STEP_TOLERANCE relative to the size of the vector the field
+    belongs to: the primal step (dxs, dus), the slacks, the multipliers (all of them)."""
+    groups = (("dxs", "dus"), ("slacks",), ("dynamics", "u_upper", "u_lower", "x_upper", "x_lower", "rows"))
+    for group in groups:
+        scale = max(max(np.abs(getattr(reference, name)).max(initial=0.0) for name in group), 1e-3)
+        for name in group:
+            ours, theirs = getattr(solution, name), getattr(reference, name)
+            assert ours.shape == theirs.shape, (name, ours.shape, theirs.shape)
+            error = np.abs(ours - theirs).max(initial=0.0) / scale
+            assert error < STEP_TOLERANCE, f"{what}: {name} differs from the reference by {error:.2e} (relative)"
+
+
+def _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step):
+    """``lin`` with ng random rows per node whose bounds cut through ``step`` (the solution without rows): about a
+    third of them violated there (so active or slack in the new solution), a third just satisfied, a third loose."""
+    N = lin.N
+    gx = rng.standard_normal((N + 1, ng, S.NX)) * pattern_x
+    gu = rng.standard_normal((N + 1, ng, S.NU)) * pattern_u
+    gu[N] = 0.0
+    dxs, dus = step
+    dus = np.vstack([dus, np.zeros((1, S.NU))])
+    value = np.einsum("kij,kj->ki", gx, dxs) + np.einsum("kij,kj->ki", gu, dus)
+    offset = rng.choice([0.05, -0.01, -1.0], size=(N + 1, ng)) * (1.0 + np.abs(value))
+    return dataclasses.replace(lin, g=offset - value, Gx=gx, Gu=gu)
+
+
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
+    """Recorded QPs with active bounds and no rows: step and multipliers equal the reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend)
+    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE)
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
-        data = qp.assemble(lin, xs, us)
-        result = qp.solve(data)
+        result = qp.solve(qp.assemble(lin, xs, us))
         assert result.solved, result.status
-        dxs, dus = qp.split(result.dz)
-        ref_dxs, ref_dus = reference.solve(lin, xs, us)
-        scale = max(np.abs(ref_dxs).max(), np.abs(ref_dus).max(), 1e-3)
-        error = max(np.abs(dxs - ref_dxs).max(), np.abs(dus - ref_dus).max()) / scale
-        assert error < STEP_TOLERANCE, f"step differs from the reference by {error:.2e} (relative)"
-        active += int(np.sum(result.y[qp.n_eq:] > 1e-3))
+        solution = qp.stagewise(result)
+        _compare(solution, reference.solve(lin, xs, us), backend)
+        active += int(np.sum(solution.u_upper > 1e-3) + np.sum(solution.u_lower > 1e-3)
+                      + np.sum(solution.x_upper > 1e-3) + np.sum(solution.x_lower > 1e-3))
     assert active > 0, "no bound was active: the comparison did not cover inequality constraints"
+
+
+SOFT_BACKENDS = ("clarabel",)  #: the backends that take soft rows
+
+
+@pytest.mark.parametrize("backend", SOFT_BACKENDS)
+def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
+    """Recorded QPs plus seeded random rows: primal step, slacks and all multipliers equal the reference's, with
+    bounds and rows active and slacks both zero and positive."""
+    solver, records = recorded
+    ocp = solver.ocp
+    rng = np.random.default_rng(12)
+    ng = 3
+    pattern_x = rng.random((ng, S.NX)) < 0.3
+    pattern_u = rng.random((ng, S.NU)) < 0.5
+    patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
+    soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
+    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
+    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE)
+    reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, soft)
+    positive_slacks = active_rows = active_bounds = 0
+    for lin, xs, us in records:
+        step = plain.split(plain.solve(plain.assemble(lin, xs, us)).dz)
+        rows = _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step)
+        result = qp.solve(qp.assemble(rows, xs, us))
+        assert result.solved, result.status
+        solution = qp.stagewise(result)
+        assert np.array_equal(result.slacks, solution.slacks)
+        _compare(solution, reference.solve(rows, xs, us), backend)
+        positive_slacks += int(np.sum(solution.slacks > 1e-4))
+        active_rows += int(np.sum((solution.rows > 1e-3) & (solution.slacks < 1e-8)))
+        active_bounds += int(np.sum(solution.u_upper > 1e-3) + np.sum(solution.u_lower > 1e-3)
+                             + np.sum(solution.x_upper > 1e-3) + np.sum(solution.x_lower > 1e-3))
+    assert positive_slacks > 0 and active_rows > 0 and active_bounds > 0, (positive_slacks, active_rows,
+                                                                          active_bounds)
 
 
 def test_structural_pattern_assembles_the_same_matrices_as_dense_blocks(params, scenario, recorded):
@@ -96,8 +160,8 @@ def test_jacobians_vanish_outside_their_structural_patterns(params, scenario):
     ps = ocp.node_parameters(0.0)
     lin = ocp.linearize(xs, us, ps, ocp.windows(xs, ps))
     for name in ("A", "B", "Jx", "Ju"):
-        assert np.all(lin[name][:, ~ocp.patterns[name]] == 0.0), name
-    assert np.all(lin["Jx_N"][~ocp.patterns["Jx_N"]] == 0.0)
+        assert np.all(getattr(lin, name)[:, ~ocp.patterns[name]] == 0.0), name
+    assert np.all(lin.Jx_N[~ocp.patterns["Jx_N"]] == 0.0)
 
 
 def test_compiled_functions_equal_casadis_virtual_machine(params, scenario, tmp_path, monkeypatch):
@@ -115,9 +179,10 @@ def test_compiled_functions_equal_casadis_virtual_machine(params, scenario, tmp_
     ws = compiled.windows(xs, ps)
     np.testing.assert_allclose(ws, interpreted.windows(xs, ps), rtol=1e-12, atol=1e-12)
     a, b = compiled.linearize(xs, us, ps, ws), interpreted.linearize(xs, us, ps, ws)
-    for name in a:
-        scale = max(1.0, np.abs(b[name]).max())
-        assert np.abs(a[name] - b[name]).max() <= 1e-12 * scale, name
+    for name in ("x_next", "A", "B", "r", "Jx", "Ju", "r_N", "Jx_N", "g", "Gx", "Gu"):
+        x, y = getattr(a, name), getattr(b, name)
+        scale = max(1.0, np.abs(y).max(initial=0.0))
+        assert np.abs(x - y).max(initial=0.0) <= 1e-12 * scale, name
     assert compiled.cost(xs, us, ps, ws) == pytest.approx(interpreted.cost(xs, us, ps, ws), rel=1e-12)
 
 

@@ -170,7 +170,7 @@ def test_a_non_finite_linearization_is_a_fault_and_the_flight_goes_on(params, sh
         lin = original(*args)
         calls.append(1)
         if len(calls) in (5, 6):
-            lin["A"][3, 2, 7] = np.nan
+            lin.A[3, 2, 7] = np.nan
         return lin
 
     solver.ocp.linearize = poisoned

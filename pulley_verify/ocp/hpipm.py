@@ -38,6 +38,9 @@ class HpipmBackend:
 
     def __init__(self, qp: GaussNewtonQp, *, mode: str = "balance") -> None:
         nx, nu, N = S.NX, S.NU, qp.N
+        if qp.ng:
+            raise ValueError(f"CasADi's HPIPM interface has no soft constraints: the QP's {qp.ng} inequality rows "
+                             "need the clarabel backend")
         self.qp = qp
         nz, n_eq = qp.nz, qp.n_eq
         # full symmetric Hessian pattern, each entry's source position in P's CSC data

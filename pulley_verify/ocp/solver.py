@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.ocp.linearization import Linearization
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
@@ -56,7 +57,7 @@ class GaussNewtonSqp:
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
         sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
+        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows, backend=sv.qp_backend,
                                 fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
         self.iterate: Iterate | None = None
 
@@ -65,14 +66,15 @@ class GaussNewtonSqp:
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
                        np.zeros(self.qp.n_eq + self.qp.n_ineq))
 
-    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray, dict]:
+    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
+                                                                                     Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
         t0 = time.perf_counter()
         ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
         t1 = time.perf_counter()
         stats.linearize += t1 - t0
-        bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
+        bad = lin.non_finite()
         if bad or not np.all(np.isfinite(ws)):
             raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
@@ -169,7 +171,7 @@ class RtiSolver(GaussNewtonSqp):
             if not result.solved:
                 raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
-            if np.max(np.abs(result.dz)) < tol:
+            if np.max(np.abs(result.dz[:self.qp.n_primal])) < tol:
                 return it
         raise RuntimeError(f"RTI did not converge in {max_iter} iterations")
 
@@ -194,11 +196,11 @@ class FullSqpSolver(GaussNewtonSqp):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
                 raise RuntimeError(f"QP {result.status}")
-            step = float(np.max(np.abs(result.dz)))
+            step = float(np.max(np.abs(result.dz[:self.qp.n_primal])))
             if step < self.tol:
                 return self.apply(it, result)
             mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
-            gaps = np.sum(np.abs(lin["x_next"] - it.xs[1:]))
+            gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
             slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0

@@ -22,6 +22,7 @@ from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
 from pulley_verify.dynamics import build_dynamics, build_tension, hover_input, paper_hover_input, rk4_step_function
+from pulley_verify.ocp.linearization import Linearization, SoftRowWeights
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
@@ -184,7 +185,10 @@ class Transcription:
         #: structural nonzeros of the per-interval Jacobians (exact zeros elsewhere, at every point)
         self.patterns = {
             "A": _pattern(a), "B": _pattern(b), "Jx": _pattern(jx), "Ju": _pattern(ju), "Jx_N": _pattern(jx_terminal),
+            "Gx": np.zeros((0, S.NX), dtype=bool), "Gu": np.zeros((0, S.NU), dtype=bool),  # inequality rows
         }
+        #: prices of the slacks of the inequality rows (`Linearization`)
+        self.soft_rows = SoftRowWeights.none()
         mode = sc.solver.codegen
         self.codegen = [compile_functions("dynamics", [dynamics, shoot], mode),
                         compile_functions("cost", [stage, stage_lin, terminal, terminal_lin, window], mode)]
@@ -214,22 +218,24 @@ class Transcription:
         """Window values (n_windows, N + 1) at the node states ``xs`` (N + 1, 20), frozen for the Jacobians."""
         return self._calls["window"](xs.T, ps)[0]
 
-    def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> dict[str, np.ndarray]:
-        """All intervals at once: x_next, A, B (dynamics) and r, Jx, Ju (stage), r_N, Jx_N (terminal)."""
+    def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> Linearization:
+        """All intervals at once: x_next, A, B (dynamics), r, Jx, Ju (stage), r_N, Jx_N (terminal) and the
+        inequality rows g, Gx, Gu of nodes 0..N (none yet: ng = 0)."""
         N, nx, nu = self.N, S.NX, S.NU
         x_next, a, b = self._calls["dynamics_linearization"](xs[:N].T, us.T)
         r, jx, ju = self._calls["stage_linearization"](xs[:N].T, us.T, ps[:, :N], ws[:, :N])
         r_n, jx_n = self._calls["terminal_linearization"](xs[N], ps[:, N], ws[:, N])
-        return {
-            "x_next": x_next.T,
-            "A": a.reshape(nx, N, nx).transpose(1, 0, 2),
-            "B": b.reshape(nx, N, nu).transpose(1, 0, 2),
-            "r": r.T,
-            "Jx": jx.reshape(self.nr, N, nx).transpose(1, 0, 2),
-            "Ju": ju.reshape(self.nr, N, nu).transpose(1, 0, 2),
-            "r_N": r_n.ravel(),
-            "Jx_N": jx_n,
-        }
+        return Linearization(
+            x_next=x_next.T,
+            A=a.reshape(nx, N, nx).transpose(1, 0, 2),
+            B=b.reshape(nx, N, nu).transpose(1, 0, 2),
+            r=r.T,
+            Jx=jx.reshape(self.nr, N, nx).transpose(1, 0, 2),
+            Ju=ju.reshape(self.nr, N, nu).transpose(1, 0, 2),
+            r_N=r_n.ravel(),
+            Jx_N=jx_n,
+            g=np.zeros((N + 1, 0)), Gx=np.zeros((N + 1, 0, nx)), Gu=np.zeros((N + 1, 0, nu)),
+        )
 
     def cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> float:
         """J1 + J2 = sum 1/2 |r_k|^2 + 1/2 |r_N|^2 (with the windows ``ws`` frozen)."""
