@@ -1,8 +1,8 @@
 """The fast QP path against independent formulations: the cvxpy reference, dense patterns, CasADi's VM.
 
 Tolerances: in the comparisons the backends solve to 1e-11 and the reference to 1e-13, so steps, slacks and
-multipliers agree to 1e-6 relative to the size of their vector; the structural and dense patterns give the same matrices exactly; compiled C and the
-VM agree to 1e-12 (relative, floating-point reassociation by the compiler).
+multipliers agree to 1e-6 relative to the size of their vector; the structural and dense patterns give the same
+matrices exactly; compiled C and the VM agree to 1e-12 (relative, floating-point reassociation by the compiler).
 """
 
 from __future__ import annotations

@@ -155,7 +155,7 @@ class GaussNewtonQp:
     def _build_hessian_pattern(self) -> None:
         """Upper-triangular entries of P and, for each, its flat index into
         [hess (N,25,25), hess_N (20,20), l2 tiled (N + 1, ng)]."""
-        nx, nu, N, ng = S.NX, S.NU, self.N, self.ng
+        nx, nu, N = S.NX, S.NU, self.N
         stage = np.triu(self.stage_hessian_pattern())
         terminal = np.triu(self.terminal_hessian_pattern())
         block = (nx + nu) ** 2
