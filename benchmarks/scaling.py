@@ -32,8 +32,9 @@ def main() -> int:
 
     from pulley_verify.bench import machine, timed_run, versions
     from pulley_verify.io import write_json, write_text
+    from pulley_verify.names import QP_BACKENDS
     from pulley_verify.params import load_params
-    from pulley_verify.scenario import QP_BACKENDS, load_scenario
+    from pulley_verify.scenario import load_scenario
 
     params, base = load_params(), load_scenario(args.scenario)
     rows = []

@@ -16,9 +16,10 @@ from dataclasses import replace
 import numpy as np
 
 from pulley_verify.mpc import Trajectory, run_mpc, summarize
+from pulley_verify.names import QP_BACKENDS
 from pulley_verify.ocp.solver import SOLVERS
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import QP_BACKENDS, Scenario
+from pulley_verify.scenario import Scenario
 
 #: The paper's Table 3 (MATMPC, compiled C, qpOASES on a condensed QP, Intel i7-1165G7), ms per MPC step.
 PAPER_TABLE_3 = {"rti": {"mean_ms": 18.30, "max_ms": 68.91}, "full_sqp": {"mean_ms": 177.1, "max_ms": 3347.0}}

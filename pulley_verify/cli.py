@@ -81,8 +81,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pulley_verify.bench import bench, format_table
     from pulley_verify.io import write_json
+    from pulley_verify.names import QP_BACKENDS
     from pulley_verify.params import load_params
-    from pulley_verify.scenario import QP_BACKENDS, load_scenario
+    from pulley_verify.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.N is not None and args.N < 2:
@@ -194,7 +195,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from pulley_verify.scenario import PLANT_MODELS, QP_BACKENDS
+    from pulley_verify.names import QP_BACKENDS
+    from pulley_verify.scenario import PLANT_MODELS
 
     parser = argparse.ArgumentParser(prog="pulley-verify", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)

@@ -12,10 +12,8 @@ import numpy as np
 from pulley_verify.codegen import CODEGEN_MODES
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
+from pulley_verify.names import QP_BACKENDS
 from pulley_verify.resources import data_dir
-
-#: QP solvers of an SQP iteration (`pulley_verify.ocp.qp`).
-QP_BACKENDS = ("clarabel", "hpipm")
 
 DEFAULTS_FILE = "defaults.toml"
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from pulley_verify import state as S
+from pulley_verify.names import QP_BACKENDS
 from pulley_verify.ocp import FullSqpSolver, RtiSolver, StepStats
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario
@@ -21,23 +22,37 @@ def scenario():
     return load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12)
 
 
-def kkt_residuals(qp, data, result):
-    p_data, q, a_data, b = data
-    upper = qp.P_map.matrix_from_data(p_data)
-    hessian = upper + sp.triu(upper, k=1).T
-    a = qp.A_map.matrix_from_data(a_data)
-    x, z = result.dz, result.y
-    s = b - a @ x
-    scale = 1.0 + max(np.max(np.abs(q)), np.max(np.abs(b)))
-    stationarity = np.max(np.abs(hessian @ x + q + a.T @ z)) / scale
-    equality = np.max(np.abs(s[:qp.n_eq])) / scale
-    ineq_s, ineq_z = s[qp.n_eq:], z[qp.n_eq:]
-    sign = min(ineq_s.min(), ineq_z.min()) / scale
-    complementarity = abs(ineq_s @ ineq_z) / scale
+def kkt_residuals(data, solution, soft, x_bounded):
+    """Stationarity, equality, sign and complementarity residuals of a stage-wise QP solution (relative), written
+    out from the QP's definition (`pulley_verify.ocp.backends.base`), independently of any backend's layout."""
+    d, z = data, solution
+    N = d.A.shape[0]
+    dx, du, s = z.dxs, z.dus, z.slacks
+    bounds_x = np.zeros_like(dx)
+    bounds_x[1:, x_bounded] = z.x_upper - z.x_lower
+    grad_x = np.einsum("kij,kj->ki", d.Q, dx) + d.q + bounds_x + np.einsum("kij,ki->kj", d.Gx, z.rows)
+    grad_x[:N] += np.einsum("kij,ki->kj", d.S, du) + np.einsum("kij,ki->kj", d.A, z.dynamics)
+    grad_x[1:] -= z.dynamics
+    grad_u = (np.einsum("kij,kj->ki", d.R, du) + np.einsum("kij,kj->ki", d.S, dx[:N]) + d.r
+              + np.einsum("kij,ki->kj", d.B, z.dynamics) + z.u_upper - z.u_lower
+              + np.einsum("kij,ki->kj", d.Gu, z.rows[:N]))
+    slack_price = soft.l1 + soft.l2 * s - z.rows  # the multipliers of s >= 0
+    scale = 1.0 + max(np.abs(d.q).max(), np.abs(d.r).max(), np.abs(d.b).max())
+    stationarity = max(np.abs(grad_x[1:]).max(), np.abs(grad_u).max()) / scale
+    gaps = np.einsum("kij,kj->ki", d.A, dx[:N]) + np.einsum("kij,kj->ki", d.B, du) - dx[1:] + d.b
+    equality = max(np.abs(gaps).max(), np.abs(dx[0] - d.x0).max()) / scale
+    rows = d.g + np.einsum("kij,kj->ki", d.Gx, dx) - s
+    rows[:N] += np.einsum("kij,kj->ki", d.Gu, du)
+    margins = [d.u_high - du, du - d.u_low, d.x_high - dx[1:, x_bounded], dx[1:, x_bounded] - d.x_low, -rows, s]
+    multipliers = [z.u_upper, z.u_lower, z.x_upper, z.x_lower, z.rows, slack_price]
+    sign = min(min(m.min(initial=0.0) for m in margins), min(y.min(initial=0.0) for y in multipliers)) / scale
+    complementarity = max(np.abs(m * y).max(initial=0.0) for m, y in zip(margins, multipliers, strict=True)) / scale
     return stationarity, equality, sign, complementarity
 
 
-def test_each_qp_solution_meets_its_kkt_conditions(params, scenario):
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_each_qp_solution_meets_its_kkt_conditions(params, scenario, backend):
+    scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend))
     solver = RtiSolver(params, scenario)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     tol = 10 * scenario.solver.qp_tolerance
@@ -46,9 +61,13 @@ def test_each_qp_solution_meets_its_kkt_conditions(params, scenario):
         _u, stats = solver.step(x, k * scenario.horizon.dt)
         assert not stats.fault and stats.qp_status == "Solved"
         qp_result = solver.qp.solve(solver.last_qp_data)  # the same data again, for the multipliers
-        stationarity, equality, sign, complementarity = kkt_residuals(solver.qp, solver.last_qp_data, qp_result)
-        assert stationarity < tol and equality < tol and sign > -tol and complementarity < tol
-        active_bounds += int(np.sum(qp_result.y[solver.qp.n_eq:] > 1e-3))
+        stationarity, equality, sign, complementarity = kkt_residuals(
+            solver.last_qp_data, qp_result.solution, solver.qp.soft, solver.ocp.bounds.x_index)
+        assert stationarity < tol and equality < tol and sign > -tol and complementarity < tol, (
+            stationarity, equality, sign, complementarity)
+        z = qp_result.solution
+        active_bounds += int(np.sum(z.u_upper > 1e-3) + np.sum(z.u_lower > 1e-3) + np.sum(z.x_upper > 1e-3)
+                             + np.sum(z.x_lower > 1e-3))
         x = solver.solution.xs[1]
     assert active_bounds > 0  # the check covered active inequality constraints too
 

@@ -1,6 +1,6 @@
 """The fast QP path against independent formulations: the cvxpy reference, dense patterns, CasADi's VM.
 
-Tolerances: in the comparisons the backends solve to 1e-11 and the reference to 1e-13, so steps, slacks and
+Tolerances: in the comparisons the backends solve to 1e-11 or 1e-12 and the reference to 1e-13, so steps, slacks and
 multipliers agree to 1e-6 relative to the size of their vector; the structural and dense patterns give the same
 matrices exactly; compiled C and the VM agree to 1e-12 (relative, floating-point reassociation by the compiler).
 """
@@ -15,18 +15,19 @@ import pytest
 from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc
+from pulley_verify.names import QP_BACKENDS
 from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
 from pulley_verify.ocp.solver import RtiSolver
 from pulley_verify.ocp.transcription import NR_STATE, Transcription
 from pulley_verify.resources import data_dir
-from pulley_verify.scenario import QP_BACKENDS, load_scenario
+from pulley_verify.scenario import load_scenario
 
 STEP_TOLERANCE = 1e-6
 #: the backends' tolerance in the comparisons with the reference: tight, so multipliers of inactive constraints
 #: (of the order of the barrier parameter) are below the comparison's tolerance
-QP_TOLERANCE = 1e-11
+QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Clarabel at 1e-11 is off by 2e-6
 
 
 @pytest.fixture(scope="module")
@@ -69,15 +70,14 @@ def _compare(solution, reference, what):
             assert error < STEP_TOLERANCE, f"{what}: {name} differs from the reference by {error:.2e} (relative)"
 
 
-def _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step):
+def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
     """``lin`` with ng random rows per node whose bounds cut through ``step`` (the solution without rows): about a
     third of them violated there (so active or slack in the new solution), a third just satisfied, a third loose."""
     N = lin.N
     gx = rng.standard_normal((N + 1, ng, S.NX)) * pattern_x
     gu = rng.standard_normal((N + 1, ng, S.NU)) * pattern_u
     gu[N] = 0.0
-    dxs, dus = step
-    dus = np.vstack([dus, np.zeros((1, S.NU))])
+    dxs, dus = step.dxs, np.vstack([step.dus, np.zeros((1, S.NU))])
     value = np.einsum("kij,kj->ki", gx, dxs) + np.einsum("kij,kj->ki", gu, dus)
     offset = rng.choice([0.05, -0.01, -1.0], size=(N + 1, ng)) * (1.0 + np.abs(value))
     return dataclasses.replace(lin, g=offset - value, Gx=gx, Gu=gu)
@@ -88,26 +88,27 @@ def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenar
     """Recorded QPs with active bounds and no rows: step and multipliers equal the reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE)
+    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE[backend])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
         result = qp.solve(qp.assemble(lin, xs, us))
         assert result.solved, result.status
-        solution = qp.stagewise(result)
+        solution = result.solution
         _compare(solution, reference.solve(lin, xs, us), backend)
-        active += int(np.sum(solution.u_upper > 1e-3) + np.sum(solution.u_lower > 1e-3)
-                      + np.sum(solution.x_upper > 1e-3) + np.sum(solution.x_lower > 1e-3))
+        active += _active_bounds(solution)
     assert active > 0, "no bound was active: the comparison did not cover inequality constraints"
 
 
-SOFT_BACKENDS = ("clarabel",)  #: the backends that take soft rows
+def _active_bounds(solution):
+    return int(sum(np.sum(getattr(solution, name) > 1e-3) for name in ("u_upper", "u_lower", "x_upper", "x_lower")))
 
 
-@pytest.mark.parametrize("backend", SOFT_BACKENDS)
+@pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
     """Recorded QPs plus seeded random rows: primal step, slacks and all multipliers equal the reference's, with
-    bounds and rows active and slacks both zero and positive."""
+    bounds and rows active and slacks both zero and positive; every other QP with dx_0 fixed away from zero (the
+    feedback phase of the two-phase RTI), so Gx_0 acts too."""
     solver, records = recorded
     ocp = solver.ocp
     rng = np.random.default_rng(12)
@@ -117,38 +118,82 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
     soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
-    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE)
+    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE[backend])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, soft)
     positive_slacks = active_rows = active_bounds = 0
-    for lin, xs, us in records:
-        step = plain.split(plain.solve(plain.assemble(lin, xs, us)).dz)
-        rows = _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step)
-        result = qp.solve(qp.assemble(rows, xs, us))
+    for index, (lin, xs, us) in enumerate(records):
+        x0 = 1e-3 * rng.standard_normal(S.NX) if index % 2 else None
+        step = plain.solve(plain.assemble(lin, xs, us, x0))
+        rows = _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step)
+        result = qp.solve(qp.assemble(rows, xs, us, x0))
         assert result.solved, result.status
-        solution = qp.stagewise(result)
-        assert np.array_equal(result.slacks, solution.slacks)
-        _compare(solution, reference.solve(rows, xs, us), backend)
+        solution = result.solution
+        if x0 is not None:
+            assert np.abs(solution.dxs[0] - x0).max() < 1e-9  # held to the QP's feasibility tolerance
+        _compare(solution, reference.solve(rows, xs, us, x0), backend)
         positive_slacks += int(np.sum(solution.slacks > 1e-4))
         active_rows += int(np.sum((solution.rows > 1e-3) & (solution.slacks < 1e-8)))
-        active_bounds += int(np.sum(solution.u_upper > 1e-3) + np.sum(solution.u_lower > 1e-3)
-                             + np.sum(solution.x_upper > 1e-3) + np.sum(solution.x_lower > 1e-3))
+        active_bounds += _active_bounds(solution)
     assert positive_slacks > 0 and active_rows > 0 and active_bounds > 0, (positive_slacks, active_rows,
                                                                           active_bounds)
 
 
-def test_structural_pattern_assembles_the_same_matrices_as_dense_blocks(params, scenario, recorded):
+def test_structural_pattern_stacks_the_same_matrices_as_dense_blocks(params, scenario, recorded):
     solver, records = recorded
     ocp = solver.ocp
     dense = {name: np.ones_like(pattern) for name, pattern in ocp.patterns.items()}
-    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
-    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds)
-    assert sparse_qp.P_map.nnz < dense_qp.P_map.nnz and sparse_qp.A_map.nnz < dense_qp.A_map.nnz
+    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend="clarabel")
+    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds, backend="clarabel")
+    sparse, full = sparse_qp.backend.stacked, dense_qp.backend.stacked
+    assert sparse.P_map.nnz < full.P_map.nnz and sparse.A_map.nnz < full.A_map.nnz
     for lin, xs, us in records[::5]:
-        a, b = sparse_qp.assemble(lin, xs, us), dense_qp.assemble(lin, xs, us)
-        assert np.array_equal(sparse_qp.hessian(a).toarray(), dense_qp.hessian(b).toarray())
-        assert np.array_equal(sparse_qp.A_map.matrix_from_data(a.A).toarray(),
-                              dense_qp.A_map.matrix_from_data(b.A).toarray())
-        assert np.array_equal(a.q, b.q) and np.array_equal(a.b, b.b)
+        data = sparse_qp.assemble(lin, xs, us)
+        (p1, q1, a1, b1), (p2, q2, a2, b2) = sparse.stack(data), full.stack(data)
+        assert np.array_equal(sparse.hessian(p1).toarray(), full.hessian(p2).toarray())
+        assert np.array_equal(sparse.A_map.matrix_from_data(a1).toarray(), full.A_map.matrix_from_data(a2).toarray())
+        assert np.array_equal(q1, q2) and np.array_equal(b1, b2)
+
+
+def test_stage_blocks_vanish_outside_their_structural_patterns(params, scenario, recorded):
+    solver, records = recorded
+    qp = solver.qp
+    for lin, xs, us in records[::7]:
+        data = qp.assemble(lin, xs, us)
+        patterns = qp.structure.patterns
+        for name in ("S", "A", "B"):
+            assert np.all(getattr(data, name)[:, ~patterns[name]] == 0.0), name
+        assert np.all(data.Q[:-1][:, ~patterns["Q"]] == 0.0) and np.all(data.Q[-1][~patterns["Q_N"]] == 0.0)
+        assert np.all(data.R[:, ~patterns["R"]] == 0.0)
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, scenario, recorded, backend):
+    solver, records = recorded
+    ocp = solver.ocp
+    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend)
+    lin, xs, us = records[3]
+    data = qp.assemble(lin, xs, us)
+    poisoned = dataclasses.replace(data, q=np.where(np.arange(data.q.size).reshape(data.q.shape) == 7, np.nan,
+                                                    data.q))
+    result = qp.solve(poisoned)
+    assert not result.solved and result.status not in ("Solved",), result.status
+    # and the backend still solves the next QP
+    again = qp.solve(data)
+    assert again.solved, again.status
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_data_of_the_wrong_shape_is_a_clear_error(params, scenario, recorded, backend):
+    solver, records = recorded
+    ocp = solver.ocp
+    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend)
+    lin, xs, us = records[0]
+    data = qp.assemble(lin, xs, us)
+    with pytest.raises(ValueError, match=r"A \(19, 20, 20\) \(expected \(20, 20, 20\)\)"):
+        qp.solve(dataclasses.replace(data, A=data.A[1:]))
+    with pytest.raises(ValueError, match="inequality rows"):
+        qp.assemble(dataclasses.replace(lin, g=np.zeros((ocp.N + 1, 2)), Gx=np.zeros((ocp.N + 1, 2, S.NX)),
+                                        Gu=np.zeros((ocp.N + 1, 2, S.NU))), xs, us)
 
 
 def test_jacobians_vanish_outside_their_structural_patterns(params, scenario):

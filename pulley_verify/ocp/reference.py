@@ -6,7 +6,7 @@ backend at once. It is too slow for the loop (tens of ms per QP) and is not mean
 
     minimize    1/2 sum_k |Jx_k dx_k + Ju_k du_k + r_k|^2 + 1/2 |Jx_N dx_N + r_N|^2 + eps/2 (|dx|^2 + |du|^2)
                 + sum_k (l1 . s_k + 1/2 l2 . s_k^2)
-    subject to  dx_0 = 0,  A_k dx_k + B_k du_k - dx_{k+1} + (F(x_k, u_k) - x_{k+1}) = 0,
+    subject to  dx_0 = x0,  A_k dx_k + B_k du_k - dx_{k+1} + (F(x_k, u_k) - x_{k+1}) = 0,
                 u_low <= u_k + du_k <= u_high,  x_low <= (x_k + dx_k)[bounded] <= x_high   (k = 1..N),
                 g_k + Gx_k dx_k + Gu_k du_k - s_k <= 0,  s_k >= 0   (k = 0..N; du_N absent)
 
@@ -20,8 +20,9 @@ import cvxpy as cp
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.ocp.backends.base import StagewiseSolution
 from pulley_verify.ocp.linearization import Linearization, SoftRowWeights
-from pulley_verify.ocp.qp import HESSIAN_REGULARIZATION, StagewiseSolution
+from pulley_verify.ocp.qp import HESSIAN_REGULARIZATION
 from pulley_verify.ocp.transcription import BoundsVectors
 
 
@@ -48,7 +49,8 @@ class CvxpyReferenceQp:
         cost = sum(cp.sum_squares(self.Jx[k] @ dx[k] + self.Ju[k] @ du[k] + self.r[k]) for k in range(N))
         cost += cp.sum_squares(self.Jx_N @ dx[N] + self.r_N)
         cost += HESSIAN_REGULARIZATION * (cp.sum_squares(dx[1:]) + cp.sum_squares(du))
-        self.initial = dx[0] == 0
+        self.x0 = cp.Parameter(nx)
+        self.initial = dx[0] == self.x0
         self.dynamics = [self.A[k] @ dx[k] + self.B[k] @ du[k] - dx[k + 1] + self.gap[k] == 0 for k in range(N)]
         u = self.u_current + du
         self.u_upper = u - np.tile(bounds.u_high, (N, 1)) <= 0
@@ -73,9 +75,11 @@ class CvxpyReferenceQp:
                                                                         cp.square(self.s)))
         self.problem = cp.Problem(cp.Minimize(0.5 * cost), constraints)
 
-    def solve(self, lin: Linearization, xs: np.ndarray, us: np.ndarray) -> StagewiseSolution:
-        """The step, slacks and multipliers at the linearization ``lin`` around (xs, us)."""
+    def solve(self, lin: Linearization, xs: np.ndarray, us: np.ndarray,
+              x0: np.ndarray | None = None) -> StagewiseSolution:
+        """The step, slacks and multipliers at the linearization ``lin`` around (xs, us), dx_0 = ``x0`` (default 0)."""
         N = self.N
+        self.x0.value = np.zeros(S.NX) if x0 is None else x0
         for k in range(N):
             self.A[k].value, self.B[k].value = lin.A[k], lin.B[k]
             self.Jx[k].value, self.Ju[k].value = lin.Jx[k], lin.Ju[k]

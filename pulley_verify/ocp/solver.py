@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.ocp.backends.base import QpResult, StageQp
 from pulley_verify.ocp.linearization import Linearization
-from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
+from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
@@ -43,7 +44,7 @@ class Iterate:
 
     xs: np.ndarray  #: (N + 1, 20)
     us: np.ndarray  #: (N, 5)
-    y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    y: np.ndarray = field(default_factory=lambda: np.zeros((0, S.NX)))  #: (N, 20) multipliers of the shooting gaps
 
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
@@ -60,12 +61,14 @@ class GaussNewtonSqp:
         self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
                                 backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
                                 max_iter=sv.qp_max_iter)
-        self.iterate: Iterate | None = None
+        self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
+        self.solution: Iterate | None = None  #: the plan of the last successful step
+        self.last_qp_data: StageQp | None = None  #: the last QP assembled
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
-                       np.zeros(self.qp.n_eq + self.qp.n_ineq))
+                       np.zeros((self.N, S.NX)))
 
     def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
                                                                                      Linearization]:
@@ -93,19 +96,13 @@ class GaussNewtonSqp:
         return result, ws, lin
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
-        dxs, dus = self.qp.split(result.dz)
-        new = Iterate(it.xs + alpha * dxs, it.us + alpha * dus, result.y.copy())
-        return new
+        return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy())
 
     def shift(self, it: Iterate) -> Iterate:
         """Shift the primal and dual iterate by one interval (the last node repeated)."""
         xs = np.vstack([it.xs[1:], it.xs[-1:]])
         us = np.vstack([it.us[1:], it.us[-1:]])
-        y = it.y
-        if y.size:
-            nx = S.NX
-            eq = y[:self.qp.n_eq].reshape(self.N, nx)
-            y = np.concatenate([np.vstack([eq[1:], eq[-1:]]).ravel(), y[self.qp.n_eq:]])
+        y = np.vstack([it.y[1:], it.y[-1:]]) if it.y.size else it.y
         return Iterate(xs, us, y)
 
     def embed(self, x_hat: np.ndarray) -> Iterate:
@@ -172,7 +169,7 @@ class RtiSolver(GaussNewtonSqp):
             if not result.solved:
                 raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
-            if np.max(np.abs(result.dz[:self.qp.n_primal])) < tol:
+            if result.step_size < tol:
                 return it
         raise RuntimeError(f"RTI did not converge in {max_iter} iterations")
 
@@ -197,12 +194,12 @@ class FullSqpSolver(GaussNewtonSqp):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
                 raise RuntimeError(f"QP {result.status}")
-            step = float(np.max(np.abs(result.dz[:self.qp.n_primal])))
+            step = result.step_size
             if step < self.tol:
                 return self.apply(it, result)
-            mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
+            mu = max(mu, 1.1 * float(np.max(np.abs(result.solution.dynamics), initial=0.0)))
             gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
-            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
+            slope = self.last_qp_data.linear_cost(result.solution, self.qp.soft) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0
             while alpha > 1e-6:

@@ -1,0 +1,12 @@
+"""Names of the interchangeable parts that a scenario file, the CLI and a sweep choose among: one registry each.
+
+This module sits at the bottom of the package (it imports nothing), so that `scenario` can validate a choice and the
+layers above can offer the same choices, while the implementations live where they belong (the QP backends in
+`pulley_verify.ocp.backends`, which checks that it implements exactly these names).
+"""
+
+from __future__ import annotations
+
+#: QP solvers of the SQP iterations: HPIPM through its C API (Riccati interior point, the default) and Clarabel
+#: (sparse interior point on the whole KKT system).
+QP_BACKENDS = ("hpipm", "clarabel")

@@ -1,0 +1,218 @@
+"""Clarabel (a sparse interior point on the whole KKT system) as a QP backend.
+
+The stage-wise QP is stacked once into a fixed sparsity pattern of structural nonzeros (those of the stage blocks'
+patterns in `QpStructure`: at N = 24, P has about 1.1k entries instead of the 7.7k of dense stage blocks, and the
+interior-point step costs about a quarter); each solve gathers the stage numbers into the CSC data by precomputed
+index maps (no Python loop over the horizon) and updates the solver in place. Explicit zeros inside the pattern
+are kept, so the pattern never changes.
+
+Stacked layout: z = [dx_0, du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N, s_0, ..., s_N]; rows of A z + s = b: the
+20 rows dx_0 = x0 and the N * 20 shooting gaps (zero cone), then the bound rows (+-1 times one variable, ordered
+(k, i, upper/lower)), the (N + 1) ng soft rows ``Gx_k dx_k + Gu_k du_k - s_k <= -g_k`` and the (N + 1) ng slack
+signs ``-s_k <= 0`` (nonnegative cone). Clarabel's convention (P z + q + A' y = 0, y >= 0 on the nonnegative cone)
+is the backends' convention, so the multipliers need no sign change.
+"""
+
+from __future__ import annotations
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from pulley_verify.ocp.backends.base import QpResult, QpStructure, StageQp, StagewiseSolution
+
+#: Clarabel statuses whose solution is used.
+CLARABEL_SOLVED = ("Solved", "AlmostSolved")
+
+
+class SparsityMap:
+    """A CSC pattern built once from (row, col) entries, with the map from entry order to CSC data order."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> None:
+        order = np.arange(1, rows.size + 1, dtype=float)
+        matrix = sp.csc_matrix((order, (rows, cols)), shape=shape)
+        matrix.sort_indices()
+        if matrix.nnz != rows.size:
+            raise ValueError("duplicate entries in a QP sparsity pattern")
+        self.to_csc = (matrix.data - 1).astype(np.int64)  # csc.data[j] = entry to_csc[j]
+        self.indices, self.indptr, self.shape = matrix.indices.copy(), matrix.indptr.copy(), shape
+        self.nnz = rows.size
+
+    def matrix_from_data(self, data: np.ndarray) -> sp.csc_matrix:
+        """CSC matrix with the pattern's structure (explicit zeros kept) and data in CSC order."""
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+    def data(self, entry_values: np.ndarray) -> np.ndarray:
+        return entry_values[self.to_csc]
+
+
+class StackedQp:
+    """The stage-wise QP of a `QpStructure` as one sparse problem 1/2 z'Pz + q'z s.t. A z + s = b, s in cones."""
+
+    def __init__(self, structure: QpStructure) -> None:
+        st = self.structure = structure
+        N, nx, nu, ng = st.N, st.nx, st.nu, st.ng
+        self.n_primal = N * (nx + nu) + nx
+        self.n_slack = (N + 1) * ng
+        self.nz = self.n_primal + self.n_slack
+        self.x_offset = (nx + nu) * np.arange(N + 1)
+        self.u_offset = self.x_offset[:N] + nx
+        self._build_hessian()
+        self._build_constraints()
+
+    def _build_hessian(self) -> None:
+        """Upper-triangular entries of P, each with its flat index into [Q, S, R, l2 tiled (N + 1, ng)]."""
+        st = self.structure
+        N, nx, nu = st.N, st.nx, st.nu
+        size_q, size_s, size_r = (N + 1) * nx * nx, N * nu * nx, N * nu * nu
+        rows, cols, source = [], [], []
+        iq, jq = np.nonzero(np.triu(st.patterns["Q"]))
+        i_s, j_s = np.nonzero(st.patterns["S"])  # S[k, i, j] couples u_k[i] and x_k[j]: entry (x j, u i)
+        ir, jr = np.nonzero(np.triu(st.patterns["R"]))
+        for k in range(N):
+            x0, u0 = self.x_offset[k], self.u_offset[k]
+            rows += [x0 + iq, x0 + j_s, u0 + ir]
+            cols += [x0 + jq, u0 + i_s, u0 + jr]
+            source += [k * nx * nx + iq * nx + jq, size_q + k * nu * nx + i_s * nx + j_s,
+                       size_q + size_s + k * nu * nu + ir * nu + jr]
+        iN, jN = np.nonzero(np.triu(st.patterns["Q_N"]))
+        rows.append(self.x_offset[N] + iN)
+        cols.append(self.x_offset[N] + jN)
+        source.append(N * nx * nx + iN * nx + jN)
+        slack = self.n_primal + np.arange(self.n_slack)
+        rows.append(slack)
+        cols.append(slack)
+        source.append(size_q + size_s + size_r + np.arange(self.n_slack))
+        rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
+        self.P_map = SparsityMap(rows, cols, (self.nz, self.nz))
+        self._p_source = self.P_map.data(source)
+        self.diagonal_mask = (rows == cols)[self.P_map.to_csc]  #: diagonal entries of P in its CSC data
+        self._l2_tiled = np.tile(st.soft.l2, N + 1)
+        self._l1_tiled = np.tile(st.soft.l1, N + 1)
+
+    def _build_constraints(self) -> None:
+        """Entries of A, each with its flat index into [A, B, Gx, Gu, -1, +1]."""
+        st = self.structure
+        N, nx, nu, ng = st.N, st.nx, st.nu, st.ng
+        size_a, size_b, size_gx, size_gu = N * nx * nx, N * nx * nu, (N + 1) * ng * nx, N * ng * nu
+        minus_one = size_a + size_b + size_gx + size_gu
+        plus_one = minus_one + 1
+        self.placeholder_size = minus_one
+        rows, cols, source = [np.arange(nx)], [np.arange(nx)], [np.full(nx, plus_one)]  # dx_0 = x0
+        ia, ja = np.nonzero(st.patterns["A"])
+        ib, jb = np.nonzero(st.patterns["B"])
+        for k in range(N):
+            r0 = nx + k * nx
+            rows += [r0 + ia, r0 + ib, r0 + np.arange(nx)]
+            cols += [self.x_offset[k] + ja, self.u_offset[k] + jb, self.x_offset[k + 1] + np.arange(nx)]
+            source += [k * nx * nx + ia * nx + ja, size_a + k * nx * nu + ib * nu + jb, np.full(nx, minus_one)]
+        self.n_eq = nx + N * nx
+        # bounds, ordered (k, i, upper/lower) for the inputs, then (k, j, upper/lower) for the states
+        k_u, i_u, up_u = (a.ravel() for a in np.meshgrid(np.arange(N), np.arange(nu), [True, False], indexing="ij"))
+        k_x, j_x, up_x = (a.ravel() for a in np.meshgrid(np.arange(1, N + 1), np.arange(st.nxb), [True, False],
+                                                         indexing="ij"))
+        self.n_bound = k_u.size + k_x.size
+        rows.append(self.n_eq + np.arange(self.n_bound))
+        cols.append(np.concatenate([self.u_offset[k_u] + i_u, self.x_offset[k_x] + st.x_bounded[j_x]]))
+        source.append(np.where(np.concatenate([up_u, up_x]), plus_one, minus_one))
+        # soft rows, then slack signs
+        self.soft_row0 = self.n_eq + self.n_bound
+        igx, jgx = np.nonzero(st.patterns["Gx"])
+        igu, jgu = np.nonzero(st.patterns["Gu"])
+        for k in range(N + 1):
+            r0 = self.soft_row0 + k * ng
+            rows.append(r0 + igx)
+            cols.append(self.x_offset[k] + jgx)
+            source.append(size_a + size_b + k * ng * nx + igx * nx + jgx)
+            if k < N:
+                rows.append(r0 + igu)
+                cols.append(self.u_offset[k] + jgu)
+                source.append(size_a + size_b + size_gx + k * ng * nu + igu * nu + jgu)
+        slack = np.arange(self.n_slack)
+        rows += [self.soft_row0 + slack, self.soft_row0 + self.n_slack + slack]
+        cols += [self.n_primal + slack, self.n_primal + slack]
+        source += [np.full(self.n_slack, minus_one), np.full(self.n_slack, minus_one)]
+        self.n_ineq = self.n_bound + 2 * self.n_slack
+        rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
+        self.A_map = SparsityMap(rows, cols, (self.n_eq + self.n_ineq, self.nz))
+        self._a_source = self.A_map.data(source)
+        self._slack_signs = np.zeros(self.n_slack)
+
+    def stack(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``."""
+        p_data = np.concatenate([data.Q.ravel(), data.S.ravel(), data.R.ravel(), self._l2_tiled])[self._p_source]
+        q = np.empty(self.nz)
+        primal = q[:self.n_primal]
+        primal[:-self.structure.nx].reshape(self.structure.N, -1)[:, :self.structure.nx] = data.q[:-1]
+        primal[:-self.structure.nx].reshape(self.structure.N, -1)[:, self.structure.nx:] = data.r
+        primal[-self.structure.nx:] = data.q[-1]
+        q[self.n_primal:] = self._l1_tiled
+        a_data = np.concatenate([data.A.ravel(), data.B.ravel(), data.Gx.ravel(), data.Gu.ravel(),
+                                 (-1.0, 1.0)])[self._a_source]
+        b = np.concatenate([data.x0, -data.b.ravel(), np.stack([data.u_high, -data.u_low], axis=-1).ravel(),
+                            np.stack([data.x_high, -data.x_low], axis=-1).ravel(), -data.g.ravel(),
+                            self._slack_signs])
+        return p_data, q, a_data, b
+
+    def unstack(self, z: np.ndarray, y: np.ndarray) -> StagewiseSolution:
+        """The stage-wise solution of a stacked primal-dual pair."""
+        st = self.structure
+        N, nx, nu, ng, nxb = st.N, st.nx, st.nu, st.ng, st.nxb
+        stages = z[:N * (nx + nu)].reshape(N, nx + nu)
+        dxs = np.vstack([stages[:, :nx], z[None, N * (nx + nu):self.n_primal]])
+        n_u = 2 * N * nu
+        u_bounds = y[self.n_eq:self.n_eq + n_u].reshape(N, nu, 2)
+        x_bounds = y[self.n_eq + n_u:self.n_eq + self.n_bound].reshape(N, nxb, 2)
+        return StagewiseSolution(
+            dxs=dxs, dus=stages[:, nx:].copy(), slacks=z[self.n_primal:].reshape(N + 1, ng).copy(),
+            dynamics=y[nx:self.n_eq].reshape(N, nx).copy(), u_upper=u_bounds[:, :, 0].copy(),
+            u_lower=u_bounds[:, :, 1].copy(), x_upper=x_bounds[:, :, 0].copy(), x_lower=x_bounds[:, :, 1].copy(),
+            rows=y[self.soft_row0:self.soft_row0 + self.n_slack].reshape(N + 1, ng).copy())
+
+    def hessian(self, p_data: np.ndarray) -> sp.csc_matrix:
+        """The full symmetric P of stacked data (for checks, not for the loop)."""
+        upper = self.P_map.matrix_from_data(p_data)
+        return (upper + sp.triu(upper, k=1).T).tocsc()
+
+
+class ClarabelBackend:
+    """Clarabel on the stacked QP; set up on placeholder numbers in the final pattern, then updated in place.
+
+    Settings: presolve and the dropping of explicit zeros are off (required for in-place updates of a fixed
+    pattern); iterative refinement is off, which at these tolerances changes the solution by less than the tolerance
+    and saves about a quarter of the time.
+    """
+
+    name = "clarabel"
+
+    def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100) -> None:
+        self.structure = structure
+        stacked = self.stacked = StackedQp(structure)
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.presolve_enable = False
+        settings.input_sparse_dropzeros = False
+        settings.iterative_refinement_enable = False
+        settings.max_iter = max_iter
+        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+            setattr(settings, name, tolerance)
+        self.settings = settings
+        self.cones = [clarabel.ZeroConeT(stacked.n_eq), clarabel.NonnegativeConeT(stacked.n_ineq)]
+        # the ordering and symbolic factorization happen now, not in the first MPC step
+        p_placeholder = stacked.diagonal_mask.astype(float)
+        a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])[stacked._a_source]
+        self._solver = clarabel.DefaultSolver(stacked.P_map.matrix_from_data(p_placeholder), np.zeros(stacked.nz),
+                                              stacked.A_map.matrix_from_data(a_placeholder),
+                                              np.zeros(stacked.n_eq + stacked.n_ineq), self.cones, settings)
+
+    def solve(self, data: StageQp) -> QpResult:
+        self.structure.check(data)
+        p_data, q, a_data, b = self.stacked.stack(data)
+        # Python lists cross into Clarabel faster than numpy arrays (0.3 vs 0.56 ms for P and A at N = 24)
+        self._solver.update(P=p_data.tolist(), q=q, A=a_data.tolist(), b=b)
+        solution = self._solver.solve()
+        status = str(solution.status)
+        z = np.asarray(solution.x)
+        solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(z)))
+        return QpResult(solution=self.stacked.unstack(z, np.asarray(solution.z)), status=status, solved=solved,
+                        iterations=int(solution.iterations), solve_time=float(solution.solve_time))

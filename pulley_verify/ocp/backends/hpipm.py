@@ -1,0 +1,274 @@
+"""HPIPM called directly through its C API (`hpipm_c`) on the QP's stage blocks: a Riccati-based interior point.
+
+The stage-wise QP (`base`) maps one to one onto HPIPM's OCP QP, with no permutation, no conversion and no
+artificial boxes:
+- stages k = 0..N with nx = 20 everywhere and nu = 5 (none at N); dx_0 is a variable fixed by an equality box
+  (idxbx = all 20 components, lbx = ubx = x0, declared as such through nbxe), so a new measurement changes 20 numbers;
+- Q_k, S_k, R_k, q_k, r_k, A_k, B_k, b_k as they are (row-major, ``d_ocp_qp_set_all_rowmaj``, one call per solve);
+- the input bounds as idxbu at k < N, the bounded state components as idxbx at k >= 1;
+- the soft rows as general constraints (C = Gx, D = Gu) with HPIPM's native slacks: every row is softened
+  (idxs), only its upper side is a constraint (the lower side is masked out, ``lg_mask = 0``), and the slack is priced
+  Zu = l2, zu = l1 (the lower side's slack gets the same prices, so it stays at zero).
+Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
+solution expanded back; multipliers included.
+
+Every struct is created once in preallocated memory; a solve writes the pointer tables of the data it is given (one
+vectorized numpy assignment per field), calls HPIPM, and reads the solution into fixed buffers with
+``d_ocp_qp_sol_get_all_rowmaj``.
+
+HPIPM's multipliers already have the backends' convention (`base`, checked against the cvxpy reference): ``pi_k``
+is that of the row A_k x_k + B_k u_k + b_k - x_{k+1} = 0, ``lam_lb``, ``lam_ub`` (>= 0) those of the lower and upper
+bounds, ``lam_ug`` those of the soft rows.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import time
+
+import numpy as np
+
+from pulley_verify.ocp.backends.base import QpResult, QpStructure, StageQp, StagewiseSolution, failed_solution
+from pulley_verify.ocp.backends.hpipm_c import (
+    HPIPM_MODES,
+    HPIPM_STATUS,
+    PART_COND_STRUCT_BYTES,
+    HpipmLibrary,
+    HpipmMemory,
+    load_library,
+)
+
+#: The measured best configuration on fig4a at N = 40 (docs/qp-backends.md): mode, partial-condensing blocks (0: none).
+DEFAULT_MODE = "speed"
+DEFAULT_BLOCKS = 0
+
+
+def _int_array(values) -> np.ndarray:
+    return np.ascontiguousarray(values, dtype=np.int32)
+
+
+class _PointerTable:
+    """A C array of N + 1 pointers (``double **`` or ``int **``), refilled from arrays by stage."""
+
+    def __init__(self, n: int) -> None:
+        self.values = np.zeros(n, dtype=np.uint64)
+        self.address = self.values.ctypes.data
+
+    def point(self, array: np.ndarray, stages: slice = slice(None), first: int | None = None) -> None:
+        """Stage k of ``stages`` points at ``array[k - first]`` (C-contiguous, one row per stage)."""
+        start = stages.start or 0
+        stop = stages.stop if stages.stop is not None else self.values.size
+        first = start if first is None else first
+        base = array.ctypes.data + (start - first) * array.strides[0]
+        self.values[start:stop] = base + array.strides[0] * np.arange(stop - start, dtype=np.uint64)
+
+    def fill(self, address: int, stages: slice = slice(None)) -> None:
+        self.values[stages] = address
+
+
+class HpipmBackend:
+    """HPIPM on the stage-wise QP of a `QpStructure`; ``mode`` one of `HPIPM_MODES`, ``n_blocks`` the stages after
+    partial condensing (0: none), ``warm_start`` reuses the previous solution as the starting point."""
+
+    name = "hpipm"
+
+    def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
+                 mode: str = DEFAULT_MODE, n_blocks: int = DEFAULT_BLOCKS, warm_start: bool = False,
+                 library: HpipmLibrary | None = None) -> None:
+        if mode not in HPIPM_MODES:
+            raise ValueError(f"unknown HPIPM mode {mode!r}; choose one of {', '.join(HPIPM_MODES)}")
+        if not 0 <= n_blocks <= structure.N:
+            raise ValueError(f"partial condensing to {n_blocks} blocks needs 0 <= blocks <= N = {structure.N}")
+        self.structure, self.mode, self.n_blocks, self.warm_start = structure, mode, n_blocks, warm_start
+        self.lib = lib = library or load_library()
+        self._memory = HpipmMemory()
+        st = structure
+        N, nx, nu, ng, nxb = st.N, st.nx, st.nu, st.ng, st.nxb
+        self._dims = {
+            "nx": _int_array([nx] * (N + 1)), "nu": _int_array([nu] * N + [0]),
+            "nbx": _int_array([nx] + [nxb] * N), "nbu": _int_array([nu] * N + [0]),
+            "ng": _int_array([ng] * (N + 1)), "ns": _int_array([ng] * (N + 1)),
+        }
+        self.dim = self._create_dim(N)
+        lib.d_ocp_qp_dim_set_all(*(self._dims[k].ctypes.data for k in ("nx", "nu", "nbx", "nbu", "ng", "ns")),
+                                 self.dim)
+        lib.d_ocp_qp_dim_set_nbxe(0, nx, self.dim)
+        self.qp = self._create_qp(self.dim)
+        self.sol = self._create_sol(self.dim)
+        self._constant_data()
+        if n_blocks:
+            self._create_condensing(n_blocks)
+            solver_dim, solver_qp, solver_sol = self.dim2, self.qp2, self.sol2
+        else:
+            solver_dim, solver_qp, solver_sol = self.dim, self.qp, self.sol
+        self._solver_qp, self._solver_sol = solver_qp, solver_sol
+        self.arg = self._create_arg(solver_dim, tolerance, max_iter)
+        ws_struct, ws_memory = self._memory.struct(lib.d_ocp_qp_ipm_ws_strsize(),
+                                                   lib.d_ocp_qp_ipm_ws_memsize(solver_dim, self.arg))
+        lib.d_ocp_qp_ipm_ws_create(solver_dim, self.arg, ws_struct, ws_memory)
+        self.ws = ws_struct
+        self._status, self._iterations = ctypes.c_int(0), ctypes.c_int(0)
+
+    # --- set-up ------------------------------------------------------------------------------------------------
+    def _create_dim(self, n: int) -> int:
+        struct, memory = self._memory.struct(self.lib.d_ocp_qp_dim_strsize(), self.lib.d_ocp_qp_dim_memsize(n))
+        self.lib.d_ocp_qp_dim_create(n, struct, memory)
+        return struct
+
+    def _create_qp(self, dim: int) -> int:
+        struct, memory = self._memory.struct(self.lib.d_ocp_qp_strsize(), self.lib.d_ocp_qp_memsize(dim))
+        self.lib.d_ocp_qp_create(dim, struct, memory)
+        return struct
+
+    def _create_sol(self, dim: int) -> int:
+        struct, memory = self._memory.struct(self.lib.d_ocp_qp_sol_strsize(), self.lib.d_ocp_qp_sol_memsize(dim))
+        self.lib.d_ocp_qp_sol_create(dim, struct, memory)
+        return struct
+
+    def _create_arg(self, dim: int, tolerance: float, max_iter: int) -> int:
+        lib = self.lib
+        struct, memory = self._memory.struct(lib.d_ocp_qp_ipm_arg_strsize(), lib.d_ocp_qp_ipm_arg_memsize(dim))
+        lib.d_ocp_qp_ipm_arg_create(dim, struct, memory)
+        lib.d_ocp_qp_ipm_arg_set_default(HPIPM_MODES[self.mode], struct)
+        lib.d_ocp_qp_ipm_arg_set_iter_max(ctypes.byref(ctypes.c_int(max_iter)), struct)
+        for setter in (lib.d_ocp_qp_ipm_arg_set_tol_stat, lib.d_ocp_qp_ipm_arg_set_tol_eq,
+                       lib.d_ocp_qp_ipm_arg_set_tol_ineq, lib.d_ocp_qp_ipm_arg_set_tol_comp):
+            setter(ctypes.byref(ctypes.c_double(tolerance)), struct)
+        lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(1 if self.warm_start else 0)), struct)
+        return struct
+
+    def _create_condensing(self, n_blocks: int) -> None:
+        lib, N = self.lib, self.structure.N
+        self.block_size = _int_array(np.zeros(n_blocks + 1))
+        lib.d_part_cond_qp_compute_block_size(N, n_blocks, self.block_size.ctypes.data)
+        self.dim2 = self._create_dim(n_blocks)
+        lib.d_part_cond_qp_compute_dim(self.dim, self.block_size.ctypes.data, self.dim2)
+        arg = self._memory.buffer(PART_COND_STRUCT_BYTES)
+        lib.d_part_cond_qp_arg_create(n_blocks, arg, self._memory.buffer(lib.d_part_cond_qp_arg_memsize(n_blocks)))
+        lib.d_part_cond_qp_arg_set_default(arg)
+        lib.d_part_cond_qp_arg_set_comp_dual_sol_eq(1, arg)
+        lib.d_part_cond_qp_arg_set_comp_dual_sol_ineq(1, arg)
+        ws = self._memory.buffer(PART_COND_STRUCT_BYTES)
+        size = lib.d_part_cond_qp_ws_memsize(self.dim, self.block_size.ctypes.data, self.dim2, arg)
+        lib.d_part_cond_qp_ws_create(self.dim, self.block_size.ctypes.data, self.dim2, arg, ws,
+                                     self._memory.buffer(size))
+        self.cond_arg, self.cond_ws = arg, ws
+        self.qp2 = self._create_qp(self.dim2)
+        self.sol2 = self._create_sol(self.dim2)
+
+    def _constant_data(self) -> None:
+        """Index sets, slack prices and bounds on the slacks: the same in every solve; pointer tables for the rest."""
+        st = self.structure
+        N, nx, nu, ng = st.N, st.nx, st.nu, st.ng
+        self._idxbx = [_int_array(np.arange(nx))] + [_int_array(st.x_bounded)] * N
+        self._idxbu = _int_array(np.arange(nu))
+        nb = self._dims["nbx"] + self._dims["nbu"]
+        self._idxs = _int_array(nb[:, None] + np.arange(ng)[None, :])  # (N + 1, ng): the rows, after the boxes
+        self._l1 = np.ascontiguousarray(np.tile(st.soft.l1, (N + 1, 1)))
+        self._l2 = np.ascontiguousarray(np.tile(st.soft.l2, (N + 1, 1)))
+        self._zeros = np.zeros((N + 1, max(ng, 1)))
+        self._minus_g = np.zeros((N + 1, ng))
+        self._empty = np.zeros(1)
+        names = ("A", "B", "b", "Q", "S", "R", "q", "r", "idxbx", "lbx", "ubx", "idxbu", "lbu", "ubu", "C", "D",
+                 "lg", "ug", "Zl", "Zu", "zl", "zu", "idxs", "idxs_rev", "ls", "us")
+        self._tables = {name: _PointerTable(N + 1) for name in names}
+        t = self._tables
+        for name in names:
+            t[name].fill(self._empty.ctypes.data)  # unused stages (no input at N, ...) point at a harmless word
+        t["idxbx"].values[:] = [array.ctypes.data for array in self._idxbx]
+        t["idxbu"].fill(self._idxbu.ctypes.data, slice(0, N))
+        t["idxs"].point(self._idxs)
+        for name, array in (("Zl", self._l2), ("Zu", self._l2), ("zl", self._l1), ("zu", self._l1),
+                            ("ls", self._zeros), ("us", self._zeros), ("lg", self._minus_g), ("ug", self._minus_g)):
+            t[name].point(array)
+        self._arguments = [t[name].address for name in names[:23]] + [None] + [t[name].address for name in
+                                                                               ("ls", "us")]
+        # the solution, read into fixed buffers
+        nb_max = int(nb.max())
+        self._out = {"u": np.zeros((N + 1, nu)), "x": np.zeros((N + 1, nx)), "ls": np.zeros((N + 1, max(ng, 1))),
+                     "us": np.zeros((N + 1, max(ng, 1))), "pi": np.zeros((N, nx)),
+                     "lam_lb": np.zeros((N + 1, nb_max)), "lam_ub": np.zeros((N + 1, nb_max)),
+                     "lam_lg": np.zeros((N + 1, max(ng, 1))), "lam_ug": np.zeros((N + 1, max(ng, 1))),
+                     "lam_ls": np.zeros((N + 1, max(ng, 1))), "lam_us": np.zeros((N + 1, max(ng, 1)))}
+        self._out_tables = []
+        for name in ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug", "lam_ls", "lam_us"):
+            table = _PointerTable(N + 1)
+            table.point(self._out[name], slice(0, self._out[name].shape[0]))
+            self._out_tables.append(table)
+        self._out_arguments = [table.address for table in self._out_tables]
+        self._masks = np.zeros(max(ng, 1))  # lower sides of the soft rows: not constraints
+        self._data_set = False
+
+    # --- solve -------------------------------------------------------------------------------------------------
+    def _set_data(self, data: StageQp) -> None:
+        N = self.structure.N
+        t = self._tables
+        for name in ("A", "B", "b", "S", "R", "r"):
+            t[name].point(getattr(data, name), slice(0, N))
+        t["Q"].point(data.Q)
+        t["q"].point(data.q)
+        t["lbu"].point(data.u_low, slice(0, N))
+        t["ubu"].point(data.u_high, slice(0, N))
+        t["lbx"].point(data.x_low, slice(1, N + 1), first=1)
+        t["ubx"].point(data.x_high, slice(1, N + 1), first=1)
+        t["lbx"].fill(data.x0.ctypes.data, slice(0, 1))
+        t["ubx"].fill(data.x0.ctypes.data, slice(0, 1))
+        t["C"].point(data.Gx)
+        t["D"].point(data.Gu, slice(0, N))
+        np.negative(data.g, out=self._minus_g)
+        self.lib.d_ocp_qp_set_all_rowmaj(*self._arguments, self.qp)
+        if not self._data_set:  # masks and equality indices survive set_all: set once
+            lib = self.lib
+            for k in range(N + 1):
+                if self.structure.ng:
+                    lib.d_ocp_qp_set_lg_mask(k, self._masks.ctypes.data, self.qp)
+            lib.d_ocp_qp_set_idxbxe(0, self._idxbx[0].ctypes.data, self.qp)
+            self._data_set = True
+
+    def solve(self, data: StageQp) -> QpResult:
+        self.structure.check(data)
+        start = time.perf_counter()
+        self._set_data(_contiguous(data))
+        lib = self.lib
+        if self.n_blocks:
+            lib.d_part_cond_qp_cond(self.qp, self.qp2, self.cond_arg, self.cond_ws)
+        lib.d_ocp_qp_ipm_solve(self._solver_qp, self._solver_sol, self.arg, self.ws)
+        if self.n_blocks:
+            lib.d_part_cond_qp_expand_sol(self.qp, self.sol2, self.sol, self.cond_arg, self.cond_ws)
+        lib.d_ocp_qp_ipm_get_status(self.ws, ctypes.byref(self._status))
+        lib.d_ocp_qp_ipm_get_iter(self.ws, ctypes.byref(self._iterations))
+        lib.d_ocp_qp_sol_get_all_rowmaj(self.sol, *self._out_arguments)
+        elapsed = time.perf_counter() - start
+        code = self._status.value
+        solution = self._solution()
+        solved = code == 0 and bool(np.all(np.isfinite(solution.dxs)) and np.all(np.isfinite(solution.dus)))
+        if code != 0 and not np.all(np.isfinite(solution.dxs)):
+            solution = failed_solution(self.structure)
+        return QpResult(solution=solution, status=HPIPM_STATUS.get(code, f"Unknown({code})"), solved=solved,
+                        iterations=self._iterations.value, solve_time=elapsed)
+
+    def _solution(self) -> StagewiseSolution:
+        st, out = self.structure, self._out
+        N, nu, ng, nxb = st.N, st.nu, st.ng, st.nxb
+        lam_lb, lam_ub = out["lam_lb"], out["lam_ub"]
+        # per stage, lam_lb holds [inputs (nbu), states (nbx)]: stage 0 has 5 + 20, stages 1..N-1 5 + nxb, N nxb
+        return StagewiseSolution(
+            dxs=out["x"].copy(), dus=out["u"][:N].copy(), slacks=out["us"][:, :ng].copy(),
+            dynamics=out["pi"].copy(), u_upper=lam_ub[:N, :nu].copy(), u_lower=lam_lb[:N, :nu].copy(),
+            x_upper=np.vstack([lam_ub[1:N, nu:nu + nxb], lam_ub[N:, :nxb]]),
+            x_lower=np.vstack([lam_lb[1:N, nu:nu + nxb], lam_lb[N:, :nxb]]),
+            rows=out["lam_ug"][:, :ng].copy())
+
+
+def _contiguous(data: StageQp) -> StageQp:
+    """``data`` with every array float64 and C-contiguous (a no-op for what `GaussNewtonQp.assemble` returns)."""
+    fields = {}
+    for name in data.__dataclass_fields__:
+        array = getattr(data, name)
+        if not (array.dtype == np.float64 and array.flags.c_contiguous):
+            fields[name] = np.ascontiguousarray(array, dtype=np.float64)
+    if not fields:
+        return data
+    from dataclasses import replace
+
+    return replace(data, **fields)
