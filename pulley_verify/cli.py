@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--json", type=Path, help="write the figures as JSON here")
     bench.add_argument("--N", type=int, help="horizon intervals (default: the scenario's)")
     bench.add_argument("--dt", type=float, help="interval length in s (default: the scenario's)")
-    bench.add_argument("--backends", default="clarabel,hpipm", help="QP backends of the RTI runs (default both)")
+    bench.add_argument("--backends", default=",".join(QP_BACKENDS), help="QP backends of the RTI runs (default: all)")
     bench.add_argument("--no-full-sqp", action="store_true", help="skip the full-SQP run")
     bench.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -95,7 +95,7 @@ class GaussNewtonQp:
         q = np.empty((N + 1, S.NX))
         q[:N] = (jx_t @ lin.r[:, :, None])[:, :, 0]
         q[N] = lin.Jx_N.T @ lin.r_N
-        x_now = xs[1:, b.x_index]
+        x_now = np.ascontiguousarray(xs[1:, b.x_index])
         return StageQp(
             Q=Q, S=ju_t @ jx, R=R, q=q, r=(ju_t @ lin.r[:, :, None])[:, :, 0],
             A=np.ascontiguousarray(lin.A), B=np.ascontiguousarray(lin.B), b=lin.x_next - xs[1:],

@@ -39,6 +39,8 @@ from pulley_verify.ocp.backends.hpipm_c import (
 )
 
 #: The measured best configuration on fig4a at N = 40 (docs/qp-backends.md): mode, partial-condensing blocks (0: none).
+#: "speed_abs" is 10-20 % faster per QP but exits on complementarity alone and then differs from the reference QP by
+#: 1e-5 (relative) even at tight tolerances; partial condensing and warm start were slower with CasADi's BLASFEO.
 DEFAULT_MODE = "speed"
 DEFAULT_BLOCKS = 0
 
@@ -135,6 +137,8 @@ class HpipmBackend:
                        lib.d_ocp_qp_ipm_arg_set_tol_ineq, lib.d_ocp_qp_ipm_arg_set_tol_comp):
             setter(ctypes.byref(ctypes.c_double(tolerance)), struct)
         lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(1 if self.warm_start else 0)), struct)
+        # the multipliers of the shooting gaps (speed_abs skips them otherwise)
+        lib.d_ocp_qp_ipm_arg_set_comp_dual_sol_eq(ctypes.byref(ctypes.c_int(1)), struct)
         return struct
 
     def _create_condensing(self, n_blocks: int) -> None:

@@ -59,6 +59,7 @@ _PROTOTYPES = {
     "d_ocp_qp_ipm_arg_set_warm_start": (None, [POINTER(c_int), _P]),
     "d_ocp_qp_ipm_arg_set_ric_alg": (None, [POINTER(c_int), _P]),
     "d_ocp_qp_ipm_arg_set_comp_dual_sol_eq": (None, [POINTER(c_int), _P]),
+    "d_ocp_qp_ipm_arg_set_comp_res_exit": (None, [POINTER(c_int), _P]),
     "d_ocp_qp_ipm_ws_strsize": (c_size_t, []),
     "d_ocp_qp_ipm_ws_memsize": (c_size_t, [_P, _P]),
     "d_ocp_qp_ipm_ws_create": (None, [_P, _P, _P, _P]),
