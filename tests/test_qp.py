@@ -16,6 +16,8 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc
 from pulley_verify.names import QP_BACKENDS
+from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
+from pulley_verify.ocp.backends.optimized import library_builds, library_choice, select_library
 from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
@@ -83,12 +85,23 @@ def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
     return dataclasses.replace(lin, g=offset - value, Gx=gx, Gu=gu)
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+#: every backend, HPIPM with each of its builds (the optimized one where it is installed: `library_builds`)
+VARIANTS = [name for name in QP_BACKENDS if name != "hpipm"] + [f"hpipm-{kind}" for kind in library_builds()]
+
+
+def _qp(ocp, variant, patterns=None, **options):
+    """The QP of ``ocp`` solved by ``variant`` ("clarabel", "hpipm-generic", "hpipm-optimized")."""
+    backend, _, kind = variant.partition("-")
+    extra = {"backend_options": {"library": select_library(kind)}} if kind else {}
+    return GaussNewtonQp(ocp.N, patterns or ocp.patterns, ocp.bounds, backend=backend, **extra, **options)
+
+
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
     """Recorded QPs with active bounds and no rows: step and multipliers equal the reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE[backend])
+    qp = _qp(ocp, backend, tolerance=QP_TOLERANCE[backend.split("-")[0]])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
@@ -104,7 +117,7 @@ def _active_bounds(solution):
     return int(sum(np.sum(getattr(solution, name) > 1e-3) for name in ("u_upper", "u_lower", "x_upper", "x_lower")))
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
     """Recorded QPs plus seeded random rows: primal step, slacks and all multipliers equal the reference's, with
     bounds and rows active and slacks both zero and positive; every other QP with dx_0 fixed away from zero (the
@@ -118,7 +131,7 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
     soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
-    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE[backend])
+    qp = _qp(ocp, backend, patterns, soft=soft, tolerance=QP_TOLERANCE[backend.split("-")[0]])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, soft)
     positive_slacks = active_rows = active_bounds = 0
     for index, (lin, xs, us) in enumerate(records):
@@ -136,6 +149,29 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
         active_bounds += _active_bounds(solution)
     assert positive_slacks > 0 and active_rows > 0 and active_bounds > 0, (positive_slacks, active_rows,
                                                                           active_bounds)
+
+
+def test_without_the_optimized_build_the_generic_one_is_chosen_and_the_reason_said(monkeypatch, tmp_path):
+    monkeypatch.setenv("PULLEY_VERIFY_CACHE", str(tmp_path))
+    folder, reason = library_choice()
+    assert folder is None and "not installed" in reason and "pulley_verify.ocp.backends.optimized" in reason
+    assert select_library().kind == "generic" and library_builds() == ("generic",)
+    with pytest.raises(HpipmLibraryError, match="not installed"):
+        select_library("optimized")
+
+
+def test_casadis_own_hpipm_plugin_still_works_after_every_build_is_loaded():
+    """The optimized build lives in its own link namespace: CasADi's HPIPM plugin (which links libhpipm.so by
+    soname) keeps finding CasADi's own library."""
+    import casadi as ca
+
+    for kind in library_builds():
+        select_library(kind)
+    hessian, gradient, dynamics = ca.DM.eye(3), ca.DM([-1.0, -2.0, -3.0]), ca.DM([[1.0, 1.0, -1.0]])
+    solver = ca.conic("check", "hpipm", {"h": hessian.sparsity(), "a": dynamics.sparsity()},
+                      {"N": 1, "nx": [1, 1], "nu": [1, 0], "ng": [0, 0]})
+    x = np.array(solver(h=hessian, g=gradient, a=dynamics, lba=0, uba=0, lbx=-10, ubx=10)["x"]).ravel()
+    np.testing.assert_allclose(x, [1.0, 2.0, 3.0], atol=1e-6)
 
 
 def test_structural_pattern_stacks_the_same_matrices_as_dense_blocks(params, scenario, recorded):
@@ -166,11 +202,11 @@ def test_stage_blocks_vanish_outside_their_structural_patterns(params, scenario,
         assert np.all(data.R[:, ~patterns["R"]] == 0.0)
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, scenario, recorded, backend):
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend)
+    qp = _qp(ocp, backend)
     lin, xs, us = records[3]
     data = qp.assemble(lin, xs, us)
     poisoned = dataclasses.replace(data, q=np.where(np.arange(data.q.size).reshape(data.q.shape) == 7, np.nan,
@@ -182,11 +218,11 @@ def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, sce
     assert again.solved, again.status
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_data_of_the_wrong_shape_is_a_clear_error(params, scenario, recorded, backend):
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend)
+    qp = _qp(ocp, backend)
     lin, xs, us = records[0]
     data = qp.assemble(lin, xs, us)
     with pytest.raises(ValueError, match=r"A \(19, 20, 20\) \(expected \(20, 20, 20\)\)"):

@@ -35,8 +35,8 @@ from pulley_verify.ocp.backends.hpipm_c import (
     PART_COND_STRUCT_BYTES,
     HpipmLibrary,
     HpipmMemory,
-    load_library,
 )
+from pulley_verify.ocp.backends.optimized import select_library
 
 #: The measured best configuration on fig4a at N = 40 (docs/qp-backends.md): mode, partial-condensing blocks (0: none).
 #: "speed_abs" is 10-20 % faster per QP but exits on complementarity alone and then differs from the reference QP by
@@ -82,7 +82,7 @@ class HpipmBackend:
         if not 0 <= n_blocks <= structure.N:
             raise ValueError(f"partial condensing to {n_blocks} blocks needs 0 <= blocks <= N = {structure.N}")
         self.structure, self.mode, self.n_blocks, self.warm_start = structure, mode, n_blocks, warm_start
-        self.lib = lib = library or load_library()
+        self.lib = lib = library or select_library()
         self._memory = HpipmMemory()
         st = structure
         N, nx, nu, ng, nxb = st.N, st.nx, st.nu, st.ng, st.nxb
@@ -92,8 +92,13 @@ class HpipmBackend:
             "ng": _int_array([ng] * (N + 1)), "ns": _int_array([ng] * (N + 1)),
         }
         self.dim = self._create_dim(N)
-        lib.d_ocp_qp_dim_set_all(*(self._dims[k].ctypes.data for k in ("nx", "nu", "nbx", "nbu", "ng", "ns")),
-                                 self.dim)
+        sizes = [self._dims[k].ctypes.data for k in ("nx", "nu", "nbx", "nbu", "ng")]
+        if lib.api == "ns":
+            lib.d_ocp_qp_dim_set_all(*sizes, self._dims["ns"].ctypes.data, self.dim)
+        else:  # slacks counted per kind: none on boxes, all rows on general constraints
+            self._no_slacks = _int_array(np.zeros(N + 1))
+            lib.d_ocp_qp_dim_set_all(*sizes, self._no_slacks.ctypes.data, self._no_slacks.ctypes.data,
+                                     self._dims["ns"].ctypes.data, self.dim)
         lib.d_ocp_qp_dim_set_nbxe(0, nx, self.dim)
         self.qp = self._create_qp(self.dim)
         self.sol = self._create_sol(self.dim)
@@ -185,8 +190,9 @@ class HpipmBackend:
         for name, array in (("Zl", self._l2), ("Zu", self._l2), ("zl", self._l1), ("zu", self._l1),
                             ("ls", self._zeros), ("us", self._zeros), ("lg", self._minus_g), ("ug", self._minus_g)):
             t[name].point(array)
-        self._arguments = [t[name].address for name in names[:23]] + [None] + [t[name].address for name in
-                                                                               ("ls", "us")]
+        idxs_rev = [None] if self.lib.api == "ns" else []  # absent from the older API
+        self._arguments = ([t[name].address for name in names[:23]] + idxs_rev
+                           + [t[name].address for name in ("ls", "us")])
         # the solution, read into fixed buffers
         nb_max = int(nb.max())
         self._out = {"u": np.zeros((N + 1, nu)), "x": np.zeros((N + 1, nx)), "ls": np.zeros((N + 1, max(ng, 1))),
@@ -238,7 +244,8 @@ class HpipmBackend:
             lib.d_part_cond_qp_cond(self.qp, self.qp2, self.cond_arg, self.cond_ws)
         lib.d_ocp_qp_ipm_solve(self._solver_qp, self._solver_sol, self.arg, self.ws)
         if self.n_blocks:
-            lib.d_part_cond_qp_expand_sol(self.qp, self.sol2, self.sol, self.cond_arg, self.cond_ws)
+            condensed = (self.qp2,) if lib.api == "nsbx" else ()  # the older API also takes the condensed QP
+            lib.d_part_cond_qp_expand_sol(self.qp, *condensed, self.sol2, self.sol, self.cond_arg, self.cond_ws)
         lib.d_ocp_qp_ipm_get_status(self.ws, ctypes.byref(self._status))
         lib.d_ocp_qp_ipm_get_iter(self.ws, ctypes.byref(self._iterations))
         lib.d_ocp_qp_sol_get_all_rowmaj(self.sol, *self._out_arguments)

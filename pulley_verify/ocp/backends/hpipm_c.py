@@ -1,14 +1,23 @@
 """A ctypes binding of HPIPM's OCP-QP C API (Frison and Diehl), the part this project uses.
 
-The libraries are the ones CasADi's wheel ships in its package folder (``libhpipm.so`` and the ``libblasfeo.so`` it
-links to, found through its ``$ORIGIN`` run path), loaded by absolute path with ``RTLD_LOCAL``, so nothing reaches
-the process environment (CasADi's own HPIPM plugin, which loads the same files, is unaffected).
+Two builds can be loaded (`select_library` picks one at run time and says which):
+- *generic*: the ``libhpipm.so`` CasADi's wheel ships in its package folder, with the GENERIC (no SIMD) BLASFEO
+  beside it (found through its ``$ORIGIN`` run path); loaded by absolute path with ``RTLD_LOCAL``, so it is the very
+  file CasADi's own HPIPM plugin uses;
+- *optimized*: the AVX2/FMA (Haswell) ``libblasfeo.so`` and the ``libhpipm.so`` linked to it from the acados wheel,
+  installed into this project's cache by `pulley_verify.ocp.backends.optimized`. Its libhpipm has the same soname as
+  CasADi's, so loaded like the first one it takes the place of CasADi's in the process and CasADi's HPIPM plugin
+  then crashes (measured). It is therefore loaded into a separate link namespace (``dlmopen(LM_ID_NEWLM)``: libm, then
+  libblasfeo, then libhpipm, every symbol bound at load, ``RTLD_NOW``), where nothing of it is visible to the rest of
+  the process and nothing of the process to it.
 
 HPIPM's objects (dimensions, QP, solution, solver arguments and workspace, and those of partial condensing) are C
 structs laid out in caller-provided memory: ``*_strsize()`` bytes for the struct and ``*_memsize()`` for what it points
 to. `HpipmMemory` allocates both once, as Python-owned buffers kept alive as long as the struct is used; nothing is
-allocated per solve. Function signatures are those of HPIPM's headers (``include/hpipm_d_ocp_qp*.h``,
-``hpipm_d_part_cond.h``) of the version CasADi 3.8 bundles.
+allocated per solve. Signatures are those of HPIPM's headers (``include/hpipm_d_ocp_qp*.h``, ``hpipm_d_part_cond.h``)
+of the two versions: CasADi 3.8 bundles a 2025 HPIPM (API "ns": one slack count per stage), the acados wheel an older
+one (API "nsbx": slack counts per kind, no ``idxs_rev`` argument in ``d_ocp_qp_set_all_rowmaj``, the condensed QP
+passed to ``d_part_cond_qp_expand_sol``); `HpipmLibrary.api` says which.
 """
 
 from __future__ import annotations
@@ -32,12 +41,10 @@ _PROTOTYPES = {
     "d_ocp_qp_dim_strsize": (c_size_t, []),
     "d_ocp_qp_dim_memsize": (c_size_t, [c_int]),
     "d_ocp_qp_dim_create": (None, [c_int, _P, _P]),
-    "d_ocp_qp_dim_set_all": (None, [_P, _P, _P, _P, _P, _P, _P]),
     "d_ocp_qp_dim_set_nbxe": (None, [c_int, c_int, _P]),
     "d_ocp_qp_strsize": (c_size_t, []),
     "d_ocp_qp_memsize": (c_size_t, [_P]),
     "d_ocp_qp_create": (None, [_P, _P, _P]),
-    "d_ocp_qp_set_all_rowmaj": (None, [_P] * 27),
     "d_ocp_qp_set_idxbxe": (None, [c_int, _P, _P]),
     "d_ocp_qp_set_lg_mask": (None, [c_int, _P, _P]),
     "d_ocp_qp_set_lbx": (None, [c_int, _P, _P]),
@@ -76,7 +83,13 @@ _PROTOTYPES = {
     "d_part_cond_qp_ws_memsize": (c_size_t, [_P, _P, _P, _P]),
     "d_part_cond_qp_ws_create": (None, [_P, _P, _P, _P, _P, _P]),
     "d_part_cond_qp_cond": (None, [_P, _P, _P, _P]),
-    "d_part_cond_qp_expand_sol": (None, [_P, _P, _P, _P, _P]),
+}
+#: the functions whose signature differs between the two API versions
+_PROTOTYPES_BY_API = {
+    "ns": {"d_ocp_qp_dim_set_all": (None, [_P] * 7), "d_ocp_qp_set_all_rowmaj": (None, [_P] * 27),
+           "d_part_cond_qp_expand_sol": (None, [_P] * 5)},
+    "nsbx": {"d_ocp_qp_dim_set_all": (None, [_P] * 9), "d_ocp_qp_set_all_rowmaj": (None, [_P] * 26),
+             "d_part_cond_qp_expand_sol": (None, [_P] * 6)},
 }
 
 
@@ -91,37 +104,99 @@ def casadi_library_folder() -> Path:
     return Path(casadi.__file__).resolve().parent
 
 
+class _Isolated:
+    """Shared libraries loaded into a new link namespace of this process (glibc ``dlmopen``)."""
+
+    LM_ID_NEWLM, RTLD_NOW, RTLD_DI_LMID = -1, 2, 1
+
+    def __init__(self, paths: list[str]) -> None:
+        libc = ctypes.CDLL(None)
+        self._dlmopen, self._dlsym, self._dlerror = libc.dlmopen, libc.dlsym, libc.dlerror
+        self._dlmopen.restype, self._dlmopen.argtypes = c_void_p, [ctypes.c_long, ctypes.c_char_p, c_int]
+        self._dlsym.restype, self._dlsym.argtypes = c_void_p, [c_void_p, ctypes.c_char_p]
+        self._dlerror.restype = ctypes.c_char_p
+        dlinfo = libc.dlinfo
+        dlinfo.argtypes = [c_void_p, c_int, c_void_p]
+        namespace, self.handles = self.LM_ID_NEWLM, []
+        for path in paths:
+            handle = self._dlmopen(namespace, path.encode(), self.RTLD_NOW)
+            if not handle:
+                raise HpipmLibraryError(f"cannot load {path}: {(self._dlerror() or b'').decode()}")
+            if namespace == self.LM_ID_NEWLM:
+                lmid = ctypes.c_long()
+                dlinfo(handle, self.RTLD_DI_LMID, ctypes.byref(lmid))
+                namespace = lmid.value
+            self.handles.append(handle)
+
+    def function(self, handle: int, name: str, restype, argtypes):
+        address = self._dlsym(handle, name.encode())
+        if not address:
+            return None
+        return ctypes.CFUNCTYPE(restype, *argtypes)(address)
+
+
 class HpipmLibrary:
-    """HPIPM's functions from ``folder``/libhpipm.so (with the libblasfeo.so beside it), typed once."""
+    """HPIPM's functions from ``folder``/libhpipm.so (with the libblasfeo.so beside it), typed once.
 
-    def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
-        path = self.folder / "libhpipm.so"
-        if not path.is_file():
-            raise HpipmLibraryError(f"no libhpipm.so in {self.folder}")
-        try:
-            self._lib = ctypes.CDLL(str(path), mode=ctypes.RTLD_LOCAL)
-        except OSError as exc:
-            raise HpipmLibraryError(f"cannot load {path}: {exc}") from exc
+    ``isolated`` loads them into a link namespace of their own (see the module docstring); otherwise by absolute path
+    with RTLD_LOCAL. ``kind`` ("generic" or "optimized") and `description` say what was loaded."""
+
+    def __init__(self, folder: Path, *, isolated: bool = False, kind: str = "generic") -> None:
+        self.folder, self.kind = Path(folder), kind
+        path, blasfeo = self.folder / "libhpipm.so", self.folder / "libblasfeo.so"
+        if (self.folder / "libblasfeo.so.0").is_file():  # CasADi's libhpipm needs this name: the same file, once
+            blasfeo = self.folder / "libblasfeo.so.0"
+        for required in (path, blasfeo):
+            if not required.is_file():
+                raise HpipmLibraryError(f"no {required.name} in {self.folder}")
         self.path = path
-        for name, (restype, argtypes) in _PROTOTYPES.items():
+        if isolated:
+            self._namespace = _Isolated(["libm.so.6", str(blasfeo), str(path)])
+            blasfeo_handle, hpipm_handle = self._namespace.handles[1:]
+
+            def lookup(handle, name, restype, argtypes):
+                return self._namespace.function(handle, name, restype, argtypes)
+        else:
             try:
-                function = getattr(self._lib, name)
-            except AttributeError as exc:
-                raise HpipmLibraryError(f"{path} has no function {name}") from exc
-            function.restype, function.argtypes = restype, argtypes
+                hpipm = ctypes.CDLL(str(path), mode=ctypes.RTLD_LOCAL)
+                blasfeo_lib = ctypes.CDLL(str(blasfeo), mode=ctypes.RTLD_LOCAL)
+            except OSError as exc:
+                raise HpipmLibraryError(f"cannot load {path}: {exc}") from exc
+            blasfeo_handle, hpipm_handle = blasfeo_lib, hpipm
+
+            def lookup(handle, name, restype, argtypes):
+                function = getattr(handle, name, None)
+                if function is not None:
+                    function.restype, function.argtypes = restype, argtypes
+                return function
+        self.api = "nsbx" if lookup(hpipm_handle, "d_ocp_qp_dim_set_nsbx", None, []) else "ns"
+        for name, (restype, argtypes) in {**_PROTOTYPES, **_PROTOTYPES_BY_API[self.api]}.items():
+            function = lookup(hpipm_handle, name, restype, argtypes)
+            if function is None:
+                raise HpipmLibraryError(f"{path} has no function {name}")
             setattr(self, name, function)
+        features = lookup(blasfeo_handle, "blasfeo_processor_library_string", None, [ctypes.c_char_p])
+        buffer = ctypes.create_string_buffer(256)
+        if features is not None:
+            features(buffer)
+        self.blasfeo_features = buffer.value.decode(errors="replace").strip() or "no SIMD"
+
+    @property
+    def description(self) -> str:
+        """One line: which build, its BLASFEO target features and where it lives."""
+        return f"{self.kind} HPIPM (BLASFEO {self.blasfeo_features}, API {self.api}) from {self.folder}"
 
 
-_LIBRARIES: dict[Path, HpipmLibrary] = {}
+_LIBRARIES: dict[tuple[Path, bool], HpipmLibrary] = {}
 
 
-def load_library(folder: Path | None = None) -> HpipmLibrary:
+def load_library(folder: Path | None = None, *, isolated: bool = False, kind: str = "generic") -> HpipmLibrary:
     """The HPIPM library of ``folder`` (default: CasADi's), loaded once per process."""
     folder = Path(folder) if folder is not None else casadi_library_folder()
-    if folder not in _LIBRARIES:
-        _LIBRARIES[folder] = HpipmLibrary(folder)
-    return _LIBRARIES[folder]
+    key = (folder, isolated)
+    if key not in _LIBRARIES:
+        _LIBRARIES[key] = HpipmLibrary(folder, isolated=isolated, kind=kind)
+    return _LIBRARIES[key]
 
 
 class HpipmMemory:

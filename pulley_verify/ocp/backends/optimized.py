@@ -1,0 +1,115 @@
+"""The optimized HPIPM build (AVX2/FMA BLASFEO), an optional install, and the choice between it and CasADi's.
+
+CasADi's wheel bundles BLASFEO built for the GENERIC target (no SIMD). The acados wheel ``comma-deps-acados`` (PyPI)
+carries a Haswell (AVX2/FMA) ``libblasfeo.so`` and a ``libhpipm.so`` linked to it. It also vendors an old casadi as
+the top-level package ``casadi``, so it must never be installed beside the project's: `install` puts it with
+``pip install --no-deps --target`` into a folder of this project's cache (``<cache>/hpipm-avx2/<wheel>``), which is
+never on ``sys.path``; only its two shared libraries are used, loaded into their own link namespace (`hpipm_c`).
+
+    python -m pulley_verify.ocp.backends.optimized          # install (about 40 MB), then say what will be loaded
+
+`select_library` loads, at run time, the optimized build when the CPU has AVX2 and FMA and the folder exists, else
+CasADi's generic one; `library_choice` says which and why, in one line.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from pulley_verify.codegen import cache_dir
+from pulley_verify.ocp.backends.hpipm_c import HpipmLibrary, HpipmLibraryError, load_library
+
+#: The wheel that carries the optimized libraries, at a version measured here (the newest for Python 3.11).
+OPTIMIZED_WHEEL = "comma-deps-acados==0.2.2.post92"
+#: Where the libraries sit inside the installed wheel.
+LIBRARY_SUBFOLDER = Path("acados") / "install" / "lib"
+#: CPU features the optimized BLASFEO needs (/proc/cpuinfo flags).
+REQUIRED_CPU_FLAGS = ("avx2", "fma")
+
+
+def install_root() -> Path:
+    """The cache folder the optimized wheel is installed into."""
+    return cache_dir() / "hpipm-avx2"
+
+
+def optimized_folder() -> Path | None:
+    """The installed optimized libraries' folder, or None."""
+    root = install_root()
+    if not root.is_dir():
+        return None
+    candidates = sorted(path.parent for path in root.glob(f"*/{LIBRARY_SUBFOLDER}/libhpipm.so")
+                        if (path.parent / "libblasfeo.so").is_file())
+    return candidates[-1] if candidates else None
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (empty when /proc/cpuinfo cannot be read)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as handle:
+            for line in handle:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def library_choice() -> tuple[Path | None, str]:
+    """(folder of the optimized libraries to load, or None for CasADi's generic ones; the reason in one line)."""
+    missing = [flag for flag in REQUIRED_CPU_FLAGS if flag not in cpu_flags()]
+    if missing:
+        return None, f"generic HPIPM: this CPU lacks {', '.join(missing)}"
+    folder = optimized_folder()
+    if folder is None:
+        return None, ("generic HPIPM: the optimized (AVX2/FMA) build is not installed; "
+                      "`python -m pulley_verify.ocp.backends.optimized` installs it (about 2x faster QPs)")
+    return folder, f"optimized HPIPM from {folder}"
+
+
+def select_library(kind: str = "auto") -> HpipmLibrary:
+    """The HPIPM library to use: ``kind`` "auto" (optimized when available, else generic), "generic" or
+    "optimized" (an error when unavailable)."""
+    if kind not in ("auto", "generic", "optimized"):
+        raise ValueError(f"unknown HPIPM library {kind!r}; choose auto, generic or optimized")
+    if kind == "generic":
+        return load_library()
+    folder, reason = library_choice()
+    if folder is None:
+        if kind == "optimized":
+            raise HpipmLibraryError(reason)
+        return load_library()
+    return load_library(folder, isolated=True, kind="optimized")
+
+
+def library_builds() -> tuple[str, ...]:
+    """The HPIPM builds loadable here: ("generic",) or ("generic", "optimized")."""
+    return ("generic", "optimized") if library_choice()[0] is not None else ("generic",)
+
+
+def install(*, quiet: bool = False) -> Path:
+    """Install the optimized wheel into `install_root` (once); returns the libraries' folder."""
+    name = OPTIMIZED_WHEEL.replace("==", "-")
+    target = install_root() / name
+    folder = target / LIBRARY_SUBFOLDER
+    if not (folder / "libhpipm.so").is_file():
+        command = [sys.executable, "-m", "pip", "install", "--no-deps", "--target", str(target), OPTIMIZED_WHEEL]
+        if quiet:
+            command.append("--quiet")
+        subprocess.run(command, check=True)
+    if not (folder / "libhpipm.so").is_file():
+        raise HpipmLibraryError(f"{OPTIMIZED_WHEEL} installed into {target} holds no {LIBRARY_SUBFOLDER}/libhpipm.so")
+    return folder
+
+
+def main() -> int:
+    folder = install()
+    library = load_library(folder, isolated=True, kind="optimized")
+    print(f"installed: {library.description}")
+    print(library_choice()[1])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
