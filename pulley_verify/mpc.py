@@ -43,6 +43,10 @@ class Trajectory:
     fault_messages: list[str] = field(default_factory=list)
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from
+    #: the measurement to u_0); solve_time is their sum (empty in runs recorded before the two phases)
+    preparation_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    feedback_time: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def save(self, path: str | Path) -> Path:
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -100,9 +104,11 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
                 status = "interrupted"
                 break
             t = k * h.dt
-            u, stats = mpc.step(sensor(x), t)
+            u, stats = mpc.feedback(sensor(x), t)
+            if k + 1 < steps:
+                mpc.prepare(t + h.dt)  # the next step's preparation phase, right after this feedback
             stats_list.append(stats)
-            sol = getattr(mpc, "solution", None)
+            sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
             if stats.fault:
                 consecutive += 1
@@ -134,7 +140,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
-        qp_fallbacks=col("qp_fallbacks").astype(int),
+        qp_fallbacks=col("qp_fallbacks").astype(int), preparation_time=col("preparation"),
+        feedback_time=col("feedback"),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)

@@ -14,7 +14,7 @@ import pytest
 
 from pulley_verify import codegen
 from pulley_verify import state as S
-from pulley_verify.mpc import run_mpc
+from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, select_library
@@ -24,7 +24,7 @@ from pulley_verify.ocp.reference import CvxpyReferenceQp
 from pulley_verify.ocp.solver import RtiSolver
 from pulley_verify.ocp.transcription import NR_STATE, Transcription
 from pulley_verify.resources import data_dir
-from pulley_verify.scenario import load_scenario
+from pulley_verify.scenario import load_scenario, paper_scenarios
 
 STEP_TOLERANCE = 1e-6
 #: the backends' tolerance in the comparisons with the reference: tight, so multipliers of inactive constraints
@@ -39,17 +39,17 @@ def scenario():
 
 @pytest.fixture(scope="module")
 def recorded(params, scenario):
-    """(lin, xs, us, ps) of every QP of a closed loop that enters the tunnel (bounds become active)."""
+    """(lin, xs, us) of every QP of a closed loop that enters the tunnel (bounds become active)."""
     solver = RtiSolver(params, scenario)
     records = []
-    original = solver.sqp_iteration
+    original = solver.linearize_and_assemble
 
     def recording(iterate, ps, stats):
-        result, ws, lin = original(iterate, ps, stats)
+        data, ws, lin = original(iterate, ps, stats)
         records.append((lin, iterate.xs.copy(), iterate.us.copy()))
-        return result, ws, lin
+        return data, ws, lin
 
-    solver.sqp_iteration = recording
+    solver.linearize_and_assemble = recording
     traj = run_mpc(params, scenario, solver_object=solver)
     assert traj.status == "completed"
     return solver, records
@@ -308,8 +308,16 @@ class _FailingEvery:
         self.backend, self.period, self.calls, self.name = backend, period, 0, backend.name
 
     def solve(self, data):
+        return self._count(self.backend.solve(data))
+
+    def load(self, data):
+        self.backend.load(data)
+
+    def solve_loaded(self, x0):
+        return self._count(self.backend.solve_loaded(x0))
+
+    def _count(self, result):
         self.calls += 1
-        result = self.backend.solve(data)
         if self.calls % self.period == 0:
             result.solved, result.status = False, "MaxIterations (injected)"
         return result
@@ -337,3 +345,76 @@ def test_without_a_fallback_a_failed_qp_is_a_fault_and_the_flight_goes_on(params
     assert traj.status == "completed"
     assert traj.fault.sum() == len(traj.u) // 4 and traj.qp_fallbacks.sum() == 0
     assert all("injected" in message for message in traj.fault_messages)
+
+
+# --- the two phases of the RTI ------------------------------------------------------------------------------------
+
+def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(params, scenario):
+    """The preparation linearizes at the shifted plan (node 0 at the predicted state); the feedback changes only
+    dx_0. Its QP equals the one assembled from scratch there with dx_0 = x_meas - x_pred, and its solution equals
+    the cvxpy reference's of that QP."""
+    solver = RtiSolver(params, scenario)
+    ocp = solver.ocp
+    reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
+    rng = np.random.default_rng(13)
+    x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    checked = 0
+    for k in range(12):
+        t = k * scenario.horizon.dt
+        if k:
+            solver.prepare(t)
+            prepared = solver.prepared
+            it = prepared.iterate
+            x_meas = solver.solution.xs[1] + 1e-3 * rng.standard_normal(S.NX)  # the prediction, disturbed
+            ps = ocp.node_parameters(t)
+            lin = ocp.linearize(it.xs, it.us, ps, ocp.windows(it.xs, ps))
+            one_shot = solver.qp.assemble(lin, it.xs, it.us, x_meas - it.xs[0])
+            u, stats = solver.feedback(x_meas, t)
+            assert not stats.fault and stats.preparation > 0 and stats.feedback > 0
+            assert stats.total == stats.preparation + stats.feedback
+            fed_back = solver.last_qp_data
+            for name in fed_back.__dataclass_fields__:
+                assert np.array_equal(getattr(fed_back, name), getattr(one_shot, name)), name
+            assert not np.array_equal(prepared.data.x0, fed_back.x0)  # the prepared QP had dx_0 = 0
+            expected = reference.solve(lin, it.xs, it.us, x_meas - it.xs[0])
+            assert np.abs(u - (it.us[0] + expected.dus[0])).max() < 1e-5 * max(1.0, np.abs(expected.dus).max())
+            assert np.array_equal(solver.solution.xs[0], x_meas)
+            checked += 1
+            x = x_meas
+        else:
+            u, stats = solver.step(x, t)
+    assert checked == 11
+
+
+class _MeasurementEmbedded:
+    """The one-phase RTI as before the two phases: node 0 linearized at the measurement itself."""
+
+    name = "rti"
+
+    def __init__(self, solver):
+        self.solver = solver
+
+    @property
+    def solution(self):
+        return self.solver.solution
+
+    def prepare(self, t):
+        pass
+
+    def feedback(self, x_hat, t):
+        if self.solver.iterate is not None:
+            self.solver.iterate.xs[0] = x_hat
+        return self.solver.step(x_hat, t)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", paper_scenarios(), ids=lambda p: p.stem)
+def test_the_two_phase_loop_passes_like_the_one_phase_loop(params, path):
+    """Every paper scenario: reached, collision-free, with clearances within 5 mm of the one-phase RTI's."""
+    scenario = load_scenario(path)
+    two_phase = summarize(run_mpc(params, scenario, solver_object=RtiSolver(params, scenario)), params, scenario)
+    one_phase = summarize(run_mpc(params, scenario, solver_object=_MeasurementEmbedded(RtiSolver(params, scenario))),
+                          params, scenario)
+    for summary in (two_phase, one_phase):
+        assert summary["reached"] and summary["collision_free"] and summary["faults"] == 0, summary["status"]
+    assert abs(two_phase["min_clearance_m"] - one_phase["min_clearance_m"]) < 0.005

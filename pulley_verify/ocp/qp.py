@@ -72,6 +72,7 @@ class GaussNewtonQp:
                                     **(backend_options or {}))
         self.fallback = None if fallback in ("none", backend) else make_backend(
             fallback, self.structure, tolerance=tolerance, max_iter=max_iter)
+        self._loaded: StageQp | None = None
 
     @property
     def soft(self) -> SoftRowWeights:
@@ -110,11 +111,23 @@ class GaussNewtonQp:
 
     def solve(self, data: StageQp) -> QpResult:
         """Solve one QP with this QP's backend; if it fails and a fallback backend is set, with the fallback."""
-        result = self.backend.solve(data)
+        return self._with_fallback(self.backend.solve(data), lambda: data)
+
+    def load(self, data: StageQp) -> None:
+        """Hand ``data`` to the backend ahead of `solve_loaded` (the preparation phase)."""
+        self.backend.load(data)
+        self._loaded = data
+
+    def solve_loaded(self, x0: np.ndarray) -> QpResult:
+        """Solve the loaded QP with dx_0 fixed to ``x0`` (the feedback phase); the fallback, if needed, solves it
+        whole."""
+        return self._with_fallback(self.backend.solve_loaded(x0), lambda: self.with_initial_state(self._loaded, x0))
+
+    def _with_fallback(self, result: QpResult, data) -> QpResult:
         result.backend = self.backend.name
         if result.solved or self.fallback is None:
             return result
-        second = self.fallback.solve(data)
+        second = self.fallback.solve(data())
         second.backend = self.fallback.name
         second.status = f"{self.backend.name} {result.status}; {self.fallback.name} {second.status}"
         second.iterations += result.iterations

@@ -1,7 +1,12 @@
 """Gauss-Newton SQP on the multiple-shooting NLP: the real-time iteration (RTI) and a full SQP with line search.
 
-RTI (Diehl et al. 2002, the paper's Sec. 3.3): each MPC step embeds the measured state, linearizes all intervals at
-once, solves one QP and takes the full step, then shifts the iterate by one interval for the next step.
+RTI (Diehl et al. 2002, the paper's Sec. 3.3) in its two phases, as acados runs it:
+- *preparation* (`RtiSolver.prepare`, before the measurement): linearize all intervals at once at the shifted plan,
+  whose node 0 is the predicted state, and assemble the QP;
+- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP),
+  solve it, take the full step and return u_0; then shift the plan by one interval for the next preparation.
+`RtiSolver.step` is both phases at once. The closed loop (`pulley_verify.mpc.run_mpc`) calls ``feedback`` at each
+step and ``prepare`` for the next step right after it, so the latency from measurement to u_0 is the feedback phase.
 Full SQP ("without RTI"): the same QP iterated to convergence from the shifted iterate, globalized by a backtracking
 line search on the l1 merit function J + mu |gaps|_1.
 """
@@ -29,7 +34,9 @@ class StepStats:
     linearize: float = 0.0
     assemble: float = 0.0
     qp: float = 0.0
-    total: float = 0.0
+    total: float = 0.0  #: the whole step: preparation + feedback
+    preparation: float = 0.0  #: the preparation phase (linearize and assemble), before the measurement
+    feedback: float = 0.0  #: the feedback phase: from the measurement to u_0
     qp_iterations: int = 0
     sqp_iterations: int = 0
     qp_status: str = ""
@@ -48,6 +55,17 @@ class Iterate:
 
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
+
+
+@dataclass
+class PreparedStep:
+    """What the preparation phase leaves for the feedback phase of the step at time ``t``."""
+
+    t: float  #: s
+    iterate: Iterate  #: the plan linearized (node 0 at the predicted state)
+    data: StageQp | None  #: the QP assembled at it, dx_0 = 0 (None when the preparation failed)
+    stats: StepStats  #: the preparation's timings
+    fault: str = ""  #: why the preparation failed (empty when it did not)
 
 
 class GaussNewtonSqp:
@@ -73,6 +91,12 @@ class GaussNewtonSqp:
     def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
                                                                                      Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
+        data, ws, lin = self.linearize_and_assemble(it, ps, stats)
+        return self.solve_qp(data, stats), ws, lin
+
+    def linearize_and_assemble(self, it: Iterate, ps: np.ndarray,
+                               stats: StepStats) -> tuple[StageQp, np.ndarray, Linearization]:
+        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises FloatingPointError if not finite."""
         t0 = time.perf_counter()
         ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
@@ -82,18 +106,28 @@ class GaussNewtonSqp:
         if bad or not np.all(np.isfinite(ws)):
             raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
+        stats.assemble += time.perf_counter() - t1
+        self.last_qp_data = data
+        return data, ws, lin
+
+    def solve_qp(self, data: StageQp, stats: StepStats) -> QpResult:
+        """Solve one assembled QP, counting its time, iterations and fallbacks into ``stats``."""
+        return self._counted(lambda: self.qp.solve(data), stats)
+
+    def solve_loaded_qp(self, x0: np.ndarray, stats: StepStats) -> QpResult:
+        """Solve the QP the preparation handed over, with dx_0 = ``x0``, counting it into ``stats``."""
+        return self._counted(lambda: self.qp.solve_loaded(x0), stats)
+
+    def _counted(self, solve, stats: StepStats) -> QpResult:
         t2 = time.perf_counter()
-        result = self.qp.solve(data)
-        t3 = time.perf_counter()
-        stats.assemble += t2 - t1
-        stats.qp += t3 - t2
+        result = solve()
+        stats.qp += time.perf_counter() - t2
         stats.qp_iterations += result.iterations
         stats.sqp_iterations += 1
         stats.qp_status = result.status
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
-        self.last_qp_data = data
-        return result, ws, lin
+        return result
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
         return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy())
@@ -118,6 +152,16 @@ class GaussNewtonSqp:
             return False
         return True
 
+    def prepare(self, t: float) -> None:
+        """The preparation phase of the step at time ``t`` (s), before its measurement; nothing to prepare here."""
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Input u_0 for the measured state ``x_hat`` at time ``t``: the whole step (this solver has one phase)."""
+        return self.step(x_hat, t)
+
+    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        raise NotImplementedError
+
     def fallback(self, stats: StepStats, reason: str) -> np.ndarray:
         """Keep flying on the shifted previous solution."""
         stats.fault = reason
@@ -133,31 +177,68 @@ class RtiSolver(GaussNewtonSqp):
 
     name = "rti"
 
-    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
-        """Input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's statistics."""
-        stats = StepStats()
+    def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
+        super().__init__(params, scenario, transcription)
+        self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+
+    def prepare(self, t: float) -> None:
+        """Preparation phase of the step at time ``t`` (s): linearize and assemble at the shifted plan (node 0 at the
+        predicted state), before the measurement. A failure is kept and reported by the feedback phase."""
         start = time.perf_counter()
-        if not self.check_measurement(x_hat, stats):
-            return self.fallback(stats, stats.fault), stats
-        it = self.embed(x_hat)
-        ps = self.ocp.node_parameters(t)
+        stats = StepStats()
+        if self.iterate is None:  # no plan yet: the first feedback prepares at its measurement
+            self.prepared = None
+            return
+        it = self.iterate
+        data, fault = None, ""
         try:
-            result, _, _ = self.sqp_iteration(it, ps, stats)
+            data, _, _ = self.linearize_and_assemble(it, self.ocp.node_parameters(t), stats)
+            loading = time.perf_counter()
+            self.qp.load(data)  # every number handed to the QP solver now: the feedback changes only dx_0
+            stats.assemble += time.perf_counter() - loading
         except (RuntimeError, FloatingPointError) as exc:
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, f"linearization failed: {exc}"), stats
+            fault = f"linearization failed: {exc}"
+        stats.preparation = time.perf_counter() - start
+        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault)
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Feedback phase: input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's
+        statistics (its preparation included). Without a preparation for ``t``, it first prepares at ``x_hat``."""
+        if self.prepared is None or self.prepared.t != t:
+            if self.iterate is None:
+                self.iterate = self.initial_iterate(x_hat)
+            self.prepare(t)
+        prepared, self.prepared = self.prepared, None
+        start = time.perf_counter()
+        stats = prepared.stats
+        u0 = self._feedback(prepared, x_hat, stats)
+        stats.feedback = time.perf_counter() - start
+        stats.total = stats.preparation + stats.feedback
+        return u0, stats
+
+    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats) -> np.ndarray:
+        if not self.check_measurement(x_hat, stats):
+            return self.fallback(stats, stats.fault)
+        if prepared.fault:
+            return self.fallback(stats, prepared.fault)
+        it = prepared.iterate
+        x0 = x_hat - it.xs[0]
+        result = self.solve_loaded_qp(x0, stats)
+        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
         if not result.solved:
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, f"QP {result.status}"), stats
+            return self.fallback(stats, f"QP {result.status}")
         new = self.apply(it, result)
+        new.xs[0] = x_hat  # the plan starts at the measurement (the QP holds dx_0 to its feasibility tolerance)
         if not (np.all(np.isfinite(new.xs)) and np.all(np.isfinite(new.us))):
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, "step is not finite"), stats
-        u0 = new.us[0].copy()
+            return self.fallback(stats, "step is not finite")
         self.solution = new
         self.iterate = self.shift(new)
-        stats.total = time.perf_counter() - start
-        return u0, stats
+        return new.us[0].copy()
+
+    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Both phases at once: prepare at the predicted state, then embed ``x_hat`` and solve."""
+        self.prepare(t)
+        return self.feedback(x_hat, t)
 
     def converge(self, x_hat: np.ndarray, t: float, tol: float = 1e-10, max_iter: int = 200) -> Iterate:
         """RTI iterated to convergence at a fixed measured state (no shift): full steps until |dz| < tol."""
@@ -221,11 +302,11 @@ class FullSqpSolver(GaussNewtonSqp):
         try:
             solution = self.solve_nlp(x_hat, t, stats)
         except (RuntimeError, FloatingPointError) as exc:
-            stats.total = time.perf_counter() - start
+            stats.total = stats.feedback = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
         self.solution = solution
         self.iterate = self.shift(solution)
-        stats.total = time.perf_counter() - start
+        stats.total = stats.feedback = time.perf_counter() - start  # one phase: all of it is latency
         return solution.us[0].copy(), stats
 
 

@@ -17,7 +17,7 @@ stationarity reads grad(cost) + sum_rows y_row grad(expression) = 0, with y >= 0
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -148,9 +148,31 @@ class QpBackend(Protocol):
     """A QP solver for one `QpStructure`, set up once, then solving any number of `StageQp`s of that structure.
 
     Implementations take ``(structure, *, tolerance, max_iter)`` in their constructor. ``solve`` never raises on a
-    numerical failure: it returns a result with ``solved = False`` and the solver's status.
+    numerical failure: it returns a result with ``solved = False`` and the solver's status; data of the wrong shapes
+    is a ValueError naming them. ``load`` then ``solve_loaded(x0)`` is ``solve`` in two phases (the two-phase RTI):
+    everything is handed over first, and only the fixed dx_0 at the second call.
     """
 
     name: str
 
     def solve(self, data: StageQp) -> QpResult: ...
+
+    def load(self, data: StageQp) -> None: ...
+
+    def solve_loaded(self, x0: np.ndarray) -> QpResult: ...
+
+
+class LoadThenSolve:
+    """`QpBackend.load` and `QpBackend.solve_loaded` for a backend that has only ``solve``: the data is kept and
+    solved whole, with the new dx_0, at the second call."""
+
+    _loaded: StageQp | None = None
+
+    def load(self, data: StageQp) -> None:
+        self.structure.check(data)
+        self._loaded = data
+
+    def solve_loaded(self, x0: np.ndarray) -> QpResult:
+        if self._loaded is None:
+            raise RuntimeError(f"{self.name}: solve_loaded before load")
+        return self.solve(replace(self._loaded, x0=np.ascontiguousarray(x0, dtype=float)))

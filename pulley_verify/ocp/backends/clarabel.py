@@ -19,7 +19,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from pulley_verify.ocp.backends.base import QpResult, QpStructure, StageQp, StagewiseSolution
+from pulley_verify.ocp.backends.base import LoadThenSolve, QpResult, QpStructure, StageQp, StagewiseSolution
 
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
@@ -175,7 +175,7 @@ class StackedQp:
         return (upper + sp.triu(upper, k=1).T).tocsc()
 
 
-class ClarabelBackend:
+class ClarabelBackend(LoadThenSolve):
     """Clarabel on the stacked QP; set up on placeholder numbers in the final pattern, then updated in place.
 
     Settings: presolve and the dropping of explicit zeros are off (required for in-place updates of a fixed

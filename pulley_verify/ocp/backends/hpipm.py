@@ -207,6 +207,7 @@ class HpipmBackend:
             self._out_tables.append(table)
         self._out_arguments = [table.address for table in self._out_tables]
         self._masks = np.zeros(max(ng, 1))  # lower sides of the soft rows: not constraints
+        self._x0 = np.zeros(nx)
         self._data_set = False
 
     # --- solve -------------------------------------------------------------------------------------------------
@@ -236,9 +237,26 @@ class HpipmBackend:
             self._data_set = True
 
     def solve(self, data: StageQp) -> QpResult:
-        self.structure.check(data)
         start = time.perf_counter()
+        self.load(data)
+        return self._solve(start)
+
+    def load(self, data: StageQp) -> None:
+        """Copy every number of ``data`` into HPIPM's QP (the preparation phase's share of a solve)."""
+        self.structure.check(data)
         self._set_data(_contiguous(data))
+
+    def solve_loaded(self, x0: np.ndarray) -> QpResult:
+        """Solve the loaded QP with dx_0 fixed to ``x0`` instead: 2 x 20 numbers change (the feedback phase)."""
+        start = time.perf_counter()
+        if x0.shape != (self.structure.nx,):
+            raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
+        np.copyto(self._x0, x0)
+        self.lib.d_ocp_qp_set_lbx(0, self._x0.ctypes.data, self.qp)
+        self.lib.d_ocp_qp_set_ubx(0, self._x0.ctypes.data, self.qp)
+        return self._solve(start)
+
+    def _solve(self, start: float) -> QpResult:
         lib = self.lib
         if self.n_blocks:
             lib.d_part_cond_qp_cond(self.qp, self.qp2, self.cond_arg, self.cond_ws)
