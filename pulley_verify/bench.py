@@ -1,5 +1,8 @@
 """Timing benchmark: closed-loop runs of one scenario with the RTI solver (each QP backend) and the full SQP.
 
+Each step's time is split into the RTI's two phases: the preparation (linearize and assemble, before the
+measurement) and the feedback (the latency from the measurement to u_0: the QP solve and the step).
+
 Every run flies the same scenario on the same plant. Per-step times count from the first MPC step (it is part of a
 real flight); building the solver (CasADi functions, code generation and compilation, the QP's pattern and the QP
 solver's set-up) happens before and is reported separately as ``build_s``.
@@ -38,6 +41,7 @@ def step_statistics(traj: Trajectory) -> dict:
         "linearize_ms": float(np.mean(traj.linearize_time) * 1e3),
         "assemble_ms": float(np.mean(traj.assemble_time) * 1e3),
         "qp_ms": float(np.mean(traj.qp_time) * 1e3),
+        **phase_statistics(traj),
         "qp_iterations_mean": float(np.mean(traj.qp_iterations)),
         "qp_iterations_max": int(np.max(traj.qp_iterations)),
         "sqp_iterations_mean": float(np.mean(traj.sqp_iterations)),
@@ -45,6 +49,27 @@ def step_statistics(traj: Trajectory) -> dict:
         "faults": int(np.sum(traj.fault)),
         "qp_fallbacks": int(np.sum(traj.qp_fallbacks)),
     }
+
+
+def phase_statistics(traj: Trajectory) -> dict:
+    """The RTI's two phases (ms): the preparation (before the measurement) and the feedback (the latency from the
+    measurement to u_0), and the feedback's share of the whole step."""
+    preparation, feedback = traj.preparation_time * 1e3, traj.feedback_time * 1e3
+    if feedback.size == 0:
+        return {}
+    return {
+        "preparation_mean_ms": float(np.mean(preparation)), "feedback_mean_ms": float(np.mean(feedback)),
+        "feedback_median_ms": float(np.median(feedback)), "feedback_p99_ms": float(np.percentile(feedback, 99)),
+        "feedback_max_ms": float(np.max(feedback)),
+        "feedback_share_of_step": float(np.mean(feedback) / max(np.mean(traj.solve_time) * 1e3, 1e-12)),
+    }
+
+
+def hpipm_build() -> dict:
+    """Which HPIPM build the hpipm backend loads here, and why."""
+    from pulley_verify.ocp.backends.optimized import library_choice, select_library
+
+    return {"loaded": select_library().description, "reason": library_choice()[1]}
 
 
 def peak_memory_mb() -> float:
@@ -107,7 +132,7 @@ def bench(params: PhysicalParams, scenario: Scenario, *, backends: tuple[str, ..
         "scenario": scenario.name, "N": scenario.horizon.N, "dt": scenario.horizon.dt,
         "duration_s": scenario.duration, "default_qp_backend": default_backend,
         "rti": rti, "rti_by_backend": runs,
-        "paper_table_3": PAPER_TABLE_3, "machine": machine(), "versions": versions(),
+        "paper_table_3": PAPER_TABLE_3, "machine": machine(), "versions": versions(), "hpipm_build": hpipm_build(),
     }
     if full_sqp:
         sqp = timed_run(params, scenario, "full_sqp", progress=progress)
@@ -122,13 +147,14 @@ def format_table(report: dict) -> str:
     lines = [f"{report['scenario']}: N = {report['N']}, dt = {report['dt']} s, {report['duration_s']} s closed loop; "
              f"{report['machine']['cpu']} ({report['machine']['cores']} cores)",
              f"{'run':22s} {'mean':>8s} {'median':>8s} {'p99':>8s} {'max':>8s} {'first':>8s} {'lin':>6s} "
-             f"{'asm':>6s} {'qp':>6s} {'QP its':>7s} {'build s':>8s}  outcome"]
+             f"{'asm':>6s} {'qp':>6s} {'fb':>6s} {'fb p99':>7s} {'QP its':>7s} {'build s':>8s}  outcome"]
 
     def row(name, r):
         outcome = ("reached" if r["reached"] else "NOT reached") + (", collision-free" if r["collision_free"]
                                                                      else ", COLLISION")
         return (f"{name:22s} {r['mean_ms']:8.2f} {r['median_ms']:8.2f} {r['p99_ms']:8.2f} {r['max_ms']:8.2f} "
                 f"{r['first_step_ms']:8.2f} {r['linearize_ms']:6.2f} {r['assemble_ms']:6.2f} {r['qp_ms']:6.2f} "
+                f"{r.get('feedback_mean_ms', float('nan')):6.2f} {r.get('feedback_p99_ms', float('nan')):7.2f} "
                 f"{r['qp_iterations_mean']:7.1f} {r['build_s']:8.2f}  {outcome}")
 
     for backend, r in report["rti_by_backend"].items():
@@ -140,6 +166,9 @@ def format_table(report: dict) -> str:
     lines.append(f"paper Table 3 (i7-1165G7, MATMPC + qpOASES): RTI {PAPER_TABLE_3['rti']['mean_ms']} / "
                  f"{PAPER_TABLE_3['rti']['max_ms']} ms, without RTI {PAPER_TABLE_3['full_sqp']['mean_ms']} / "
                  f"{PAPER_TABLE_3['full_sqp']['max_ms']} ms (mean / max)")
-    lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split); build in s; "
-                 f"peak memory {report['peak_memory_mb']:.0f} MB")
+    lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split; fb: the feedback phase, from the "
+                 f"measurement to u_0, mean and p99); build in s; peak memory {report['peak_memory_mb']:.0f} MB")
+    lines.append(f"HPIPM: {report['hpipm_build']['loaded']}")
+    if report["hpipm_build"]["reason"].startswith("generic"):
+        lines.append(f"note: {report['hpipm_build']['reason']}")
     return "\n".join(lines)

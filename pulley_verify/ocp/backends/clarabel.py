@@ -21,6 +21,8 @@ import scipy.sparse as sp
 
 from pulley_verify.ocp.backends.base import LoadThenSolve, QpResult, QpStructure, StageQp, StagewiseSolution
 
+#: Settings beyond the required ones (measured on fig4a at N = 40: docs/qp-backends.md).
+DEFAULT_SETTINGS: dict = {}
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
 
@@ -185,8 +187,10 @@ class ClarabelBackend(LoadThenSolve):
 
     name = "clarabel"
 
-    def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100) -> None:
+    def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
+                 settings: dict | None = None) -> None:
         self.structure = structure
+        overrides = dict(DEFAULT_SETTINGS, **(settings or {}))
         stacked = self.stacked = StackedQp(structure)
         settings = clarabel.DefaultSettings()
         settings.verbose = False
@@ -196,7 +200,11 @@ class ClarabelBackend(LoadThenSolve):
         settings.max_iter = max_iter
         for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
             setattr(settings, name, tolerance)
-        self.settings = settings
+        for name, value in overrides.items():
+            if not hasattr(settings, name):
+                raise ValueError(f"Clarabel has no setting {name!r}")
+            setattr(settings, name, value)
+        self.settings, self.setting_overrides = settings, overrides
         self.cones = [clarabel.ZeroConeT(stacked.n_eq), clarabel.NonnegativeConeT(stacked.n_ineq)]
         # the ordering and symbolic factorization happen now, not in the first MPC step
         p_placeholder = stacked.diagonal_mask.astype(float)
