@@ -66,10 +66,11 @@ def phase_statistics(traj: Trajectory) -> dict:
 
 
 def hpipm_build() -> dict:
-    """Which HPIPM build the hpipm backend loads here, and why."""
+    """Which HPIPM build the hpipm backend loads here (no machine paths), and the notice when it is the generic one."""
     from pulley_verify.ocp.backends.optimized import library_choice, select_library
 
-    return {"loaded": select_library().description, "reason": library_choice()[1]}
+    folder, reason = library_choice()
+    return {**select_library().summary(), "notice": "" if folder is not None else reason}
 
 
 def peak_memory_mb() -> float:
@@ -168,7 +169,7 @@ def format_table(report: dict) -> str:
                  f"{PAPER_TABLE_3['full_sqp']['max_ms']} ms (mean / max)")
     lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split; fb: the feedback phase, from the "
                  f"measurement to u_0, mean and p99); build in s; peak memory {report['peak_memory_mb']:.0f} MB")
-    lines.append(f"HPIPM: {report['hpipm_build']['loaded']}")
-    if report["hpipm_build"]["reason"].startswith("generic"):
-        lines.append(f"note: {report['hpipm_build']['reason']}")
+    build = report["hpipm_build"]
+    lines.append(f"HPIPM: {build['build']} build (BLASFEO {build['blasfeo']})"
+                 + (f"; note: {build['notice']}" if build["notice"] else ""))
     return "\n".join(lines)

@@ -181,6 +181,10 @@ class HpipmLibrary:
             features(buffer)
         self.blasfeo_features = buffer.value.decode(errors="replace").strip() or "no SIMD"
 
+    def summary(self) -> dict:
+        """What was loaded, without machine paths (for JSON)."""
+        return {"build": self.kind, "blasfeo": self.blasfeo_features, "api": self.api}
+
     @property
     def description(self) -> str:
         """One line: which build, its BLASFEO target features and where it lives."""
