@@ -26,17 +26,9 @@ def record_qps(scenario, params):
     from pulley_verify.ocp.solver import RtiSolver
 
     solver = RtiSolver(params, scenario)
-    records = []
-    original = solver.linearize_and_assemble
-
-    def recording(iterate, ps, stats):
-        data, ws, lin = original(iterate, ps, stats)
-        records.append(data)
-        return data, ws, lin
-
-    solver.linearize_and_assemble = recording
+    recorded = solver.record_qps()
     run_mpc(params, scenario, solver_object=solver)
-    return solver, records
+    return solver, [record.data for record in recorded]
 
 
 def configurations(builds: tuple[str, ...]) -> dict[str, tuple[str, dict]]:

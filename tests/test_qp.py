@@ -41,18 +41,10 @@ def scenario():
 def recorded(params, scenario):
     """(lin, xs, us) of every QP of a closed loop that enters the tunnel (bounds become active)."""
     solver = RtiSolver(params, scenario)
-    records = []
-    original = solver.linearize_and_assemble
-
-    def recording(iterate, ps, stats):
-        data, ws, lin = original(iterate, ps, stats)
-        records.append((lin, iterate.xs.copy(), iterate.us.copy()))
-        return data, ws, lin
-
-    solver.linearize_and_assemble = recording
+    recorded = solver.record_qps()
     traj = run_mpc(params, scenario, solver_object=solver)
     assert traj.status == "completed"
-    return solver, records
+    return solver, [(record.lin, record.xs, record.us) for record in recorded]
 
 
 def _with_backend(scenario, backend):
@@ -202,13 +194,17 @@ def test_stage_blocks_vanish_outside_their_structural_patterns(params, scenario,
         assert np.all(data.R[:, ~patterns["R"]] == 0.0)
 
 
-@pytest.mark.parametrize("backend", VARIANTS)
-def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, scenario, recorded, backend):
+def _recorded_qp(recorded, backend, index):
+    """(QP of ``backend``, lin, xs, us, assembled data) of the recorded QP number ``index``."""
     solver, records = recorded
-    ocp = solver.ocp
-    qp = _qp(ocp, backend)
-    lin, xs, us = records[3]
-    data = qp.assemble(lin, xs, us)
+    qp = _qp(solver.ocp, backend)
+    lin, xs, us = records[index]
+    return qp, lin, xs, us, qp.assemble(lin, xs, us)
+
+
+@pytest.mark.parametrize("backend", VARIANTS)
+def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(recorded, backend):
+    qp, *_, data = _recorded_qp(recorded, backend, 3)
     poisoned = dataclasses.replace(data, q=np.where(np.arange(data.q.size).reshape(data.q.shape) == 7, np.nan,
                                                     data.q))
     result = qp.solve(poisoned)
@@ -219,17 +215,14 @@ def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, sce
 
 
 @pytest.mark.parametrize("backend", VARIANTS)
-def test_data_of_the_wrong_shape_is_a_clear_error(params, scenario, recorded, backend):
-    solver, records = recorded
-    ocp = solver.ocp
-    qp = _qp(ocp, backend)
-    lin, xs, us = records[0]
-    data = qp.assemble(lin, xs, us)
+def test_data_of_the_wrong_shape_is_a_clear_error(recorded, backend):
+    qp, lin, xs, us, data = _recorded_qp(recorded, backend, 0)
+    N = qp.N
     with pytest.raises(ValueError, match=r"A \(19, 20, 20\) \(expected \(20, 20, 20\)\)"):
         qp.solve(dataclasses.replace(data, A=data.A[1:]))
     with pytest.raises(ValueError, match="inequality rows"):
-        qp.assemble(dataclasses.replace(lin, g=np.zeros((ocp.N + 1, 2)), Gx=np.zeros((ocp.N + 1, 2, S.NX)),
-                                        Gu=np.zeros((ocp.N + 1, 2, S.NU))), xs, us)
+        qp.assemble(dataclasses.replace(lin, g=np.zeros((N + 1, 2)), Gx=np.zeros((N + 1, 2, S.NX)),
+                                        Gu=np.zeros((N + 1, 2, S.NU))), xs, us)
 
 
 def test_jacobians_vanish_outside_their_structural_patterns(params, scenario):

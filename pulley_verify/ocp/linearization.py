@@ -6,8 +6,9 @@ rows per node (ng = 0: no rows). Everything is a numpy array in SI units.
 
 Inequality rows are *soft*: at node k (0..N) the QP imposes ``g[k] + Gx[k] dx_k + Gu[k] du_k <= s_k`` with a
 slack ``s_k >= 0`` per row, priced ``l1 . s_k + 1/2 l2 . s_k^2`` (`SoftRowWeights`), an exact penalty, so every QP
-is feasible and a violation is visible as a nonzero slack. At node 0 the state is the embedded measurement
-(dx_0 = 0), so only ``Gu[0]`` acts; at node N there is no input and ``Gu[N]`` is zero.
+is feasible and a violation is visible as a nonzero slack. At node 0, dx_0 is fixed: zero when the QP is linearized at
+the measured state, x_meas - x_pred when the two-phase RTI linearized it at the predicted state (then ``Gx[0]`` acts
+too); at node N there is no input and ``Gu[N]`` is zero.
 """
 
 from __future__ import annotations

@@ -57,6 +57,16 @@ class Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
 
 
+@dataclass(frozen=True)
+class RecordedQp:
+    """One QP as assembled in a closed loop, with the linearization point it came from (see `record_qps`)."""
+
+    lin: Linearization
+    xs: np.ndarray  #: (N + 1, 20)
+    us: np.ndarray  #: (N, 5)
+    data: StageQp  #: dx_0 = 0
+
+
 @dataclass
 class PreparedStep:
     """What the preparation phase leaves for the feedback phase of the step at time ``t``."""
@@ -82,6 +92,12 @@ class GaussNewtonSqp:
         self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
         self.solution: Iterate | None = None  #: the plan of the last successful step
         self.last_qp_data: StageQp | None = None  #: the last QP assembled
+        self.recorded: list[RecordedQp] | None = None  #: every QP assembled, once `record_qps` is called
+
+    def record_qps(self) -> list[RecordedQp]:
+        """From now on, keep every QP assembled (for tests and benchmarks that re-solve the QPs of a real loop)."""
+        self.recorded = []
+        return self.recorded
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""
@@ -108,6 +124,8 @@ class GaussNewtonSqp:
         data = self.qp.assemble(lin, it.xs, it.us)
         stats.assemble += time.perf_counter() - t1
         self.last_qp_data = data
+        if self.recorded is not None:
+            self.recorded.append(RecordedQp(lin, it.xs.copy(), it.us.copy(), data))
         return data, ws, lin
 
     def solve_qp(self, data: StageQp, stats: StepStats) -> QpResult:
