@@ -106,7 +106,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
             t = k * h.dt
             u, stats = mpc.feedback(sensor(x), t)
             if k + 1 < steps:
-                mpc.prepare(t + h.dt)  # the next step's preparation phase, right after this feedback
+                mpc.prepare((k + 1) * h.dt)  # the next step's preparation, right after this feedback (same t)
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))

@@ -57,6 +57,10 @@ class Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
 
 
+#: s: a preparation serves the feedback at a time this close to its own
+PREPARED_TIME_TOLERANCE = 1e-9
+
+
 @dataclass(frozen=True)
 class RecordedQp:
     """One QP as assembled in a closed loop, with the linearization point it came from (see `record_qps`)."""
@@ -222,7 +226,7 @@ class RtiSolver(GaussNewtonSqp):
     def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         """Feedback phase: input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's
         statistics (its preparation included). Without a preparation for ``t``, it first prepares at ``x_hat``."""
-        if self.prepared is None or self.prepared.t != t:
+        if self.prepared is None or abs(self.prepared.t - t) > PREPARED_TIME_TOLERANCE:
             if self.iterate is None:
                 self.iterate = self.initial_iterate(x_hat)
             self.prepare(t)
