@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.errors import NumericalFault
 from pulley_verify.ocp.backends.base import QpResult, StageQp
 from pulley_verify.ocp.linearization import Linearization
 from pulley_verify.ocp.qp import GaussNewtonQp
@@ -94,7 +95,7 @@ class GaussNewtonSqp:
                                 backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
                                 max_iter=sv.qp_max_iter)
         self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
-        self.solution: Iterate | None = None  #: the plan of the last successful step
+        self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
         self.last_qp_data: StageQp | None = None  #: the last QP assembled
         self.recorded: list[RecordedQp] | None = None  #: every QP assembled, once `record_qps` is called
 
@@ -116,7 +117,7 @@ class GaussNewtonSqp:
 
     def linearize_and_assemble(self, it: Iterate, ps: np.ndarray,
                                stats: StepStats) -> tuple[StageQp, np.ndarray, Linearization]:
-        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises FloatingPointError if not finite."""
+        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises NumericalFault if not finite."""
         t0 = time.perf_counter()
         ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
@@ -124,7 +125,7 @@ class GaussNewtonSqp:
         stats.linearize += t1 - t0
         bad = lin.non_finite()
         if bad or not np.all(np.isfinite(ws)):
-            raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
+            raise NumericalFault(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
         stats.assemble += time.perf_counter() - t1
         self.last_qp_data = data
@@ -218,7 +219,7 @@ class RtiSolver(GaussNewtonSqp):
             loading = time.perf_counter()
             self.qp.load(data)  # every number handed to the QP solver now: the feedback changes only dx_0
             stats.assemble += time.perf_counter() - loading
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
         stats.preparation = time.perf_counter() - start
         self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault)
@@ -270,7 +271,7 @@ class RtiSolver(GaussNewtonSqp):
             stats = StepStats()
             result, _, _ = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
+                raise NumericalFault(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
             if result.step_size < tol:
                 return it
@@ -296,7 +297,7 @@ class FullSqpSolver(GaussNewtonSqp):
         for _ in range(self.max_iter):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status}")
+                raise NumericalFault(f"QP {result.status}")
             step = result.step_size
             if step < self.tol:
                 return self.apply(it, result)
@@ -323,13 +324,19 @@ class FullSqpSolver(GaussNewtonSqp):
             return self.fallback(stats, stats.fault), stats
         try:
             solution = self.solve_nlp(x_hat, t, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = stats.feedback = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
+        if not (np.all(np.isfinite(solution.xs)) and np.all(np.isfinite(solution.us))):
+            stats.total = stats.feedback = time.perf_counter() - start
+            return self.fallback(stats, "step is not finite"), stats
         self.solution = solution
         self.iterate = self.shift(solution)
         stats.total = stats.feedback = time.perf_counter() - start  # one phase: all of it is latency
         return solution.us[0].copy(), stats
 
 
-SOLVERS = {"rti": RtiSolver, "full_sqp": FullSqpSolver}
+#: The MPC solvers by name (`plan --solver`, a sweep's ``solver``).
+SOLVERS = {RtiSolver.name: RtiSolver, FullSqpSolver.name: FullSqpSolver}
+#: The solver of the paper's real-time MPC.
+DEFAULT_SOLVER = RtiSolver.name
