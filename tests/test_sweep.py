@@ -11,9 +11,9 @@ import pytest
 
 from pulley_verify.cli import main
 from pulley_verify.errors import ConfigError
-from pulley_verify.sweep.evaluate import outcome_of, through_tunnels
+from pulley_verify.sweep.outcomes import OUTCOMES, outcome_of
 from pulley_verify.sweep.spec import load_sweep, packaged_sweeps, parse_key, resolve_spec_path
-from pulley_verify.sweep.summary import feasibility, levels
+from pulley_verify.sweep.summary import current_rows, feasibility, levels
 from pulley_verify.sweep.table import ResultsTable, read_rows, table_columns
 
 GOOD = """
@@ -223,38 +223,54 @@ def test_table_appends_one_line_per_row_and_repairs_what_a_kill_leaves(tmp_path)
     assert [r["case_id"] for r in read_rows(path)] == ["a", "c"]
 
 
-def test_outcomes_and_the_tunnel_pass_test(tmp_path):
-    base = {"collision_free": True, "status": "completed", "reached": True, "final_error_m": 0.01,
-            "min_clearance_m": 0.02}
-    assert outcome_of(base) == ("passed", "")
-    assert outcome_of({**base, "reached": False, "final_error_m": 0.3})[0] == "not_reached"
-    assert outcome_of({**base, "status": "stopped: 10 consecutive solver faults"}) == (
-        "failed", "stopped: 10 consecutive solver faults")
-    collided = outcome_of({**base, "collision_free": False, "min_clearance_m": -0.004, "reached": False},
-                          "load / tunnel 0 lower plate at t = 1.20 s")
-    assert collided == ("collided", "load / tunnel 0 lower plate at t = 1.20 s (min clearance -0.40 cm)")
-    import numpy as np
+# A verified run with nothing wrong; each constructed row below changes one thing.
+CLEAN = {"collision_free": True, "status": "completed", "reached": True, "final_error_m": 0.01,
+         "min_clearance_m": 0.02, "taut": True, "min_tension_N": 2.1, "step_consistent": True,
+         "max_step_defect": 1e-12, "verify_passed": True, "verify_failures": ""}
 
-    from pulley_verify import state as S
-    from pulley_verify.resources import data_dir
-    from pulley_verify.scenario import load_scenario
 
-    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")  # x in [2, 4], y in [-0.5, 0.5], z in [1.2, 1.8]
-    t = np.linspace(0.0, 6.0, 61)
-    x = np.zeros((61, S.NX))
-    x[:, 0] = t
-    for height, through in ((1.5, True), (1.9, False)):  # between the plates, or over the upper one
-        x[:, 2] = height
-        assert through_tunnels(t, x, scenario) is through
-    x[:, 2], x[:, 1] = 1.5, 0.7  # beside the tunnel
-    assert through_tunnels(t, x, scenario) is False
+@pytest.mark.parametrize(("change", "expected"), [
+    ({}, ("passed", "")),
+    ({"reached": False, "final_error_m": 0.3}, ("stalled", "final error 0.300 m")),
+    # the three feasibility-map rows that were "passed" with a slack cable
+    ({"taut": False, "min_tension_N": -1.13, "verify_passed": False, "verify_failures": "slack cable"},
+     ("slack", "slack cable (min tension -1.13 N)")),
+    ({"step_consistent": False, "max_step_defect": 3e-4, "verify_passed": False,
+      "verify_failures": "step defect over tolerance"}, ("step_defect", "step defect over tolerance (max 3.00e-04)")),
+    ({"status": "blocked: tunnel 0 gap 0.25 m below the system's 0.26 m extent", "reached": False},
+     ("blocked", "blocked: tunnel 0 gap 0.25 m below the system's 0.26 m extent")),
+    ({"status": "stopped: 10 consecutive solver faults", "reached": False},
+     ("failed", "stopped: 10 consecutive solver faults")),
+    ({"verify_passed": False, "verify_failures": "not verified: x"}, ("failed", "verify failed: not verified: x")),
+    # the analytic check has no replay: a missing step verdict is not a failure
+    ({"step_consistent": None, "max_step_defect": None, "verify_passed": None, "verify_failures": None},
+     ("passed", "")),
+])
+def test_a_case_outcome_is_the_full_verdict(change, expected):
+    assert outcome_of({**CLEAN, **change}) == expected
+
+
+def test_the_worst_finding_decides_the_outcome():
+    slack = {"taut": False, "min_tension_N": -0.5, "verify_passed": False}
+    collided = {"collision_free": False, "min_clearance_m": -0.004, "verify_passed": False}
+    # a collision hides everything; a slack cable hides a reached goal, a block, a stall and a step defect
+    assert outcome_of({**CLEAN, **collided, **slack}, "load / tunnel 0 lower plate at t = 1.20 s") == (
+        "collided", "load / tunnel 0 lower plate at t = 1.20 s (min clearance -0.40 cm)")
+    assert outcome_of({**CLEAN, **collided, "status": "diverged: the plant state is not finite"})[0] == "collided"
+    for other in ({"status": "blocked: tunnel 0", "reached": False}, {"reached": False},
+                  {"step_consistent": False}):
+        assert outcome_of({**CLEAN, **slack, **other})[0] == "slack"
+    # a blocked run that verify fails is not blocked
+    assert outcome_of({**CLEAN, "status": "blocked: tunnel 0", "reached": False, "step_consistent": False,
+                       "verify_passed": False})[0] == "step_defect"
+    assert set(OUTCOMES) == {"passed", "blocked", "stalled", "step_defect", "slack", "collided", "failed"}
 
 
 def test_feasibility_cells_and_levels(tmp_path):
     spec = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"tunnels[0].gap" = [0.4, 0.6]\n'
                                        '"tunnels[0].length" = [1.0, 2.0]\n"measurement.position_noise" = [0.001]\n'))
     cases = spec.cases()
-    outcomes = ["passed", "collided", "passed", "passed", "not_reached", "not_reached", "passed", "failed"]
+    outcomes = ["passed", "collided", "passed", "passed", "stalled", "stalled", "passed", "failed"]
     rows = [{"case_id": c.case_id, "outcome": o, "min_clearance_m": 0.01 * (i - 1), "through_tunnels": i != 2,
              **c.values} for i, (c, o) in enumerate(zip(cases, outcomes, strict=True))]
     fmap = feasibility(cases, rows[:-1])
@@ -268,3 +284,6 @@ def test_feasibility_cells_and_levels(tmp_path):
     many = [{"outcome": "passed" if i % 3 else "failed", "k": i / 10} for i in range(40)]
     binned = levels(many, "k")
     assert len(binned) == 8 and sum(lv["n"] for lv in binned) == 40 and "low" in binned[0]
+    # a table written before the rename of not_reached reads as stalled
+    old = current_rows(cases[:1], [{**rows[0], "outcome": "not_reached"}])
+    assert old[0]["outcome"] == "stalled"

@@ -13,12 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify.errors import ConfigError
+from pulley_verify.sweep.outcomes import one_line, outcome_of
 from pulley_verify.sweep.spec import Case
-
-#: Outcomes of a case, best first.
-OUTCOMES = ("passed", "collided", "not_reached", "failed")
-#: Longest failure reason kept in the table (characters).
-MAX_REASON = 300
+from pulley_verify.verify.tunnels import through_tunnels
 
 
 @dataclass
@@ -29,27 +26,6 @@ class CaseResult:
     files: dict[str, bytes] = field(default_factory=dict)  #: file name -> content (trajectory.npz, ...)
 
 
-def one_line(text: str, limit: int = MAX_REASON) -> str:
-    """``text`` on one line (a table row is one line of the file), at most ``limit`` characters."""
-    flat = " ".join(str(text).split())
-    return flat if len(flat) <= limit else flat[: limit - 3] + "..."
-
-
-def outcome_of(result: dict, contact: str = "") -> tuple[str, str]:
-    """(outcome, reason) of a checked run (its summary and check): a collision first, then a stopped run, then a
-    missed goal."""
-    clearance = result.get("min_clearance_m")
-    if not result["collision_free"]:
-        where = contact or f"{result.get('closest_body') or 'a body'} reaches a plate"
-        depth = "" if clearance is None else f" (min clearance {clearance * 100:.2f} cm)"
-        return "collided", where + depth
-    if result["status"] != "completed":
-        return "failed", one_line(result["status"])
-    if not result["reached"]:
-        return "not_reached", f"final error {result['final_error_m']:.3f} m"
-    return "passed", ""
-
-
 def _stats(solve_time_s: np.ndarray, dt: float) -> dict:
     ms = np.asarray(solve_time_s, dtype=float) * 1e3
     if not len(ms):
@@ -58,25 +34,6 @@ def _stats(solve_time_s: np.ndarray, dt: float) -> dict:
     return {"solve_ms_mean": float(ms.mean()), "solve_ms_median": float(np.median(ms)),
             "solve_ms_p95": float(np.percentile(ms, 95)), "solve_ms_max": float(ms.max()),
             "over_budget_steps": int(np.sum(ms > dt * 1e3))}
-
-
-def through_tunnels(t: np.ndarray, x: np.ndarray, scenario) -> bool | None:
-    """Whether the load went through every tunnel: inside each one's footprint at some sample, and between its
-    plates at every sample it is inside the footprint (False for a detour around or over a tunnel; None without
-    tunnels). ``t`` (T,) s, ``x`` (T, 20) states."""
-    from pulley_verify import state as S
-
-    if not scenario.tunnels:
-        return None
-    p = x[:, S.X_L]
-    for tunnel in scenario.tunnels:
-        # a moving tunnel is a translation at its velocity (m/s): each interval's bounds at each sample
-        (x0, x1), (y0, y1), (z0, z1) = ((np.asarray(getattr(tunnel, axis)) + v * t[:, None]).T
-                                        for axis, v in zip("xyz", tunnel.velocity, strict=True))
-        inside = (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
-        if not inside.any() or not np.all((p[inside, 2] > z0[inside]) & (p[inside, 2] < z1[inside])):
-            return False
-    return True
 
 
 def verify_check(run_dir: Path) -> dict:
@@ -95,27 +52,35 @@ def verify_check(run_dir: Path) -> dict:
             "contact": "" if contact is None else (f"{contact['body']} / tunnel {contact['tunnel']} {contact['plate']} "
                                                    f"plate at t = {contact['t_s']:.2f} s"),
             "verify_passed": report["passed"], "verify_failures": "; ".join(report["failures"]),
-            "max_step_defect": report["max_step_defect"], "min_tension_N": report["min_tension_N"],
-            "taut": report["taut"]}
+            "max_step_defect": report["max_step_defect"], "step_consistent": report["step_consistent"],
+            "min_tension_N": report["min_tension_N"], "taut": report["taut"]}
 
 
-def analytic_check(summary: dict) -> dict:
-    """The case's check by exact analytic clearances of every body at every plant sample (already in ``summary``,
-    `pulley_verify.mpc.summarize`)."""
+def analytic_check(summary: dict, trajectory, case: Case) -> dict:
+    """The case's check without Drake: the clearances of `pulley_verify.geometry.clearances` at every plant sample
+    (already in ``summary``; load and cable exact, the rotor disc sampled, so it can read up to about 1 cm too large)
+    and the cable tension of (6) at every plant sample (`pulley_verify.verify.tension.tension_along`); no replay."""
+    from pulley_verify.verify.tension import tension_along
+
     per_body = summary.get("min_clearance_per_body_m") or {}
     finite = {b: v for b, v in per_body.items() if v is not None}
+    substeps = round(case.scenario.horizon.dt / case.scenario.plant.step)
+    tension = tension_along(trajectory.t, trajectory.x, trajectory.u, trajectory.t_fine, trajectory.x_fine, substeps,
+                            case.params, locked_pulley=case.scenario.plant.lock_pulley)
     return {"check": "analytic", "collision_free": summary["collision_free"],
             "min_clearance_m": summary["min_clearance_m"], "min_clearance_analytic_m": summary["min_clearance_m"],
-            "closest_body": min(finite, key=finite.get) if finite else ""}
+            "closest_body": min(finite, key=finite.get) if finite else "",
+            "min_tension_N": tension.min_tension, "taut": tension.taut}
 
 
-def _check(case: Case, run_dir: Path, summary: dict) -> dict:
+def _check(case: Case, run_dir: Path, summary: dict, trajectory) -> dict:
     if case.check == "analytic":
-        return analytic_check(summary)
+        return analytic_check(summary, trajectory, case)
     try:
         return verify_check(run_dir)
     except ConfigError as exc:  # a run verify cannot read (a diverged one: non-finite states)
-        return {**analytic_check(summary), "check": "analytic", "verify_failures": one_line(f"not verified: {exc}")}
+        return {**analytic_check(summary, trajectory, case), "check": "analytic", "verify_passed": False,
+                "verify_failures": one_line(f"not verified: {exc}")}
 
 
 def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
@@ -134,10 +99,10 @@ def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
         run_dir = Path(tmp) / case.case_id
         try:
             trajectory, summary = plan(case.scenario, run_dir, case.params, solver=case.solver)
-            check = _check(case, run_dir, summary)
+            check = _check(case, run_dir, summary, trajectory)
             outcome, reason = outcome_of({**summary, **check}, check.get("contact", ""))
             row = {**base, "outcome": outcome, "reason": reason, "reached": summary["reached"], **check,
-                   "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario),
+                   "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario.tunnels),
                    "final_error_m": summary["final_error_m"],
                    "status": one_line(summary["status"], 80), "steps": summary["steps"], "faults": summary["faults"],
                    "qp_fallbacks": summary["qp_fallbacks"],

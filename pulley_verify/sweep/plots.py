@@ -10,12 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify.io import write_bytes, write_json, write_text
-from pulley_verify.sweep.evaluate import OUTCOMES
+from pulley_verify.sweep.outcomes import COLORS, LABELS, OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
-from pulley_verify.sweep.summary import LABELS, MAX_LEVELS, axis_groups, current_rows, markdown, summarize_sweep
+from pulley_verify.sweep.summary import MAX_LEVELS, axis_groups, current_rows, markdown, summarize_sweep
 from pulley_verify.sweep.table import TABLE_FILE, read_rows
 
-COLORS = {"passed": "#2e8b57", "collided": "#c0392b", "not_reached": "#e67e22", "failed": "#7f8c8d"}
 MISSING_COLOR = "#ffffff"
 DETOUR_COLOR = "#82c99b"  #: passed, but around or over the tunnel rather than between its plates
 #: Bars per panel at most (binned axes have `MAX_LEVELS`).

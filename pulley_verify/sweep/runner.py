@@ -21,7 +21,8 @@ from tqdm import tqdm
 from pulley_verify.errors import ConfigError
 from pulley_verify.interrupt import DeferredInterrupt
 from pulley_verify.io import write_bytes, write_text
-from pulley_verify.sweep.evaluate import OUTCOMES, CaseResult, failed_row, run_case
+from pulley_verify.sweep.evaluate import CaseResult, failed_row, run_case
+from pulley_verify.sweep.outcomes import OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
 from pulley_verify.sweep.table import TABLE_FILE, ResultsTable, read_rows, table_columns
 

@@ -38,7 +38,8 @@ SWEEPS_DIR = "sweeps"
 KEEP_RUNS = ("none", "failed", "all")
 SOLVERS = ("rti", "full_sqp")
 #: How a case is checked: "verify" (`pulley_verify.verify.verify_run`: Drake geometry, step replay, cable tension)
-#: or "analytic" (the exact clearances of `pulley_verify.mpc.summarize` only; faster).
+#: or "analytic" (faster: `pulley_verify.geometry.clearances`, whose sampled rotor disc can read up to about 1 cm
+#: too large, and the cable tension; no Drake, no replay).
 CHECKS = ("verify", "analytic")
 #: Random draws: name -> number of arguments (``choice`` takes a list of any length).
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "integers": 2, "choice": None}

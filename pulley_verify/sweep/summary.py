@@ -8,13 +8,11 @@ from typing import Any
 
 import numpy as np
 
-from pulley_verify.sweep.evaluate import OUTCOMES
+from pulley_verify.sweep.outcomes import LABELS, MEANINGS, OUTCOMES, canonical
 from pulley_verify.sweep.spec import Case, SweepSpec
 
 #: More distinct values than this on a numeric axis are grouped into this many equal-width bins.
 MAX_LEVELS = 8
-#: Short labels of the outcomes (Markdown cells, figure annotations).
-LABELS = {"passed": "pass", "collided": "COLL", "not_reached": "stall", "failed": "FAIL"}
 
 
 def axis_groups(axes: list[str]) -> dict[str, list[str]]:
@@ -31,9 +29,11 @@ def axis_groups(axes: list[str]) -> dict[str, list[str]]:
 
 
 def current_rows(cases: list[Case], rows: list[dict]) -> list[dict]:
-    """The rows of ``cases`` (a table may also hold rows of an earlier version of the sweep), in case order."""
+    """The rows of ``cases`` (a table may also hold rows of an earlier version of the sweep), in case order, their
+    outcomes as named today (`pulley_verify.sweep.outcomes.canonical`)."""
     by_id = {row["case_id"]: row for row in rows}
-    return [by_id[c.case_id] for c in cases if c.case_id in by_id]
+    return [{**by_id[c.case_id], "outcome": canonical(by_id[c.case_id]["outcome"])} for c in cases
+            if c.case_id in by_id]
 
 
 def _majority(outcomes: list[str]) -> str:
@@ -180,20 +180,22 @@ def markdown(summary: dict) -> str:
     if fmap:
         lines += ["", "## Feasibility map (first tunnel)", "",
                   "Rows: gap height (m); columns: tunnel length (m). `pass` (min clearance in cm), `detour` passed "
-                  "around or over the tunnel instead of between its plates, `COLL` collided, `stall` goal not "
-                  "reached, `FAIL` run failed; k/n passed where a cell holds several cases.", "",
+                  "around or over the tunnel instead of between its plates, "
+                  + ", ".join(f"`{LABELS[o]}` {MEANINGS[o]}" for o in OUTCOMES[1:])
+                  + "; k/n passed where a cell holds several cases.", "",
                   "| gap \\ length | " + " | ".join(_fmt(v) for v in fmap["length_m"]) + " |",
                   "|---" * (len(fmap["length_m"]) + 1) + "|"]
         for gap, cells in reversed(list(zip(fmap["gap_m"], fmap["cells"], strict=True))):
             lines.append(f"| {_fmt(gap)} | " + " | ".join(_cell_text(c) for c in cells) + " |")
     for key, rows in summary["by_axis"].items():
-        lines += ["", f"## Success against `{key}`", "", "| value | cases | passed | rate | collided | not reached | "
-                                                          "failed |", "|---|---|---|---|---|---|---|"]
+        lines += ["", f"## Success against `{key}`", "",
+                  "| value | cases | passed | rate | " + " | ".join(o.replace("_", " ") for o in OUTCOMES[1:]) + " |",
+                  "|---" * (len(OUTCOMES) + 3) + "|"]
         for level in rows:
             value = (f"[{level['low']:.4g}, {level['high']:.4g})" if "low" in level else _fmt(level["value"]))
             rate_text = "" if level["rate"] is None else f"{level['rate']:.0%}"
-            lines.append(f"| {value} | {level['n']} | {level['passed']} | {rate_text} | {level['collided']} | "
-                         f"{level['not_reached']} | {level['failed']} |")
+            lines.append(f"| {value} | {level['n']} | {level['passed']} | {rate_text} | "
+                         + " | ".join(str(level[o]) for o in OUTCOMES[1:]) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -27,7 +27,7 @@ RESULT_COLUMNS = ("outcome", "reason", "reached", "collision_free", "min_clearan
                   "closest_body", "through_tunnels", "final_error_m", "status", "steps", "faults", "qp_fallbacks",
                   "cable_length_min_m", "max_tilt_rad", "solve_ms_mean", "solve_ms_median", "solve_ms_p95",
                   "solve_ms_max", "over_budget_steps", "check", "verify_passed", "verify_failures", "max_step_defect",
-                  "min_tension_N", "taut", "run_s", "worker", "finished_utc")
+                  "step_consistent", "min_tension_N", "taut", "run_s", "worker", "finished_utc")
 
 
 def table_columns(axes: list[str]) -> list[str]:
