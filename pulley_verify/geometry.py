@@ -1,10 +1,13 @@
-"""Exact clearances between the system's bodies and tunnel plates (numpy), for summaries and tests.
+"""Clearances between the system's bodies and tunnel plates (numpy), for summaries: fast, exact for two bodies of
+three.
 
 Bodies: the load a sphere and the cable a segment (its radius subtracted), both exact; the quadrotor a disc (cylinder
 of the rotor span) tilted with the body, sampled at 144 points of its rim and faces, so its clearance can come out
-too large (by up to about 1 cm measured at random poses, where a plate's edge faces the inside of a face). Plates are
-zero-thickness horizontal rectangles unless a thickness is given. Drake's `SceneGraph`
-(`pulley_verify.multibody.scene`, used by `pulley-verify verify`) is the independent judge; this is the fast reference.
+too large (by up to about 1 cm measured at random poses, where a plate's edge faces the inside of a face): it is
+neither exact nor conservative, and no test judges a margin by it. Plates are zero-thickness horizontal rectangles
+unless a thickness is given. Drake's `SceneGraph` (`pulley_verify.multibody.scene`, used by `pulley-verify verify`
+and `pulley_verify.verify.collisions`), whose rotor disc is covered by capsules (it can only read too small), is the
+judge.
 """
 
 from __future__ import annotations
@@ -91,7 +94,9 @@ def clearances(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams, ti
 
 def _disc_clearance(centres: np.ndarray, axes: np.ndarray, radius: float, height: float, x: tuple, y: tuple,
                     z: float, half_thickness: float) -> np.ndarray:
-    """Conservative clearance of a tilted disc (cylinder) to a plate: the rim and faces sampled densely."""
+    """Sampled clearance of a tilted disc (cylinder) to a plate: the smallest distance of 144 points of its rim, a
+    middle ring and the centres of its two faces. An upper bound of the true clearance (the true closest point may
+    lie between samples), by up to about 1 cm: not conservative."""
     best = np.full(centres.shape[0], np.inf)
     ref = np.where(np.abs(axes[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     e1 = np.cross(axes, ref)

@@ -35,3 +35,26 @@ def pinocchio_model(params):
     from pulley_verify.multibody import PinocchioModel
 
     return PinocchioModel(params)
+
+
+#: Clearance (m) every body must keep from every plate in Drake's signed distance, at every posed sample.
+CLEARANCE_MARGIN = 0.005
+
+
+@pytest.fixture(scope="session")
+def drake_clearance():
+    """``drake_clearance(traj, scenario, params)``: the smallest signed distance (m) of any body to any plate in
+    Drake's geometry (`pulley_verify.verify.collisions.check_collisions`, as `verify` samples and refines it) along
+    a `Trajectory`'s fine samples, and the per-body minima (None without tunnels); ``drake_clearance.margin`` is the
+    clearance (m) a passed flight keeps. Tests judge collisions with this,
+    never with `pulley_verify.geometry.clearances`, whose sampled rotor disc can read about 1 cm too large."""
+    from pulley_verify.verify.collisions import SUBSAMPLES, check_collisions, sample_indices
+
+    def judge(traj, scenario, params) -> tuple[float | None, dict]:
+        substeps = round(scenario.horizon.dt / scenario.plant.step)
+        indices = sample_indices(len(traj.t) - 1, substeps, SUBSAMPLES)
+        report = check_collisions(traj.t_fine, traj.x_fine, indices, scenario, params)
+        return report.min_clearance, report.min_per_body()
+
+    judge.margin = CLEARANCE_MARGIN
+    return judge

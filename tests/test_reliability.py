@@ -229,13 +229,14 @@ def test_ctrl_c_during_plan_keeps_a_readable_partial_run(tmp_path):
 
 # --- dynamic environment ---------------------------------------------------------------------------------------
 
-def test_a_moving_tunnel_is_passed_by_the_same_built_solver(params):
+def test_a_moving_tunnel_is_passed_by_the_same_built_solver(params, drake_clearance):
     scenario = load_scenario(TESTS / "moving_tunnel.toml")
     solver = RtiSolver(params, scenario)
     functions = (solver.ocp.dynamics_linearization, solver.ocp.stage_linearization)
     traj = run_mpc(params, scenario, solver_object=solver)
     summary = summarize(traj, params, scenario)
-    assert summary["reached"] and summary["collision_free"] and summary["min_clearance_m"] > 0.005
+    clearance, per_body = drake_clearance(traj, scenario, params)
+    assert summary["reached"] and clearance > drake_clearance.margin, per_body
     assert (solver.ocp.dynamics_linearization, solver.ocp.stage_linearization) == functions  # nothing rebuilt
     # the tunnel the solver saw moved: node parameters at the start and the end differ by velocity * duration
     tunnel0, tunnel1 = solver.ocp.node_parameters(0.0), solver.ocp.node_parameters(scenario.duration)
@@ -265,7 +266,7 @@ def test_the_sensor_adds_seeded_noise_keeps_p_unit_and_delays_whole_steps():
     assert seen == [0.0, 0.0, 0.0, 1.0, 2.0]
 
 
-def test_fig4a_is_passed_with_measurement_noise(params):
+def test_fig4a_is_passed_with_measurement_noise(params, drake_clearance):
     from pulley_verify.scenario import Measurement
 
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
@@ -273,5 +274,7 @@ def test_fig4a_is_passed_with_measurement_noise(params):
     noise = Measurement(position_noise=0.005, velocity_noise=0.01, angle_noise=0.005, rate_noise=0.01,
                         length_noise=0.002, length_rate_noise=0.005, delay_steps=0, seed=1)
     scenario = base.replace(measurement=noise)
-    summary = summarize(run_mpc(params, scenario), params, scenario)
-    assert summary["reached"] and summary["collision_free"] and summary["min_clearance_m"] > 0.005
+    traj = run_mpc(params, scenario)
+    summary = summarize(traj, params, scenario)
+    clearance, per_body = drake_clearance(traj, scenario, params)
+    assert summary["reached"] and clearance > drake_clearance.margin, per_body

@@ -7,6 +7,7 @@ import csv
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pulley_verify.cli import main
@@ -82,11 +83,48 @@ BAD_SPECS = [
     ("seeds and measurement.seed", 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"measurement.seed" = [1, 2]\n',
      "conflicts with grid.measurement.seed"),
     ("params as a table", 'base = "fig4a.toml"\n[params]\npulley = 1\n', "expected a parameter file name"),
+    ("bad direction", 'base = "fig4a.toml"\n[grid]\n"course.direction" = ["+x", "+z"]\n',
+     "grid.course.direction = '+z': expected one of '+x', '+y', '-x', '-y'"),
+    ("unknown course key", 'base = "fig4a.toml"\n[grid]\n"course.speed" = [1.0]\n', "not a course key"),
+    ("negative run-out", 'base = "fig4a.toml"\n[overrides]\n"course.run_out" = -1.0\n',
+     "overrides.course.run_out = -1.0: expected a number > 0 (m)"),
+    ("tunnel count beyond the base", 'base = "fig4a.toml"\n[random]\ndraws = 2\n"tunnels.count" = '
+     '{ integers = [1, 2] }\n', "random.tunnels.count = 2: expected an integer from 0 to 1"),
+    ("spacing of the first tunnel", 'base = "fig4a.toml"\n[grid]\n"tunnels[0].spacing" = [2.0]\n',
+     "tunnels[0] has none"),
+    ("spacing and entrance of one tunnel", 'base = "two.toml"\n[grid]\n"tunnels[1].entrance" = [5.0]\n'
+     '"tunnels[1].spacing" = [1.0]\n', "grid.tunnels[1].spacing: conflicts with grid.tunnels[1].entrance"),
+    ("run-out and the goal", 'base = "fig4a.toml"\n[overrides]\n"course.run_out" = 2.0\n[grid]\n'
+     '"goal.load_position[0]" = [5.0]\n', "grid.goal.load_position[0]: conflicts with overrides.course.run_out"),
+    ("time per metre and duration", 'base = "fig4a.toml"\n[overrides]\nduration = 5.0\n[grid]\n'
+     '"course.time_per_metre" = [1.5]\n', "grid.course.time_per_metre: conflicts with overrides.duration"),
+    ("an overridden tunnel's key beyond the list", 'base = "fig4a.toml"\n[overrides]\n'
+     'tunnels = [{ x = [2.0, 3.0], y = [-0.5, 0.5], z = [1.2, 1.8] }]\n[grid]\n"tunnels[1].gap" = [0.4]\n',
+     "index 1 out of range: the base has 1 tunnels"),
 ]
+#: A base of two tunnels, written beside the sweep files of the tests that name it.
+TWO_TUNNELS = """
+duration = 12.0
+[start]
+load_position = [0.0, 0.0, 1.0]
+cable_length = 1.0
+[goal]
+load_position = [7.0, 0.0, 1.0]
+cable_length = 1.0
+[[tunnels]]
+x = [1.5, 2.5]
+y = [-0.5, 0.5]
+z = [1.2, 1.7]
+[[tunnels]]
+x = [4.0, 5.0]
+y = [-0.5, 0.5]
+z = [1.35, 1.8]
+"""
 
 
 @pytest.mark.parametrize(("name", "text", "fragment"), BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
 def test_bad_sweep_is_exit_2_one_line_nothing_written(capsys, tmp_path, name, text, fragment):
+    _write(tmp_path, TWO_TUNNELS, "two.toml")
     spec = _write(tmp_path, text)
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--quiet"]) == 2
@@ -116,7 +154,7 @@ def test_bad_command_line_options_are_exit_2_nothing_written(capsys, tmp_path, m
 
 def test_the_packaged_sweeps_load_and_are_found_by_name():
     names = {p.stem for p in packaged_sweeps()}
-    assert {"smoke", "feasibility", "robustness"} <= names
+    assert {"smoke", "feasibility", "robustness", "campaign"} <= names
     assert resolve_spec_path("smoke") == resolve_spec_path("smoke.toml")
     smoke = load_sweep(resolve_spec_path("smoke"))
     assert len(smoke.cases()) >= 8
@@ -179,6 +217,76 @@ def test_cases_cross_grid_draws_and_seeds_with_stable_ids(tmp_path):
     same = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\n[grid]\n"tunnels[0].gap" = [0.6]\n', "g.toml"))
     plain = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\n[grid]\n"tunnels[0].z" = [[1.2, 1.8]]\n', "z.toml"))
     assert same.cases()[0].case_id == plain.cases()[0].case_id
+
+
+def test_course_keys_count_place_time_and_turn_the_course(tmp_path):
+    """Two tunnels added by an override, the second placed by its spacing, the goal beyond the last kept one, the
+    duration from the distance, and the whole course turned to each direction about the start."""
+    spec = load_sweep(_write(tmp_path, """
+        base = "fig4a.toml"
+        [overrides]
+        tunnels = [{ x = [2.0, 4.0], y = [-0.5, 0.5], z = [1.2, 1.8] },
+                   { x = [6.0, 8.0], y = [-0.5, 0.5], z = [1.2, 1.8], velocity = [0.1, 0.2, 0.0] }]
+        "course.run_out" = 2.0
+        "course.time_per_metre" = 1.5
+        "start.load_position" = [1.0, 1.0, 1.2]
+        [grid]
+        "tunnels.count" = [1, 2]
+        "course.direction" = ["+x", "+y", "-x", "-y"]
+        "tunnels[0].entrance" = [2.5]
+        "tunnels[0].lateral_offset" = [1.3]
+        "tunnels[1].spacing" = [1.5]
+        "tunnels[1].length" = [0.5]
+    """))
+    cases = spec.cases()
+    assert len(cases) == 8
+    by = {(len(c.scenario.tunnels), c.values["course.direction"]): c.scenario for c in cases}
+    one, two = by[(1, "+x")], by[(2, "+x")]
+    assert one.tunnels[0].x == (2.5, 4.5) and one.tunnels[0].y == (0.8, 1.8)
+    assert one.goal_load_position.tolist() == [6.5, 0.0, 1.0] and one.duration == pytest.approx(1.5 * np.hypot(5.5, 1))
+    assert two.tunnels[1].x == (6.0, 6.5) and two.tunnels[1].velocity == (0.1, 0.2, 0.0)
+    assert two.goal_load_position.tolist() == [8.5, 0.0, 1.0]
+    # turned about the vertical through the start (1, 1): +y maps (x, y) -> (1 - (y - 1), 1 + (x - 1))
+    up = by[(2, "+y")]
+    assert up.start_load_position.tolist() == [1.0, 1.0, 1.2]
+    assert up.goal_load_position.tolist() == pytest.approx([2.0, 8.5, 1.0])
+    assert up.tunnels[0].x == pytest.approx((0.2, 1.2)) and up.tunnels[0].y == pytest.approx((2.5, 4.5))
+    assert up.tunnels[1].velocity == pytest.approx((-0.2, 0.1, 0.0))
+    back = by[(2, "-x")]
+    assert back.goal_load_position.tolist() == pytest.approx([-6.5, 2.0, 1.0])
+    assert back.tunnels[1].x == pytest.approx((-4.5, -4.0)) and back.tunnels[1].velocity == pytest.approx((-0.1, -0.2, 0))
+    down = by[(1, "-y")]
+    assert down.goal_load_position.tolist() == pytest.approx([0.0, -4.5, 1.0])
+    for scenario in by.values():  # the distance and so the duration do not depend on the direction
+        same = by[(len(scenario.tunnels), "+x")]
+        assert scenario.duration == pytest.approx(same.duration) and scenario.tunnels[0].z == same.tunnels[0].z
+
+
+def test_the_campaign_expands_to_200_valid_seeded_cases():
+    spec = load_sweep(resolve_spec_path("campaign"))
+    cases = spec.cases()
+    assert len(cases) == 200 == len({c.case_id for c in cases}) and spec.check == "verify"
+    assert {len(c.scenario.tunnels) for c in cases} == {1, 2}
+    assert {c.values["course.direction"] for c in cases} == {"+x", "-x", "+y", "-y"}
+    for case in cases:
+        scenario, values = case.scenario, case.values
+        start, goal = scenario.start_load_position, scenario.goal_load_position
+        assert 0.8 <= start[2] <= 1.6 and 0.8 <= goal[2] <= 1.6 and 0.6 <= scenario.goal_cable_length <= 1.2
+        axis = {"x": 0, "y": 1}[values["course.direction"][1]]
+        sign = 1.0 if values["course.direction"][0] == "+" else -1.0
+        for i, tunnel in enumerate(scenario.tunnels):
+            along = tunnel.x if axis == 0 else tunnel.y
+            across = tunnel.y if axis == 0 else tunnel.x
+            assert 0.25 <= tunnel.gap <= 1.0 and 1.2 <= sum(tunnel.z) / 2 <= 1.8
+            assert 0.5 <= along[1] - along[0] <= 5.0 and 0.6 <= across[1] - across[0] <= 2.0
+            assert abs(sum(across) / 2 - start[1 - axis]) <= 0.5 + 1e-9
+            near = min(sign * (along[0] - start[axis]), sign * (along[1] - start[axis]))
+            assert 1.5 - 1e-9 <= near <= (3.0 if i == 0 else 3.0 + 5.0 + 3.0) + 1e-9
+        # the goal on the far side of every tunnel along the direction
+        far = max(sign * (v - start[axis]) for t in scenario.tunnels for v in (t.x if axis == 0 else t.y))
+        assert sign * (goal[axis] - start[axis]) == pytest.approx(far + 2.0)
+    # seeded: the same file gives the same cases
+    assert [c.case_id for c in load_sweep(resolve_spec_path("campaign")).cases()] == [c.case_id for c in cases]
 
 
 def test_key_syntax():

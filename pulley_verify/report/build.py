@@ -166,7 +166,9 @@ def render_index(data: dict) -> str:
         ["scenario (replay)", "reached", "final error (m)", "collision-free", "min clearance (cm)", "load (cm)",
          "cable (cm)", "quadrotor (cm)", "L range (m)", "max tilt (deg)", "f range (N)", "tau range (N m)",
          "solve mean / max (ms)", "faults"], rows)
-        + "<p class='small'>Clearances from exact geometry at every 1 ms plant sample (closed-form plant). "
+        + "<p class='small'>Clearances of the plan summary at every 1 ms plant sample (closed-form plant; load and "
+          "cable exact, the rotor disc sampled, so it can read up to about 1 cm too large: Drake's verdict below "
+          "is the judge). "
           "Each scenario name links to its 3-D replay.</p>"))
     rows = []
     plant_names = sorted({model for entry in data["scenarios"].values() for model in entry.get("plants", {})})

@@ -12,13 +12,16 @@ import numpy as np
 from pulley_verify.io import write_bytes, write_json, write_text
 from pulley_verify.sweep.outcomes import COLORS, LABELS, OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
-from pulley_verify.sweep.summary import MAX_LEVELS, axis_groups, current_rows, markdown, summarize_sweep
+from pulley_verify.sweep.summary import (FEASIBLE_MARGIN, MAX_LEVELS, axis_groups, current_rows, gap_margin, markdown,
+                                         summarize_sweep)
 from pulley_verify.sweep.table import TABLE_FILE, read_rows
 
 MISSING_COLOR = "#ffffff"
 DETOUR_COLOR = "#82c99b"  #: passed, but around or over the tunnel rather than between its plates
 #: Bars per panel at most (binned axes have `MAX_LEVELS`).
 MAX_BARS = MAX_LEVELS
+#: Panels side by side in a success figure; more keys wrap onto further rows.
+PANELS_PER_ROW = 4
 #: Axes of the first tunnel that the feasibility map already shows.
 MAP_KEYS = ("tunnels[0].gap", "tunnels[0].length", "tunnels[0].z", "tunnels[0].x")
 
@@ -85,10 +88,64 @@ def feasibility_figure(fmap: dict, path: Path, title: str) -> Path:
     return _save(plt, fig, path)
 
 
+def classes_figure(classes: dict, cases: list[Case], rows: list[dict], path: Path, title: str) -> Path:
+    """Left: outcome fractions of the geometrically feasible and infeasible cases (passed split into through the
+    tunnels and by a detour), with the pass-through rate; right: each case's outcome against its smallest gap minus
+    the system's smallest vertical extent."""
+    from matplotlib.patches import Patch
+
+    plt, fig, (left, right) = _figure(1, 2, figsize=(11.0, 3.8), gridspec_kw={"width_ratios": [1, 2.2]})
+    by_id = {row["case_id"]: row for row in rows}
+    names = ("feasible", "infeasible")
+    for i, name in enumerate(names):
+        c = classes[name]
+        n = max(c["rows"], 1)
+        bottom = 0.0
+        shares = [("through", c["passed_through"], COLORS["passed"]),
+                  ("detour", c["outcomes"]["passed"] - c["passed_through"], DETOUR_COLOR)]
+        shares += [(o, c["outcomes"][o], COLORS[o]) for o in OUTCOMES[1:]]
+        for _, count, color in shares:
+            left.bar(i, count / n, bottom=bottom, color=color, width=0.7)
+            bottom += count / n
+        rate = "" if c["pass_through_rate"] is None else f"\nthrough {c['pass_through_rate']:.0%}"
+        left.text(i, 1.02, f"n={c['rows']}{rate}", ha="center", va="bottom", fontsize=8)
+    left.set_xticks(range(2), names)
+    left.set_ylim(0.0, 1.25)
+    left.set_ylabel("fraction of cases")
+    xs, ys, colors = [], [], []
+    rng = np.random.default_rng(0)  # jitter only
+    for case in cases:
+        row, margin = by_id.get(case.case_id), gap_margin(case)
+        if row is None or margin is None:
+            continue
+        outcome = row["outcome"]
+        detour = outcome == "passed" and row.get("through_tunnels") is not True
+        xs.append(margin * 100)
+        ys.append(OUTCOMES.index(outcome) + (0.3 if detour else 0.0) + rng.uniform(-0.12, 0.12))
+        colors.append(DETOUR_COLOR if detour else COLORS[outcome])
+    right.scatter(xs, ys, c=colors, s=14, edgecolors="black", linewidths=0.3)
+    right.axvline(FEASIBLE_MARGIN * 100, color="black", ls="--", lw=1)
+    right.text(FEASIBLE_MARGIN * 100, len(OUTCOMES) - 0.4, " feasible ->", fontsize=8, va="center")
+    right.set_yticks(range(len(OUTCOMES)), [o.replace("_", " ") for o in OUTCOMES], fontsize=8)
+    right.set_ylim(-0.6, len(OUTCOMES) - 0.2)
+    right.set_xlabel("smallest gap - smallest vertical extent of the system (cm)")
+    handles = [Patch(color=COLORS["passed"], label="passed through"), Patch(color=DETOUR_COLOR, label="passed by "
+                                                                                                   "a detour")]
+    handles += [Patch(color=COLORS[o], label=o.replace("_", " ")) for o in OUTCOMES[1:]]
+    right.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    return _save(plt, fig, path)
+
+
 def success_figure(summary: dict, keys: list[str], path: Path, title: str) -> Path:
     """Outcomes against each of ``keys``, one panel each: stacked fractions per value (or bin), case counts on top."""
-    plt, fig, axes = _figure(1, len(keys), figsize=(max(4.2, 0.55 * MAX_BARS) * len(keys), 3.4), squeeze=False)
-    for ax, key in zip(axes[0], keys, strict=True):
+    columns = min(len(keys), PANELS_PER_ROW)
+    lines = -(-len(keys) // columns)
+    plt, fig, axes = _figure(lines, columns, figsize=(max(4.2, 0.55 * MAX_BARS) * columns, 3.4 * lines),
+                             squeeze=False)
+    for ax in axes.ravel()[len(keys):]:
+        ax.set_visible(False)
+    for ax, key in zip(axes.ravel(), keys, strict=False):
         levels = summary["by_axis"][key]
         x = np.arange(len(levels))
         bottom = np.zeros(len(levels))
@@ -106,6 +163,7 @@ def success_figure(summary: dict, keys: list[str], path: Path, title: str) -> Pa
         ax.set_xlabel(key)
         ax.set_ylabel("fraction of cases")
     axes[0][-1].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.97))
     fig.suptitle(title, fontsize=10)
     return _save(plt, fig, path)
 
@@ -143,6 +201,9 @@ def write_report(out: str | Path, spec: SweepSpec, cases: list[Case], invocation
     if summary["feasibility"]:
         figures.append(feasibility_figure(summary["feasibility"], out / "feasibility.png",
                                           f"{spec.name}: outcome by gap height and tunnel length"))
+    if summary["geometric_classes"] and rows:
+        figures.append(classes_figure(summary["geometric_classes"], cases, rows, out / "feasible_classes.png",
+                                      f"{title}: geometrically feasible and infeasible"))
     groups = axis_groups(spec.axes)
     shown_in_map = set(MAP_KEYS) if summary["feasibility"] else set()
     for group, name, what in (("mismatch", "success_vs_mismatch.png", "plant / model parameters"),

@@ -7,7 +7,11 @@ A key is a dotted path into the scenario's data, with list indices: ``duration``
 tunnel keys map onto a tunnel's intervals (m): ``tunnels[i].gap`` and ``tunnels[i].mid_height`` onto ``z``,
 ``tunnels[i].length`` and ``tunnels[i].entrance`` onto ``x``, ``tunnels[i].width`` and ``tunnels[i].lateral_offset``
 (the y of its centre line) onto ``y``; what a case does not set keeps the base's value (a longer tunnel keeps its
-entrance, a lower gap its mid-height). Every case is re-validated as a scenario file is, so a bad value is a
+entrance, a lower gap its mid-height); ``tunnels[i].spacing`` (i >= 1) puts tunnel i's entrance that far beyond
+tunnel i - 1's exit. Course keys (`pulley_verify.sweep.course`: ``tunnels.count``, ``course.run_out``,
+``course.time_per_metre``, ``course.direction``) then keep the first tunnels, place the goal beyond them, set the
+duration and turn the course to its travel direction. Keys are checked against the base with the sweep's
+``[overrides]`` applied, so an override may add tunnels that grid and random keys then vary. Every case is re-validated as a scenario file is, so a bad value is a
 `ConfigError` naming the sweep file, the key and the value before anything runs.
 """
 
@@ -31,6 +35,7 @@ from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams, default_params_path, load_params, load_params_data
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import Scenario, load_scenario, load_scenario_data, with_defaults
+from pulley_verify.sweep.course import REPLACES, apply_course, check_value, is_course_key
 
 #: Folder of the packaged sweeps, inside ``ocp/``.
 SWEEPS_DIR = "sweeps"
@@ -43,9 +48,10 @@ SOLVERS = ("rti", "full_sqp")
 CHECKS = ("verify", "analytic")
 #: Random draws: name -> number of arguments (``choice`` takes a list of any length).
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "normal": 2, "integers": 2, "choice": None}
-#: Derived tunnel keys: name -> (interval it maps onto, role in that interval, must be > 0).
+#: Derived tunnel keys: name -> (interval it maps onto, role in that interval, must be > 0). A role other than
+#: "size" places the interval; two such keys of one interval conflict.
 DERIVED = {"gap": ("z", "size", True), "mid_height": ("z", "centre", False),
-           "length": ("x", "size", True), "entrance": ("x", "low", False),
+           "length": ("x", "size", True), "entrance": ("x", "low", False), "spacing": ("x", "after", True),
            "width": ("y", "size", True), "lateral_offset": ("y", "centre", False)}
 #: The most cases one sweep may expand to.
 MAX_CASES = 100_000
@@ -270,6 +276,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
     overrides = _flatten(overrides_table.data, "", lambda v: False)
     for key, value in overrides.items():
         checker.check(f"overrides.{key}", key, value)
+    checker = checker.with_overrides(overrides)
 
     grid = _flatten(grid_table.data, "", lambda v: False)
     for key, values in grid.items():
@@ -344,17 +351,27 @@ def _check_conflicts(path: Path, keys: list[tuple[str, str]], seeds: int) -> Non
     of one interval, such as gap and mid_height, are not)."""
     claimed: dict[str, str] = {}  # key -> "section.key" that set it
     by_derived: dict[str, str] = {}  # interval key -> "section.key" of a derived key mapping onto it
+    placed: dict[str, str] = {}  # interval key -> "section.key" of the derived key placing it (not its size)
+    replaced = {old: new for new, olds in REPLACES.items() for old in olds}  # key -> course key taking it over
     for section, key in keys:
         name = f"{section}.{key}"
         if key in claimed:
             raise ConfigError(f"already set by {claimed[key]}", file=path, key=name)
         claimed[key] = name
+        for other in (*REPLACES.get(key, ()), replaced.get(key)):
+            if other in claimed and other != key:
+                raise ConfigError(f"conflicts with {claimed[other]}", file=path, key=name)
         derived = _DERIVED_KEY.match(key)
         if derived and derived.group(2) in DERIVED:
-            interval = f"tunnels[{derived.group(1)}].{DERIVED[derived.group(2)][0]}"
+            interval_name, role, _ = DERIVED[derived.group(2)]
+            interval = f"tunnels[{derived.group(1)}].{interval_name}"
             if interval in claimed:
                 raise ConfigError(f"conflicts with {claimed[interval]}", file=path, key=name)
+            if role != "size" and interval in placed:
+                raise ConfigError(f"conflicts with {placed[interval]}", file=path, key=name)
             by_derived.setdefault(interval, name)
+            if role != "size":
+                placed[interval] = name
         elif key in by_derived:
             raise ConfigError(f"conflicts with {by_derived[key]}", file=path, key=name)
     if seeds > 1 and "measurement.seed" in claimed:
@@ -382,20 +399,35 @@ class _KeyChecker:
     def __init__(self, base_data: dict, params_data: dict, path: Path) -> None:
         self.base_data, self.params_data, self.path = base_data, params_data, path
 
+    def with_overrides(self, overrides: dict[str, Any]) -> _KeyChecker:
+        """A checker of the base with ``overrides`` applied (keys of tunnels an override adds then exist)."""
+        data, params_data = copy.deepcopy(self.base_data), copy.deepcopy(self.params_data)
+
+        def error(key: str, reason: str, value: Any = None) -> ConfigError:
+            return ConfigError(reason, file=self.path, key=f"overrides.{key}", value=value)
+
+        apply_assignments(data, params_data, overrides, error)
+        return _KeyChecker(data, params_data, self.path)
+
     def check(self, name: str, key: str, value: Any) -> None:
         def error(reason: str, bad: Any = None) -> ConfigError:
             return ConfigError(reason, file=self.path, key=name, value=bad)
 
         if isinstance(value, dict):
             raise error("expected a value, not a table", value)
+        if is_course_key(key):
+            check_value(key, value, len(self.base_data.get("tunnels", [])), lambda reason: error(reason, value))
+            return
         try:
             parts = parse_key(key)
         except ValueError as exc:
             raise error(str(exc)) from None
         derived = _DERIVED_KEY.match(key)
         if derived and derived.group(2) in DERIVED:
-            _, _, positive = DERIVED[derived.group(2)]
+            _, role, positive = DERIVED[derived.group(2)]
             check_number(value, lambda reason, v: error(reason, v), positive=positive)
+            if role == "after" and int(derived.group(1)) == 0:
+                raise error("places a tunnel after the one before it: tunnels[0] has none (use entrance)", value)
             _lookup(self.base_data, ["tunnels", int(derived.group(1))], lambda reason: error(reason, value),
                     key)
             return
@@ -441,7 +473,10 @@ def apply_assignments(data: dict, params_data: dict, assignments: dict[str, Any]
     place: direct keys first, then derived tunnel keys onto the intervals they left. ``error(key, reason, value)``
     builds the exception."""
     derived: dict[tuple[int, str], dict[str, float]] = {}
+    course_keys = {key: value for key, value in assignments.items() if is_course_key(key)}
     for key, value in assignments.items():
+        if key in course_keys:
+            continue
         match = _DERIVED_KEY.match(key)
         if match and match.group(2) in DERIVED:
             interval, role, _ = DERIVED[match.group(2)]
@@ -454,14 +489,17 @@ def apply_assignments(data: dict, params_data: dict, assignments: dict[str, Any]
         if isinstance(last, int) and (not isinstance(node, list) or last >= len(node)):
             raise error(key, "index out of range", value)
         node[last] = copy.deepcopy(value)
-    for (index, interval), roles in derived.items():
+    for (index, interval), roles in sorted(derived.items()):  # tunnel i - 1 placed before tunnel i's spacing
         tunnel = data["tunnels"][index]
         low, high = (float(v) for v in tunnel[interval])
         size = roles.get("size", high - low)
         if "low" in roles:
             low = roles["low"]
+        elif "after" in roles:
+            low = float(data["tunnels"][index - 1]["x"][1]) + roles["after"]
         elif "centre" in roles:
             low = roles["centre"] - size / 2
         else:
             low = (low + high) / 2 - size / 2 if interval != "x" else low
         tunnel[interval] = [round(low, 12), round(low + size, 12)]  # 1e-12 m: 1.7, not 1.7000000000000002
+    apply_course(data, course_keys)

@@ -13,6 +13,9 @@ from pulley_verify.sweep.spec import Case, SweepSpec
 
 #: More distinct values than this on a numeric axis are grouped into this many equal-width bins.
 MAX_LEVELS = 8
+#: m: a case is geometrically feasible when every tunnel's gap is at least the system's smallest vertical extent
+#: (`pulley_verify.geometry.smallest_vertical_extent`) plus this.
+FEASIBLE_MARGIN = 0.02
 
 
 def axis_groups(axes: list[str]) -> dict[str, list[str]]:
@@ -80,6 +83,35 @@ def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
     for (i, j), seen in outcomes.items():
         cells[i][j]["outcome"] = _majority(seen)
     return {"gap_m": gaps, "length_m": lengths, "cells": cells}
+
+
+def gap_margin(case: Case) -> float | None:
+    """m: the smallest tunnel gap of ``case`` minus the system's smallest vertical extent (None without tunnels)."""
+    from pulley_verify.geometry import smallest_vertical_extent
+
+    if not case.scenario.tunnels:
+        return None
+    extent = smallest_vertical_extent(case.params, case.scenario.bounds)
+    return min(t.gap for t in case.scenario.tunnels) - extent
+
+
+def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
+    """The cases with tunnels split into geometrically feasible (every gap >= the smallest vertical extent +
+    `FEASIBLE_MARGIN`) and infeasible; per class: cases, rows, the count of each outcome, how many passed through
+    every tunnel (`through_tunnels`) and that rate over the rows. None without tunnel cases."""
+    tunnel_cases = [c for c in cases if c.scenario.tunnels]
+    if not tunnel_cases:
+        return None
+    by_id = {row["case_id"]: row for row in rows}
+    out = {}
+    for name, feasible in (("feasible", True), ("infeasible", False)):
+        members = [c for c in tunnel_cases if (gap_margin(c) >= FEASIBLE_MARGIN - 1e-12) is feasible]
+        seen = [by_id[c.case_id] for c in members if c.case_id in by_id]
+        counts = Counter(row["outcome"] for row in seen)
+        through = sum(row["outcome"] == "passed" and row.get("through_tunnels") is True for row in seen)
+        out[name] = {"cases": len(members), "rows": len(seen), "outcomes": {o: counts[o] for o in OUTCOMES},
+                     "passed_through": through, "pass_through_rate": through / len(seen) if seen else None}
+    return {"margin_m": FEASIBLE_MARGIN, **out}
 
 
 def _numeric(value: Any) -> bool:
@@ -150,6 +182,7 @@ def summarize_sweep(spec: SweepSpec, cases: list[Case], rows: list[dict]) -> dic
         "axes": spec.axes, "seeds": spec.seeds, "draws": spec.draws,
         "solve_time": solve_time_stats(rows),
         "feasibility": feasibility(cases, rows),
+        "geometric_classes": geometric_classes(cases, rows),
         "by_axis": {key: levels(rows, key) for key in spec.axes},
     }
 
@@ -176,6 +209,20 @@ def markdown(summary: dict) -> str:
         lines += ["", f"Solve time per MPC step: median of the case medians {solve['median_of_case_medians_ms']:.2f}"
                       f" ms, largest case p95 {solve['max_case_p95_ms']:.2f} ms, max {solve['max_ms']:.1f} ms; "
                       f"{solve['steps_over_dt']} of {solve['steps']} steps over the interval dt."]
+    classes = summary.get("geometric_classes")
+    if classes:
+        lines += ["", "## Geometrically feasible and infeasible cases", "",
+                  f"Feasible: every tunnel's gap at least the system's smallest vertical extent (load radius + "
+                  f"shortest cable + half the rotor disc) plus {classes['margin_m'] * 100:.0f} cm. Passed through: "
+                  f"passed, and between the plates of every tunnel (`through_tunnels`).", "",
+                  "| class | cases | rows | " + " | ".join(o.replace("_", " ") for o in OUTCOMES)
+                  + " | passed through | pass-through rate |", "|---" * (len(OUTCOMES) + 5) + "|"]
+        for name in ("feasible", "infeasible"):
+            c = classes[name]
+            rate = "" if c["pass_through_rate"] is None else f"{c['pass_through_rate']:.1%}"
+            lines.append(f"| {name} | {c['cases']} | {c['rows']} | " + " | ".join(str(c["outcomes"][o])
+                                                                                for o in OUTCOMES)
+                         + f" | {c['passed_through']} | {rate} |")
     fmap = summary["feasibility"]
     if fmap:
         lines += ["", "## Feasibility map (first tunnel)", "",
