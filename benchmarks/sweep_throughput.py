@@ -1,11 +1,13 @@
 """Sweep throughput: closed-loop runs per minute on a local Dask cluster of 1 and of 2 worker processes.
 
     .venv/bin/python benchmarks/sweep_throughput.py [--spec smoke] [--checks verify,analytic] [--workers 1,2]
-                                                     [--repeats 1] [--json benchmarks/results/sweep_throughput.json]
+                                                     [--repeats 1] [--cases N]
+                                                     [--json benchmarks/results/sweep_throughput.json]
 
 Each measurement is a fresh sweep of the spec's cases into an empty folder (`pulley_verify.sweep.runner.run_sweep`,
 in this process): ``runs_per_minute`` counts from the first submission to the last row written; ``wall_s``
-includes starting the local cluster and its workers importing the package. One case first warms the codegen cache
+includes starting the local cluster and its workers importing the package. ``--cases N`` measures the first N
+cases only (e.g. of the 200-case campaign, to estimate its wall time from the CPU seconds per case). One case first warms the codegen cache
 (not counted). The machine is shared: the load average before and after each measurement is recorded, and the
 CPU seconds per case (this process and its workers), which bound the throughput on free cores:
 60 / cpu_s_per_case runs per minute per core.
@@ -57,6 +59,7 @@ def main() -> int:
     parser.add_argument("--checks", default="verify,analytic", help="checks to measure (default verify,analytic)")
     parser.add_argument("--workers", default="1,2", help="local worker counts (default 1,2)")
     parser.add_argument("--repeats", type=int, default=1, help="measurements per setting (median reported)")
+    parser.add_argument("--cases", type=int, help="measure only the first N cases of the spec (default: all)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "sweep_throughput.json")
     args = parser.parse_args()
     from pulley_verify.io import write_json
@@ -71,7 +74,7 @@ def main() -> int:
         run_sweep(base, Path(tmp) / "warm-up", workers=1, progress=False, keep_runs="none", cases=first)
         for check in args.checks.split(","):
             spec = dataclasses.replace(base, check=check)
-            cases = spec.cases()
+            cases = spec.cases()[:args.cases]
             for workers in worker_counts:
                 runs = [measure(spec, cases, workers, Path(tmp) / f"{check}-{workers}-{i}")
                         for i in range(args.repeats)]
@@ -90,7 +93,7 @@ def main() -> int:
     for row in results:
         by_check.setdefault(row["check"], {})[row["workers"]] = row["runs_per_minute"]
     speedup = {check: (rates[2] / rates[1] if 1 in rates and 2 in rates else None) for check, rates in by_check.items()}
-    report = {"spec": str(base.source), "results": results, "speedup_2_over_1": speedup,
+    report = {"spec": str(base.source), "cases_measured": args.cases, "results": results, "speedup_2_over_1": speedup,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform(),
                           "processor": platform.processor() or platform.machine()}}
     write_json(args.json, report)

@@ -158,8 +158,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
               "the table", file=sys.stderr)
         return 130
     if summary["missing"]:
-        print(f"pulley-verify: {summary['missing']} case(s) came back without a result (scheduler or workers "
-              "lost); rerun to complete the table", file=sys.stderr)
+        lost = (f"the Dask scheduler at {run.address} was lost" if run.scheduler_lost
+                else "scheduler or workers lost")
+        print(f"pulley-verify: {summary['missing']} case(s) came back without a result ({lost}); rerun the same "
+              "command to complete the table", file=sys.stderr)
         return 1
     return 0
 

@@ -395,3 +395,39 @@ def test_feasibility_cells_and_levels(tmp_path):
     # a table written before the rename of not_reached reads as stalled
     old = current_rows(cases[:1], [{**rows[0], "outcome": "not_reached"}])
     assert old[0]["outcome"] == "stalled"
+
+
+def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_path):
+    from pulley_verify.geometry import smallest_vertical_extent
+    from pulley_verify.sweep.plots import write_report
+    from pulley_verify.sweep.summary import FEASIBLE_MARGIN, gap_margin
+
+    spec = load_sweep(_write(tmp_path, """
+        base = "fig4a.toml"
+        [grid]
+        "tunnels[0].gap" = [0.25, 0.279, 0.281, 0.4, 0.6]
+        "course.direction" = ["+x", "-y"]
+    """))
+    cases = spec.cases()
+    extent = smallest_vertical_extent(cases[0].params, cases[0].scenario.bounds)
+    assert extent == pytest.approx(0.26) and FEASIBLE_MARGIN == 0.02
+    assert [round(gap_margin(c), 3) for c in cases[::2]] == [-0.01, 0.019, 0.021, 0.14, 0.34]
+    outcomes = {0.25: "blocked", 0.279: "collided", 0.281: "passed", 0.4: "passed", 0.6: "slack"}
+    columns = table_columns(spec.axes)
+    with ResultsTable(tmp_path / "out", columns) as table:
+        for case in cases:
+            gap = case.values["tunnels[0].gap"]
+            detour = gap == 0.4 and case.values["course.direction"] == "-y"
+            table.append({"case_id": case.case_id, "case": case.index, **case.values, "outcome": outcomes[gap],
+                          "through_tunnels": not detour, "min_clearance_m": 0.01})
+    summary = write_report(tmp_path / "out", spec, cases)
+    classes = summary["geometric_classes"]
+    feasible, infeasible = classes["feasible"], classes["infeasible"]
+    assert (feasible["cases"], feasible["rows"], infeasible["cases"]) == (6, 6, 4)
+    assert feasible["outcomes"]["passed"] == 4 and feasible["outcomes"]["slack"] == 2
+    assert infeasible["outcomes"]["blocked"] == 2 and infeasible["outcomes"]["collided"] == 2
+    assert feasible["passed_through"] == 3 and feasible["pass_through_rate"] == pytest.approx(0.5)
+    assert (tmp_path / "out" / "feasible_classes.png").read_bytes().startswith(b"\x89PNG")
+    assert "feasible_classes.png" in summary["figures"]
+    text = (tmp_path / "out" / "summary.md").read_text(encoding="utf-8")
+    assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% |" in text

@@ -7,6 +7,7 @@ import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -211,3 +212,178 @@ def test_a_worker_exception_is_a_failed_row_and_retry_failed_runs_it_again(tmp_p
     assert main(["sweep", str(spec), "--out", str(out), "--quiet", "--workers", "1", "--retry-failed"]) == 0
     rows = _rows(out)
     assert len(rows) == 2 and "failed" not in {r["outcome"] for r in rows}
+
+
+# --- fault paths: a worker killed mid-case, a worker without the package, the scheduler lost ----------------------
+
+#: 6 short cases (analytic check), a few seconds each.
+SHORT = """
+    base = "fig4a.toml"
+    check = "analytic"
+    keep_runs = "none"
+    [overrides]
+    duration = 3.0
+    [grid]
+    "tunnels[0].gap" = [0.45, 0.5, 0.55, 0.6, 0.65, 0.7]
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+class Cluster:
+    """Dask processes started by a test on 127.0.0.1, each in its own session, all stopped at the end."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder, self.processes, self.logs = folder, [], []
+        folder.mkdir(exist_ok=True)
+
+    def _popen(self, name: str, command: list[str], env: dict | None = None) -> subprocess.Popen:
+        log = (self.folder / f"{name}.log").open("ab")
+        self.logs.append(log)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        self.processes.append(process)
+        return process
+
+    def scheduler(self, port: int) -> tuple[subprocess.Popen, str]:
+        """A scheduler on ``port``; returns it and its address once its scheduler file is written."""
+        scheduler_file = self.folder / f"scheduler-{port}.json"
+        scheduler_file.unlink(missing_ok=True)
+        process = self._popen("scheduler", [str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port",
+                                            str(port), "--no-dashboard", "--scheduler-file", str(scheduler_file)])
+        deadline = time.monotonic() + 60
+        while not scheduler_file.exists() or not scheduler_file.read_text(encoding="utf-8").strip():
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError("the scheduler did not start: " + (self.folder / "scheduler.log").read_text())
+            time.sleep(0.05)
+        return process, json.loads(scheduler_file.read_text(encoding="utf-8"))["address"]
+
+    def worker(self, address: str, name: str, *, python: list[str] | None = None, env: dict | None = None,
+               nanny: bool = True) -> subprocess.Popen:
+        """One worker process of 1 thread (under a nanny that restarts it, unless ``nanny`` is False)."""
+        command = [*(python or [sys.executable]), "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+                   "--name", name, "--no-dashboard", "--local-directory", str(self.folder)]
+        return self._popen(f"worker-{name}", [*command, "--nanny" if nanny else "--no-nanny"], env)
+
+    def close(self) -> None:
+        for process in reversed(self.processes):
+            _stop(process)
+        for log in self.logs:
+            log.close()
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    processes = Cluster(tmp_path / "dask")
+    yield processes
+    processes.close()
+
+
+def _workers(address: str, count: int) -> dict[str, dict]:
+    """Wait until ``count`` workers are connected to the scheduler at ``address``; address -> name and pid."""
+    from dask.distributed import Client
+
+    with Client(address, timeout="30s", set_as_default=False) as client:
+        client.wait_for_workers(count, timeout=120)
+        info = client.scheduler_info(n_workers=-1)["workers"]
+        return {worker: {"name": str(data["name"]), "pid": data.get("pid")} for worker, data in info.items()}
+
+
+def _worker_pids(address: str) -> dict[str, int]:
+    """Worker address -> the process id that runs its tasks (asked of each worker)."""
+    from dask.distributed import Client
+
+    with Client(address, timeout="30s", set_as_default=False) as client:
+        return client.run(os.getpid)
+
+
+def _check_complete(out: Path, spec: Path) -> list[dict]:
+    """Every case of ``spec`` has exactly one row in the table."""
+    from pulley_verify.sweep.spec import load_sweep
+
+    rows = _rows(out)
+    ids = [r["case_id"] for r in rows]
+    assert len(ids) == len(set(ids)), "a row is doubled"
+    assert set(ids) == {c.case_id for c in load_sweep(spec).cases()}, "a row is lost"
+    return rows
+
+
+def test_a_worker_killed_mid_case_loses_and_doubles_no_row(tmp_path, cluster):
+    spec, out = _spec(tmp_path, SHORT, "short"), tmp_path / "out"
+    _, address = cluster.scheduler(_free_port())
+    cluster.worker(address, "a")
+    cluster.worker(address, "b")
+    _workers(address, 2)
+    pids = _worker_pids(address)
+    process = _start(spec, out, "--scheduler", address)
+    _wait_for_rows(process, out, 1)
+    # both workers started a case together; one has just written the first row, the other is still in its case
+    done = {int(r["worker"].rsplit(":", 1)[1]) for r in _rows(out)}
+    busy = sorted(set(pids.values()) - done) or sorted(pids.values())
+    victim = busy[0]
+    os.kill(victim, signal.SIGKILL)  # the process running the case, not its nanny (which starts a new one)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 0, stderr
+    rows = _check_complete(out, spec)
+    assert not any(r["worker"].endswith(f":{victim}") for r in rows)  # it finished nothing after the first row
+    # the killed case was run again by another worker (or, after repeated deaths, recorded failed by name)
+    rerun = [r for r in rows if r["outcome"] == "failed"]
+    assert all("KilledWorker" in r["reason"] for r in rerun), rerun
+    assert "ran 6 case(s) now, 0 done before" in stdout
+
+
+def test_a_worker_that_cannot_import_the_package_is_named_with_exit_2(tmp_path, cluster):
+    import sysconfig
+
+    spec, out = _spec(tmp_path, SHORT, "short"), tmp_path / "out"
+    _, address = cluster.scheduler(_free_port())
+    cluster.worker(address, "good")
+    # a Python with dask but without pulley_verify: no site processing (so no editable install), and the
+    # environment's packages on its path as plain folders
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = sysconfig.get_paths()["purelib"]
+    cluster.worker(address, "broken", python=[sys.executable, "-S"], env=env, nanny=False)
+    workers = _workers(address, 2)
+    (broken,) = [w for w, data in workers.items() if data["name"] == "broken"]
+    result = subprocess.run([*CLI, "sweep", str(spec), "--out", str(out), "--scheduler", address, "--quiet"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr
+    err = result.stderr.strip().splitlines()
+    assert len(err) == 2 and err[0].startswith("sweep short: 6 cases"), err  # the sweep's first line, then one
+    assert err[1].startswith("pulley-verify: error: ") and f"worker {broken} cannot import pulley_verify" in err[1]
+    assert "install the package on every worker" in err[1] and "Traceback" not in result.stderr
+    assert not out.exists()
+
+
+def test_the_scheduler_lost_mid_sweep_is_exit_1_and_the_same_command_completes_the_table(tmp_path, cluster):
+    spec, out = _spec(tmp_path, SHORT, "short"), tmp_path / "out"
+    port = _free_port()
+    scheduler, address = cluster.scheduler(port)
+    cluster.worker(address, "a")
+    _workers(address, 1)
+    command = [*CLI, "sweep", str(spec), "--out", str(out), "--scheduler", address, "--quiet"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    _wait_for_rows(process, out, 1)
+    os.killpg(scheduler.pid, signal.SIGKILL)
+    stdout, stderr = process.communicate(timeout=300)
+    assert process.returncode == 1, stderr
+    assert "came back without a result (the Dask scheduler at" in stderr, stderr
+    assert "rerun the same command to complete the table" in stderr, stderr
+    assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 2, stderr
+    first = _rows(out)
+    assert 1 <= len(first) < 6 and len({r["case_id"] for r in first}) == len(first)
+    summary = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    assert summary["missing"] == 6 - len(first) and summary["invocation"]["lost"] >= 1
+    # the scheduler back at the same address: the same command runs only what is missing
+    cluster.scheduler(port)
+    cluster.worker(address, "b")
+    _workers(address, 1)
+    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert f"ran {6 - len(first)} case(s) now, {len(first)} done before" in again.stdout
+    rows = _check_complete(out, spec)
+    assert [r["case_id"] for r in rows[:len(first)]] == [r["case_id"] for r in first]

@@ -47,6 +47,7 @@ class SweepRun:
     workers: int = 0
     address: str = ""
     repaired: bool = False  #: the table had a partial last line or duplicate rows, rewritten
+    scheduler_lost: bool = False  #: the connection to the scheduler broke before every result came back
 
     @property
     def complete(self) -> bool:
@@ -60,7 +61,7 @@ class SweepRun:
         return {"total": self.total, "done_before": self.done_before, "ran": self.ran, "outcomes": self.outcomes,
                 "lost": self.lost, "interrupted": self.interrupted, "wall_s": self.wall_s,
                 "runs_per_minute": self.runs_per_minute, "workers": self.workers, "address": self.address,
-                "repaired_table": self.repaired}
+                "repaired_table": self.repaired, "scheduler_lost": self.scheduler_lost}
 
 
 def _probe() -> str:
@@ -118,6 +119,24 @@ def connect(scheduler: str | None, scheduler_file: Path | None, workers: int | N
 
 
 @contextlib.contextmanager
+def _quiet_dask_logs():
+    """Dask's own log records (tracebacks of a lost connection, ...) held back while a sweep runs: what went wrong
+    reaches the user as the sweep's own one-line messages and failed rows."""
+    import dask.distributed  # noqa: F401  (creates its loggers and sets their levels)
+
+    names = ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
+@contextlib.contextmanager
 def _workers_ignore_ctrl_c():
     """SIGINT ignored while local workers are spawned, so they inherit that: a Ctrl-C in the terminal (sent to the
     whole process group) reaches only this process, which stops the sweep cleanly, not the workers mid-case."""
@@ -163,18 +182,19 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, scheduler: str | None = None,
             write_text(out / "sweep.toml", spec.source.read_text(encoding="utf-8"))
             run.repaired = table.repaired
         return run
-    client, cluster = connect(scheduler, scheduler_file, workers, len(todo))
-    try:
-        with ResultsTable(out, table_columns(spec.axes)) as table:
-            write_text(out / "sweep.toml", spec.source.read_text(encoding="utf-8"))
-            table.drop(retry)
-            todo = [c for c in cases if c.case_id not in table.ids]  # under the lock: exactly what is missing
-            run = SweepRun(total=len(cases), done_before=len(cases) - len(todo), repaired=table.repaired,
-                           workers=len(client.scheduler_info(n_workers=-1)["workers"]),
-                           address=client.scheduler.address)
-            _execute(client, todo, table, out, keep, run, progress, spec.name)
-    finally:
-        _close(client, cluster)
+    with _quiet_dask_logs():
+        client, cluster = connect(scheduler, scheduler_file, workers, len(todo))
+        try:
+            with ResultsTable(out, table_columns(spec.axes)) as table:
+                write_text(out / "sweep.toml", spec.source.read_text(encoding="utf-8"))
+                table.drop(retry)
+                todo = [c for c in cases if c.case_id not in table.ids]  # under the lock: exactly what is missing
+                run = SweepRun(total=len(cases), done_before=len(cases) - len(todo), repaired=table.repaired,
+                               workers=len(client.scheduler_info(n_workers=-1)["workers"]),
+                               address=client.scheduler.address)
+                _execute(client, todo, table, out, keep, run, progress, spec.name)
+        finally:
+            _close(client, cluster)
     return run
 
 
@@ -230,5 +250,6 @@ def _execute(client, todo: list[Case], table: ResultsTable, out: Path, keep: str
             run.interrupted = True
             run.lost += len(by_key)
             client.cancel([f for f, _ in by_key.values()])
+    run.scheduler_lost = run.lost > 0 and not interrupt.requested and client.status != "running"
     bar.close()
     run.outcomes = {k: v for k, v in counts.items() if v}
