@@ -12,7 +12,7 @@ import pytest
 
 from pulley_verify.cli import main
 from pulley_verify.errors import ConfigError
-from pulley_verify.sweep.outcomes import OUTCOMES, outcome_of
+from pulley_verify.sweep.outcomes import OUTCOMES, outcome_of, plant_is_model
 from pulley_verify.sweep.spec import load_sweep, packaged_sweeps, parse_key, resolve_spec_path
 from pulley_verify.sweep.summary import current_rows, feasibility, levels
 from pulley_verify.sweep.table import ResultsTable, read_rows, table_columns
@@ -349,7 +349,11 @@ CLEAN = {"collision_free": True, "status": "completed", "reached": True, "final_
      ("blocked", "blocked: tunnel 0 gap 0.25 m below the system's 0.26 m extent")),
     ({"status": "stopped: 10 consecutive solver faults", "reached": False},
      ("failed", "stopped: 10 consecutive solver faults")),
-    ({"verify_passed": False, "verify_failures": "not verified: x"}, ("failed", "verify failed: not verified: x")),
+    ({"verify_error": "trajectory.npz: x: contains non-finite values"},
+     ("failed", "not verified: trajectory.npz: x: contains non-finite values")),
+    # on a plant that is not the model the step defect is the mismatch measured, not a defect of the run
+    ({"step_consistent": False, "max_step_defect": 0.02, "verify_passed": False, "plant_is_model": False},
+     ("passed", "")),
     # the analytic check has no replay: a missing step verdict is not a failure
     ({"step_consistent": None, "max_step_defect": None, "verify_passed": None, "verify_failures": None},
      ("passed", "")),
@@ -372,6 +376,13 @@ def test_the_worst_finding_decides_the_outcome():
     assert outcome_of({**CLEAN, "status": "blocked: tunnel 0", "reached": False, "step_consistent": False,
                        "verify_passed": False})[0] == "step_defect"
     assert set(OUTCOMES) == {"passed", "blocked", "stalled", "step_defect", "slack", "collided", "failed"}
+    from pulley_verify.scenario import PlantSettings
+
+    assert plant_is_model(PlantSettings("closed_form", 0.001, False))
+    assert plant_is_model(PlantSettings("drake", 0.001, False))
+    assert not plant_is_model(PlantSettings("drake-hifi", 0.001, False))
+    assert not plant_is_model(PlantSettings("closed_form", 0.001, False, load_mass_factor=1.2))
+    assert not plant_is_model(PlantSettings("closed_form", 0.001, False, pulley_inertia_factor=0.5))
 
 
 def test_feasibility_cells_and_levels(tmp_path):

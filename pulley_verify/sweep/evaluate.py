@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify.errors import ConfigError
-from pulley_verify.sweep.outcomes import one_line, outcome_of
+from pulley_verify.sweep.outcomes import one_line, outcome_of, plant_is_model
 from pulley_verify.sweep.spec import Case
 from pulley_verify.verify.tunnels import through_tunnels
 
@@ -79,7 +79,7 @@ def _check(case: Case, run_dir: Path, summary: dict, trajectory) -> dict:
     try:
         return verify_check(run_dir)
     except ConfigError as exc:  # a run verify cannot read (a diverged one: non-finite states)
-        return {**analytic_check(summary, trajectory, case), "check": "analytic", "verify_passed": False,
+        return {**analytic_check(summary, trajectory, case), "check": "analytic", "verify_error": one_line(str(exc)),
                 "verify_failures": one_line(f"not verified: {exc}")}
 
 
@@ -100,7 +100,8 @@ def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
         try:
             trajectory, summary = plan(case.scenario, run_dir, case.params, solver=case.solver)
             check = _check(case, run_dir, summary, trajectory)
-            outcome, reason = outcome_of({**summary, **check}, check.get("contact", ""))
+            outcome, reason = outcome_of({**summary, **check, "plant_is_model": plant_is_model(case.scenario.plant)},
+                                         check.get("contact", ""))
             row = {**base, "outcome": outcome, "reason": reason, "reached": summary["reached"], **check,
                    "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario.tunnels),
                    "final_error_m": summary["final_error_m"],
@@ -111,6 +112,7 @@ def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
         except Exception as exc:  # any failure of one case is that case's result, never the sweep's
             row = {**base, "outcome": "failed", "reason": one_line(f"{type(exc).__name__}: {exc}"), "check": ""}
         row.pop("contact", None)
+        row.pop("verify_error", None)  # in verify_failures
         keep = keep_runs == "all" or (keep_runs == "failed" and row["outcome"] != "passed")
         if keep and run_dir.is_dir():
             files = {p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file()}

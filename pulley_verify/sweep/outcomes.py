@@ -8,13 +8,15 @@ missed goal):
 | ``collided`` | some body touches or penetrates a plate (Drake's signed distance, or the analytic clearances with ``check = "analytic"``) |
 | ``failed`` | raised, or its worker died, or it ended with a status other than completed or blocked (diverged, stopped by solver faults), or it could not be checked |
 | ``slack`` | the cable tension of (6) is <= 0 at some 1 ms plant sample: the model's motion is not physics there |
-| ``step_defect`` | a step of the recorded run disagrees with Drake's replay of it beyond `verify`'s tolerance |
+| ``step_defect`` | on a plant that is the model (`plant_is_model`), a step of the recorded run disagrees with Drake's replay of it beyond `verify`'s tolerance: the record does not follow the model's physics |
 | ``blocked`` | the planner stopped the vehicle clear of a tunnel it cannot pass (status ``blocked: ...``), with none of the above |
 | ``stalled`` | completed, clean, but the load ended farther from the goal than the goal tolerance |
 | ``passed`` | completed, clean, goal reached |
 
 "Clean" is `verify`'s whole verdict (collision, slack cable, step defect): a run `verify` fails is never ``passed``
-nor ``blocked``. Whether a passed run went *through* its tunnels (rather than over or around them) is the separate
+nor ``blocked``, with one exception by design: on a plant that is not the model (``drake-hifi``, a load-mass or
+pulley-inertia factor other than 1) every step differs from the model's replay, and that difference is the
+mismatch the sweep measures (the ``max_step_defect`` column), not a defect of the run. Whether a passed run went *through* its tunnels (rather than over or around them) is the separate
 column ``through_tunnels`` (`pulley_verify.verify.tunnels.through_tunnels`).
 """
 
@@ -27,7 +29,7 @@ MEANINGS = {
     "passed": "goal reached, verify passed (no collision, taut cable, steps consistent)",
     "blocked": "stopped clear of a tunnel it cannot pass, verify passed",
     "stalled": "goal not reached, verify passed",
-    "step_defect": "a recorded step disagrees with Drake's replay beyond the tolerance",
+    "step_defect": "a recorded step disagrees with Drake's replay beyond the tolerance (model plant)",
     "slack": "the cable tension is <= 0 at some 1 ms sample",
     "collided": "a body touches or penetrates a plate",
     "failed": "the run raised, diverged, was stopped by solver faults, or could not be checked",
@@ -42,6 +44,17 @@ COLORS = {"passed": "#2e8b57", "blocked": "#2e86c1", "stalled": "#e67e22", "step
 RENAMED = {"not_reached": "stalled"}
 #: A run's status when the planner stopped in front of an impassable tunnel starts with this.
 BLOCKED_STATUS = "blocked"
+
+
+#: Plant models that integrate the MPC's own model (1)-(6): a replay of their runs agrees to integration error.
+MODEL_PLANTS = ("closed_form", "drake")
+
+
+def plant_is_model(plant) -> bool:
+    """Whether ``plant`` (`pulley_verify.scenario.PlantSettings`) flies the MPC's model itself: a model plant, no
+    parameter factor, pulley free."""
+    return (plant.model in MODEL_PLANTS and plant.load_mass_factor == 1.0 and plant.pulley_inertia_factor == 1.0
+            and not plant.lock_pulley)
 
 
 def canonical(outcome: str) -> str:
@@ -62,8 +75,9 @@ def one_line(text: str, limit: int = MAX_REASON) -> str:
 def outcome_of(result: dict, contact: str = "") -> tuple[str, str]:
     """(outcome, reason) of a checked run: ``result`` holds its summary's ``status``, ``reached``,
     ``final_error_m`` and its check's ``collision_free``, ``min_clearance_m``, ``taut``, ``min_tension_N``,
-    ``step_consistent``, ``max_step_defect``, ``verify_passed`` and ``verify_failures`` (any but the first two may be
-    missing or None: not checked). ``contact``
+    ``step_consistent``, ``max_step_defect``, ``plant_is_model`` (`plant_is_model`; True when missing) and
+    ``verify_error`` (why `verify` could not read the run; "" or missing when it could). Any of the check's keys but
+    the first two may be missing or None: not checked. ``contact``
     describes the first contact, if any."""
     status = str(result["status"])
     if not result["collision_free"]:
@@ -73,14 +87,14 @@ def outcome_of(result: dict, contact: str = "") -> tuple[str, str]:
         return "collided", where + depth
     if status != "completed" and not status.startswith(BLOCKED_STATUS):
         return "failed", one_line(status)
+    if result.get("verify_error"):
+        return "failed", one_line(f"not verified: {result['verify_error']}")
     if result.get("taut") is False:
         tension = result.get("min_tension_N")
         return "slack", "slack cable" + ("" if tension is None else f" (min tension {tension:.2f} N)")
-    if result.get("step_consistent") is False:
+    if result.get("step_consistent") is False and result.get("plant_is_model", True):
         defect = result.get("max_step_defect")
         return "step_defect", "step defect over tolerance" + ("" if defect is None else f" (max {defect:.2e})")
-    if result.get("verify_passed") is False:  # a failure of verify's this module does not know by name
-        return "failed", one_line(f"verify failed: {result.get('verify_failures')}")
     if status.startswith(BLOCKED_STATUS):
         return "blocked", one_line(status)
     if not result["reached"]:
