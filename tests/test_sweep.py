@@ -262,7 +262,10 @@ def test_course_keys_count_place_time_and_turn_the_course(tmp_path):
         assert scenario.duration == pytest.approx(same.duration) and scenario.tunnels[0].z == same.tunnels[0].z
 
 
-def test_the_campaign_expands_to_200_valid_seeded_cases():
+def test_the_campaign_expands_to_200_valid_seeded_cases(tmp_path):
+    from pulley_verify.sweep.plots import write_report
+    from pulley_verify.sweep.summary import FEASIBLE_MARGIN, gap_margin
+
     spec = load_sweep(resolve_spec_path("campaign"))
     cases = spec.cases()
     assert len(cases) == 200 == len({c.case_id for c in cases}) and spec.check == "verify"
@@ -287,6 +290,18 @@ def test_the_campaign_expands_to_200_valid_seeded_cases():
         assert sign * (goal[axis] - start[axis]) == pytest.approx(far + 2.0)
     # seeded: the same file gives the same cases
     assert [c.case_id for c in load_sweep(resolve_spec_path("campaign")).cases()] == [c.case_id for c in cases]
+    # its report, from constructed rows: the two classes, their figure, no feasibility map of 200 x 200 draws
+    feasible = {c.case_id for c in cases if gap_margin(c) >= FEASIBLE_MARGIN}
+    with ResultsTable(tmp_path, table_columns(spec.axes)) as table:
+        for c in cases:
+            table.append({"case_id": c.case_id, "case": c.index, **c.values, "through_tunnels": True,
+                          "outcome": "passed" if c.case_id in feasible else "blocked"})
+    summary = write_report(tmp_path, spec, cases)
+    classes = summary["geometric_classes"]
+    assert classes["feasible"]["cases"] == len(feasible) > 150 and classes["infeasible"]["cases"] == 200 - len(feasible)
+    assert classes["feasible"]["pass_through_rate"] == 1.0 and classes["infeasible"]["outcomes"]["blocked"] > 0
+    assert summary["feasibility"] is None and {"feasible_classes.png", "success_vs_other.png"} <= set(
+        summary["figures"])
 
 
 def test_key_syntax():
@@ -329,6 +344,12 @@ def test_table_appends_one_line_per_row_and_repairs_what_a_kill_leaves(tmp_path)
     header = next(csv.reader([path.read_text(encoding="utf-8").splitlines()[0]]))
     assert header[:4] == ["case_id", "case", "tunnels[0].gap", "plant.load_mass_factor"]
     assert [r["case_id"] for r in read_rows(path)] == ["a", "c"]
+    # a case id of hex digits that reads as a number stays the text it is
+    with ResultsTable(tmp_path, columns) as table:
+        table.append(_row("1859189078220765", reason="1.5"))
+        table.append(_row("12e4567890abcdef"[:4] + "567890123456"))
+    ids = [r["case_id"] for r in read_rows(path)]
+    assert ids[2:] == ["1859189078220765", "12e4567890123456"] and read_rows(path)[2]["reason"] == "1.5"
 
 
 # A verified run with nothing wrong; each constructed row below changes one thing.

@@ -16,6 +16,8 @@ MAX_LEVELS = 8
 #: m: a case is geometrically feasible when every tunnel's gap is at least the system's smallest vertical extent
 #: (`pulley_verify.geometry.smallest_vertical_extent`) plus this.
 FEASIBLE_MARGIN = 0.02
+#: The feasibility map is drawn for at most this many distinct gaps and lengths (a grid, not random draws).
+MAX_MAP_LEVELS = 12
 
 
 def axis_groups(axes: list[str]) -> dict[str, list[str]]:
@@ -46,7 +48,8 @@ def _majority(outcomes: list[str]) -> str:
 
 
 def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
-    """The map gap height x length of the first tunnel, or None unless one of them takes two values or more.
+    """The map gap height x length of the first tunnel, or None unless one of them takes two values or more and
+    neither more than `MAX_MAP_LEVELS` (random draws are binned per axis instead, `levels`).
 
     Each cell: the majority outcome of its cases, how many passed of how many have rows, how many of those passed
     by a detour (around or over the tunnel, not between its plates), the smallest clearance.
@@ -58,7 +61,7 @@ def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
            for c in tunnel_cases}
     gaps = sorted({g for g, _ in key.values()})
     lengths = sorted({length for _, length in key.values()})
-    if len(gaps) < 2 and len(lengths) < 2:
+    if (len(gaps) < 2 and len(lengths) < 2) or max(len(gaps), len(lengths)) > MAX_MAP_LEVELS:
         return None
     cells = [[{"outcome": None, "passed": 0, "detours": 0, "n": 0, "cases": 0, "min_clearance_m": None}
               for _ in lengths] for _ in gaps]

@@ -30,6 +30,11 @@ RESULT_COLUMNS = ("outcome", "reason", "reached", "collision_free", "min_clearan
                   "step_consistent", "min_tension_N", "taut", "run_s", "worker", "finished_utc")
 
 
+#: Columns always read as text: a case id of 16 hex digits may look like a number ("1859189078220765", "12e4...").
+TEXT_COLUMNS = ("case_id", "outcome", "reason", "closest_body", "status", "check", "verify_failures", "worker",
+                "finished_utc")
+
+
 def table_columns(axes: list[str]) -> list[str]:
     """The header of a sweep over ``axes``: case id and index, the axes, the seed, then `RESULT_COLUMNS`."""
     return ["case_id", "case", *axes, "seed", *RESULT_COLUMNS]
@@ -69,9 +74,11 @@ def parse_cell(text: str) -> Any:
 
 
 def read_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The complete rows of a results table, cells parsed (a partial last line and malformed rows skipped)."""
+    """The complete rows of a results table, cells parsed (`TEXT_COLUMNS` kept as text; a partial last line and
+    malformed rows skipped)."""
     header, rows, _ = _read(Path(path))
-    return [{k: parse_cell(v) for k, v in zip(header, row, strict=True)} for row in rows]
+    return [{k: (v if k in TEXT_COLUMNS else parse_cell(v)) for k, v in zip(header, row, strict=True)}
+            for row in rows]
 
 
 def _read(path: Path) -> tuple[list[str], list[list[str]], bool]:
