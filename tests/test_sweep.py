@@ -102,29 +102,13 @@ BAD_SPECS = [
      'tunnels = [{ x = [2.0, 3.0], y = [-0.5, 0.5], z = [1.2, 1.8] }]\n[grid]\n"tunnels[1].gap" = [0.4]\n',
      "index 1 out of range: the base has 1 tunnels"),
 ]
-#: A base of two tunnels, written beside the sweep files of the tests that name it.
-TWO_TUNNELS = """
-duration = 12.0
-[start]
-load_position = [0.0, 0.0, 1.0]
-cable_length = 1.0
-[goal]
-load_position = [7.0, 0.0, 1.0]
-cable_length = 1.0
-[[tunnels]]
-x = [1.5, 2.5]
-y = [-0.5, 0.5]
-z = [1.2, 1.7]
-[[tunnels]]
-x = [4.0, 5.0]
-y = [-0.5, 0.5]
-z = [1.35, 1.8]
-"""
+#: A base of two tunnels, copied beside the sweep files of the tests that name it.
+TWO_TUNNELS = Path(__file__).resolve().parent / "scenarios" / "two_tunnels.toml"
 
 
 @pytest.mark.parametrize(("name", "text", "fragment"), BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
 def test_bad_sweep_is_exit_2_one_line_nothing_written(capsys, tmp_path, name, text, fragment):
-    _write(tmp_path, TWO_TUNNELS, "two.toml")
+    (tmp_path / "two.toml").write_bytes(TWO_TUNNELS.read_bytes())
     spec = _write(tmp_path, text)
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--quiet"]) == 2
