@@ -7,9 +7,9 @@
 Each measurement is a fresh sweep of the spec's cases into an empty folder (`pulley_verify.sweep.runner.run_sweep`,
 in this process): ``runs_per_minute`` counts from the first submission to the last row written; ``wall_s``
 includes starting the local cluster and its workers importing the package. ``--cases N`` measures the first N
-cases only (e.g. of the 200-case campaign, to estimate its wall time from the CPU seconds per case). One case first warms the codegen cache
-(not counted). The machine is shared: the load average before and after each measurement is recorded, and the
-CPU seconds per case (this process and its workers), which bound the throughput on free cores:
+cases only (e.g. of the 200-case campaign, to estimate its wall time from the CPU seconds per case). One case first
+warms the codegen cache (not counted). The machine is shared: the load average before and after each measurement
+is recorded, and the CPU seconds per case (this process and its workers), which bound the throughput on free cores:
 60 / cpu_s_per_case runs per minute per core.
 """
 

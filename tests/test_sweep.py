@@ -238,7 +238,8 @@ def test_course_keys_count_place_time_and_turn_the_course(tmp_path):
     assert up.tunnels[1].velocity == pytest.approx((-0.2, 0.1, 0.0))
     back = by[(2, "-x")]
     assert back.goal_load_position.tolist() == pytest.approx([-6.5, 2.0, 1.0])
-    assert back.tunnels[1].x == pytest.approx((-4.5, -4.0)) and back.tunnels[1].velocity == pytest.approx((-0.1, -0.2, 0))
+    assert back.tunnels[1].x == pytest.approx((-4.5, -4.0))
+    assert back.tunnels[1].velocity == pytest.approx((-0.1, -0.2, 0.0))
     down = by[(1, "-y")]
     assert down.goal_load_position.tolist() == pytest.approx([0.0, -4.5, 1.0])
     for scenario in by.values():  # the distance and so the duration do not depend on the direction

@@ -369,7 +369,7 @@ def test_the_scheduler_lost_mid_sweep_is_exit_1_and_the_same_command_completes_t
                                start_new_session=True)
     _wait_for_rows(process, out, 1)
     os.killpg(scheduler.pid, signal.SIGKILL)
-    stdout, stderr = process.communicate(timeout=300)
+    _, stderr = process.communicate(timeout=300)
     assert process.returncode == 1, stderr
     assert "came back without a result (the Dask scheduler at" in stderr, stderr
     assert "rerun the same command to complete the table" in stderr, stderr

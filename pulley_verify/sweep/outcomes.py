@@ -3,21 +3,23 @@
 A case's outcome is the first that applies, in this order (so a collision hides a slack cable, a slack cable a
 missed goal):
 
-| outcome | the run |
-|---|---|
-| ``collided`` | some body touches or penetrates a plate (Drake's signed distance, or the analytic clearances with ``check = "analytic"``) |
-| ``failed`` | raised, or its worker died, or it ended with a status other than completed or blocked (diverged, stopped by solver faults), or it could not be checked |
-| ``slack`` | the cable tension of (6) is <= 0 at some 1 ms plant sample: the model's motion is not physics there |
-| ``step_defect`` | on a plant that is the model (`plant_is_model`), a step of the recorded run disagrees with Drake's replay of it beyond `verify`'s tolerance: the record does not follow the model's physics |
-| ``blocked`` | the planner stopped the vehicle clear of a tunnel it cannot pass (status ``blocked: ...``), with none of the above |
-| ``stalled`` | completed, clean, but the load ended farther from the goal than the goal tolerance |
-| ``passed`` | completed, clean, goal reached |
+- ``collided``: some body touches or penetrates a plate (Drake's signed distance; with ``check = "analytic"``,
+  `pulley_verify.geometry.clearances`);
+- ``failed``: the run raised, or its worker died, or it ended with a status other than completed or blocked
+  (diverged, stopped by solver faults), or `verify` could not read it;
+- ``slack``: the cable tension of (6) is <= 0 at some 1 ms plant sample (the model's motion is not physics there);
+- ``step_defect``: on a plant that is the model (`plant_is_model`), a step of the recorded run disagrees with Drake's
+  replay of it beyond `verify`'s tolerance (the record does not follow the model's physics);
+- ``blocked``: the planner stopped the vehicle clear of a tunnel it cannot pass (status ``blocked: ...``);
+- ``stalled``: completed, but the load ended farther from the goal than the goal tolerance;
+- ``passed``: completed, goal reached.
 
 "Clean" is `verify`'s whole verdict (collision, slack cable, step defect): a run `verify` fails is never ``passed``
 nor ``blocked``, with one exception by design: on a plant that is not the model (``drake-hifi``, a load-mass or
 pulley-inertia factor other than 1) every step differs from the model's replay, and that difference is the
-mismatch the sweep measures (the ``max_step_defect`` column), not a defect of the run. Whether a passed run went *through* its tunnels (rather than over or around them) is the separate
-column ``through_tunnels`` (`pulley_verify.verify.tunnels.through_tunnels`).
+mismatch the sweep measures (the ``max_step_defect`` column), not a defect of the run. Whether a passed run went
+*through* its tunnels (rather than over or around them) is the separate column ``through_tunnels``
+(`pulley_verify.verify.tunnels.through_tunnels`).
 """
 
 from __future__ import annotations

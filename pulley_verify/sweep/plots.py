@@ -12,8 +12,15 @@ import numpy as np
 from pulley_verify.io import write_bytes, write_json, write_text
 from pulley_verify.sweep.outcomes import COLORS, LABELS, OUTCOMES
 from pulley_verify.sweep.spec import Case, SweepSpec
-from pulley_verify.sweep.summary import (FEASIBLE_MARGIN, MAX_LEVELS, axis_groups, current_rows, gap_margin, markdown,
-                                         summarize_sweep)
+from pulley_verify.sweep.summary import (
+    FEASIBLE_MARGIN,
+    MAX_LEVELS,
+    axis_groups,
+    current_rows,
+    gap_margin,
+    markdown,
+    summarize_sweep,
+)
 from pulley_verify.sweep.table import TABLE_FILE, read_rows
 
 MISSING_COLOR = "#ffffff"

@@ -11,8 +11,9 @@ entrance, a lower gap its mid-height); ``tunnels[i].spacing`` (i >= 1) puts tunn
 tunnel i - 1's exit. Course keys (`pulley_verify.sweep.course`: ``tunnels.count``, ``course.run_out``,
 ``course.time_per_metre``, ``course.direction``) then keep the first tunnels, place the goal beyond them, set the
 duration and turn the course to its travel direction. Keys are checked against the base with the sweep's
-``[overrides]`` applied, so an override may add tunnels that grid and random keys then vary. Every case is re-validated as a scenario file is, so a bad value is a
-`ConfigError` naming the sweep file, the key and the value before anything runs.
+``[overrides]`` applied, so an override may add tunnels that grid and random keys then vary. Every case is
+re-validated as a scenario file is, so a bad value is a `ConfigError` naming the sweep file, the key and the value
+before anything runs.
 """
 
 from __future__ import annotations
