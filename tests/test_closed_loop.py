@@ -14,8 +14,9 @@ import pytest
 
 from pulley_verify import state as S
 from pulley_verify.io import read_npz
-from pulley_verify.mpc import Trajectory, plan
+from pulley_verify.mpc import plan
 from pulley_verify.resources import data_dir
+from pulley_verify.run_record import Trajectory, VerificationReport
 from pulley_verify.scenario import load_scenario, paper_scenarios
 from pulley_verify.verify import verify_run
 from pulley_verify.verify.tunnels import tunnel_passages
@@ -37,17 +38,17 @@ CASES = [pytest.param(path, id=path.stem, marks=[pytest.mark.xfail(strict=True, 
                       TESTS / "free_flight.toml", TESTS / "moving_tunnel.toml"]]
 
 
-def judge(run_dir: Path, traj: Trajectory, scenario, margin: float) -> dict:
+def judge(run_dir: Path, traj: Trajectory, scenario, margin: float) -> VerificationReport:
     """`verify`'s report of a planned run directory, asserted passed: no collision in Drake's geometry with
     ``margin`` (m) to spare, steps consistent with Drake's replay, tension above `MIN_TENSION` at every 1 ms
     sample; and every tunnel passed through between its plates (`through_tunnels`)."""
     report = verify_run(run_dir)
-    assert report["passed"], report["failures"]
+    assert report.passed, report.failures
     if scenario.tunnels:
-        assert report["min_clearance_m"] > margin, report["min_clearance_per_body_m"]
+        assert report.collisions.min_clearance_m > margin, report.collisions.min_clearance_per_body_m
         passages = tunnel_passages(traj.t_fine, traj.x_fine, scenario.tunnels)
         assert all(p.through for p in passages), passages
-    assert report["min_tension_N"] > MIN_TENSION, report["min_tension_N"]
+    assert report.tension.min_tension_N > MIN_TENSION, report.tension.min_tension_N
     return report
 
 
@@ -56,10 +57,10 @@ def judge(run_dir: Path, traj: Trajectory, scenario, margin: float) -> dict:
 def test_scenario_is_passed_with_the_default_weights(params, path, tmp_path, drake_clearance):
     scenario = load_scenario(path)
     traj, summary = plan(scenario, tmp_path / "run", params)
-    assert summary["status"] == "completed" and summary["faults"] == 0
-    assert summary["reached"], summary["final_error_m"]
+    assert summary.status == "completed" and summary.faults == 0
+    assert summary.reached, summary.final_error_m
     judge(tmp_path / "run", traj, scenario, drake_clearance.margin)
-    assert summary["inputs_within_bounds"]
+    assert summary.inputs_within_bounds
     low, high = scenario.bounds.cable_length
     assert low - 1e-3 <= traj.x_fine[:, S.L].min() and traj.x_fine[:, S.L].max() <= high + 1e-3
 
@@ -71,7 +72,7 @@ def test_locked_pulley_cannot_pass_the_lowest_tunnel(params, tmp_path):
                                                                lock_pulley=True))
     traj, summary = plan(locked, tmp_path / "locked", params)
     assert np.ptp(traj.x_fine[:, S.L]) < 1e-9  # the cable length never changed
-    assert not (summary["reached"] and verify_run(tmp_path / "locked")["passed"])
+    assert not (summary.reached and verify_run(tmp_path / "locked").passed)
 
 
 @pytest.mark.slow

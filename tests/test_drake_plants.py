@@ -104,13 +104,13 @@ def test_make_plant_honours_the_scenario_and_the_mismatch_factors(params, short_
 @pytest.mark.slow
 def test_closed_loops_on_drake_plants_are_measured_against_the_closed_form_run(params, short_scenario):
     _, drake = plan_with_reference(short_scenario.with_plant("drake"), None, params)
-    gap = drake["divergence_from_closed_form"]
-    assert gap["samples"] == 21 and gap["max_state_inf"] < 1e-8  # same model, same MPC: integration error only
-    assert drake["plant"]["name"] == "drake"
+    gap = drake.divergence_from_closed_form
+    assert gap.samples == 21 and gap.max_state_inf < 1e-8  # same model, same MPC: integration error only
+    assert drake.plant["name"] == "drake"
     _, hifi = plan_with_reference(short_scenario.with_plant("drake-hifi"), None, params)
-    gap = hifi["divergence_from_closed_form"]
+    gap = hifi.divergence_from_closed_form
     # the uncancelled pitch moment m_L g r shows within the first second
-    assert gap["max_attitude_rad"] > 1e-2 and np.isfinite(gap["max_state_inf"])
+    assert gap.max_attitude_rad > 1e-2 and np.isfinite(gap.max_state_inf)
 
 
 @pytest.mark.slow
@@ -134,8 +134,8 @@ def test_plan_cli_on_the_drake_plant_writes_the_divergence(tmp_path, short_scena
 @pytest.mark.slow
 def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_scenario, tmp_path):
     from pulley_verify.mpc import run_mpc
-    from pulley_verify.multibody.mpc_system import fly_diagram
-    from pulley_verify.verify import load_run, save_run
+    from pulley_verify.mpc_diagram import fly_diagram
+    from pulley_verify.run_record import load_run, save_run
 
     recorded, stats = fly_diagram(params, short_scenario)
     interface = run_mpc(params, short_scenario, plant=DrakePlant(params, DT, STEP))
@@ -144,3 +144,25 @@ def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_s
     np.testing.assert_allclose(recorded.x_fine, interface.x_fine, rtol=0, atol=1e-9)
     run = load_run(save_run(tmp_path / "diagram", recorded, short_scenario, params))  # a run verify can read
     assert run.substeps == 60
+
+
+@pytest.mark.slow
+def test_the_diagram_keeps_its_log_in_the_context(params, short_scenario):
+    """Two contexts of one Diagram (a clone taken before the run) never share the controller's log."""
+    from pydrake.systems.analysis import Simulator
+
+    from pulley_verify.mpc_diagram import build_closed_loop_diagram
+
+    scenario = short_scenario.replace(duration=3 * short_scenario.horizon.dt)
+    loop = build_closed_loop_diagram(params, scenario)
+    simulator = Simulator(loop.diagram)
+    context = simulator.get_mutable_context()
+    loop.model.set_state(loop.model.plant.GetMyMutableContextFromRoot(context),
+                         S.hanging_state(scenario.start_load_position, scenario.start_cable_length))
+    before = context.Clone()
+    simulator.Initialize()
+    simulator.AdvanceTo(scenario.duration)
+    controller = loop.controller
+    updates = controller.updates(controller.GetMyContextFromRoot(context))
+    assert [round(e.t / scenario.horizon.dt) for e in updates] == [0, 1, 2]  # the update at the end time is not due
+    assert controller.updates(controller.GetMyContextFromRoot(before)) == ()

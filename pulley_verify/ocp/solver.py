@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.errors import NumericalFault
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
@@ -58,7 +59,9 @@ class GaussNewtonSqp:
         sv = scenario.solver
         self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
                                 fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
-        self.iterate: Iterate | None = None
+        self.iterate: Iterate | None = None  #: the shifted iterate the next step starts from
+        self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
+        self.last_qp_data = None  #: the QP of the last SQP iteration (its gradient prices the line search)
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""
@@ -74,7 +77,7 @@ class GaussNewtonSqp:
         stats.linearize += t1 - t0
         bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
         if bad or not np.all(np.isfinite(ws)):
-            raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
+            raise NumericalFault(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
         t2 = time.perf_counter()
         result = self.qp.solve(data)
@@ -143,7 +146,7 @@ class RtiSolver(GaussNewtonSqp):
         ps = self.ocp.node_parameters(t)
         try:
             result, _, _ = self.sqp_iteration(it, ps, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, f"linearization failed: {exc}"), stats
         if not result.solved:
@@ -167,7 +170,7 @@ class RtiSolver(GaussNewtonSqp):
             stats = StepStats()
             result, _, _ = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
+                raise NumericalFault(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
             if np.max(np.abs(result.dz)) < tol:
                 return it
@@ -193,7 +196,7 @@ class FullSqpSolver(GaussNewtonSqp):
         for _ in range(self.max_iter):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status}")
+                raise NumericalFault(f"QP {result.status}")
             step = float(np.max(np.abs(result.dz)))
             if step < self.tol:
                 return self.apply(it, result)
@@ -220,13 +223,19 @@ class FullSqpSolver(GaussNewtonSqp):
             return self.fallback(stats, stats.fault), stats
         try:
             solution = self.solve_nlp(x_hat, t, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
+        if not (np.all(np.isfinite(solution.xs)) and np.all(np.isfinite(solution.us))):
+            stats.total = time.perf_counter() - start
+            return self.fallback(stats, "step is not finite"), stats
         self.solution = solution
         self.iterate = self.shift(solution)
         stats.total = time.perf_counter() - start
         return solution.us[0].copy(), stats
 
 
-SOLVERS = {"rti": RtiSolver, "full_sqp": FullSqpSolver}
+#: The MPC solvers by name (`plan --solver`, a sweep's ``solver``).
+SOLVERS = {RtiSolver.name: RtiSolver, FullSqpSolver.name: FullSqpSolver}
+#: The solver of the paper's real-time MPC.
+DEFAULT_SOLVER = RtiSolver.name
