@@ -79,8 +79,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pulley_verify.bench import bench, format_table
     from pulley_verify.io import write_json
+    from pulley_verify.names import QP_BACKENDS
     from pulley_verify.params import load_params
-    from pulley_verify.scenario import QP_BACKENDS, load_scenario
+    from pulley_verify.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.N is not None and args.N < 2:
@@ -154,8 +155,10 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
               "the table", file=sys.stderr)
         return 130
     if summary["missing"]:
-        print(f"pulley-verify: {summary['missing']} case(s) came back without a result (scheduler or workers "
-              "lost); rerun to complete the table", file=sys.stderr)
+        lost = (f"the Dask scheduler at {run.address} was lost" if run.scheduler_lost
+                else "scheduler or workers lost")
+        print(f"pulley-verify: {summary['missing']} case(s) came back without a result ({lost}); rerun the same "
+              "command to complete the table", file=sys.stderr)
         return 1
     return 0
 

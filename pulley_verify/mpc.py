@@ -60,7 +60,9 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 status = "interrupted"
                 break
             t = k * h.dt
-            u, stats = mpc.step(sensor(x), t)
+            u, stats = mpc.feedback(sensor(x), t)
+            if k + 1 < steps:
+                mpc.prepare((k + 1) * h.dt)  # the next step's preparation, right after this feedback (same t)
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
@@ -94,7 +96,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
-        qp_fallbacks=col("qp_fallbacks").astype(int),
+        qp_fallbacks=col("qp_fallbacks").astype(int), preparation_time=col("preparation"),
+        feedback_time=col("feedback"),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages))
