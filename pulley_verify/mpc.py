@@ -66,11 +66,13 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 break
             t = k * h.dt
             estimate = estimator.estimate(sensor(x))
-            if estimator.enabled:
+            if estimator.enabled:  # the new estimate reaches the nodes' parameters before this step's feedback
                 mpc.ocp.set_disturbance(estimate.disturbance)
-            u, stats = mpc.step(estimate.x0, t + latency)
+            u, stats = mpc.feedback(estimate.x0, t + latency)
             estimator.sent(u)
             disturbances.append(estimate.disturbance)
+            if k + 1 < steps:  # the next step's preparation, right after this feedback (same t), with this estimate
+                mpc.prepare((k + 1) * h.dt + latency)
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
@@ -105,7 +107,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
-        qp_fallbacks=col("qp_fallbacks").astype(int),
+        qp_fallbacks=col("qp_fallbacks").astype(int), preparation_time=col("preparation"),
+        feedback_time=col("feedback"),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages),

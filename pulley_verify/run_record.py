@@ -334,6 +334,10 @@ class Trajectory:
     fault_messages: tuple[str, ...] = ()
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray | None = None
+    #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from the
+    #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
+    preparation_time: np.ndarray | None = None
+    feedback_time: np.ndarray | None = None
     #: (T - 1, 7) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m)] (zeros: no estimator)
     disturbance_estimate: np.ndarray | None = None
     #: (5,) the input the plant held before u[0] arrived (seen only with an input latency)

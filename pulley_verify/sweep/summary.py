@@ -9,13 +9,16 @@ from typing import Any
 import numpy as np
 
 from pulley_verify.resources import portable_path
-from pulley_verify.sweep.evaluate import OUTCOMES
+from pulley_verify.sweep.outcomes import LABELS, MEANINGS, OUTCOMES, canonical
 from pulley_verify.sweep.spec import Case, SweepSpec
 
 #: More distinct values than this on a numeric axis are grouped into this many equal-width bins.
 MAX_LEVELS = 8
-#: Short labels of the outcomes (Markdown cells, figure annotations).
-LABELS = {"passed": "pass", "collided": "COLL", "not_reached": "stall", "failed": "FAIL"}
+#: m: a case is geometrically feasible when every tunnel's gap is at least the system's smallest vertical extent
+#: (`pulley_verify.geometry.smallest_vertical_extent`) plus this.
+FEASIBLE_MARGIN = 0.02
+#: The feasibility map is drawn for at most this many distinct gaps and lengths (a grid, not random draws).
+MAX_MAP_LEVELS = 12
 
 
 def axis_groups(axes: list[str]) -> dict[str, list[str]]:
@@ -32,9 +35,11 @@ def axis_groups(axes: list[str]) -> dict[str, list[str]]:
 
 
 def current_rows(cases: list[Case], rows: list[dict]) -> list[dict]:
-    """The rows of ``cases`` (a table may also hold rows of an earlier version of the sweep), in case order."""
+    """The rows of ``cases`` (a table may also hold rows of an earlier version of the sweep), in case order, their
+    outcomes as named today (`pulley_verify.sweep.outcomes.canonical`)."""
     by_id = {row["case_id"]: row for row in rows}
-    return [by_id[c.case_id] for c in cases if c.case_id in by_id]
+    return [{**by_id[c.case_id], "outcome": canonical(by_id[c.case_id]["outcome"])} for c in cases
+            if c.case_id in by_id]
 
 
 def _majority(outcomes: list[str]) -> str:
@@ -44,7 +49,8 @@ def _majority(outcomes: list[str]) -> str:
 
 
 def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
-    """The map gap height x length of the first tunnel, or None unless one of them takes two values or more.
+    """The map gap height x length of the first tunnel, or None unless one of them takes two values or more and
+    neither more than `MAX_MAP_LEVELS` (random draws are binned per axis instead, `levels`).
 
     Each cell: the majority outcome of its cases, how many passed of how many have rows, how many of those passed
     by a detour (around or over the tunnel, not between its plates), the smallest clearance.
@@ -56,7 +62,7 @@ def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
            for c in tunnel_cases}
     gaps = sorted({g for g, _ in key.values()})
     lengths = sorted({length for _, length in key.values()})
-    if len(gaps) < 2 and len(lengths) < 2:
+    if (len(gaps) < 2 and len(lengths) < 2) or max(len(gaps), len(lengths)) > MAX_MAP_LEVELS:
         return None
     cells = [[{"outcome": None, "passed": 0, "detours": 0, "n": 0, "cases": 0, "min_clearance_m": None}
               for _ in lengths] for _ in gaps]
@@ -81,6 +87,35 @@ def feasibility(cases: list[Case], rows: list[dict]) -> dict | None:
     for (i, j), seen in outcomes.items():
         cells[i][j]["outcome"] = _majority(seen)
     return {"gap_m": gaps, "length_m": lengths, "cells": cells}
+
+
+def gap_margin(case: Case) -> float | None:
+    """m: the smallest tunnel gap of ``case`` minus the system's smallest vertical extent (None without tunnels)."""
+    from pulley_verify.geometry import smallest_vertical_extent
+
+    if not case.scenario.tunnels:
+        return None
+    extent = smallest_vertical_extent(case.params, case.scenario.bounds)
+    return min(t.gap for t in case.scenario.tunnels) - extent
+
+
+def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
+    """The cases with tunnels split into geometrically feasible (every gap >= the smallest vertical extent +
+    `FEASIBLE_MARGIN`) and infeasible; per class: cases, rows, the count of each outcome, how many passed through
+    every tunnel (`through_tunnels`) and that rate over the rows. None without tunnel cases."""
+    tunnel_cases = [c for c in cases if c.scenario.tunnels]
+    if not tunnel_cases:
+        return None
+    by_id = {row["case_id"]: row for row in rows}
+    out = {}
+    for name, feasible in (("feasible", True), ("infeasible", False)):
+        members = [c for c in tunnel_cases if (gap_margin(c) >= FEASIBLE_MARGIN - 1e-12) is feasible]
+        seen = [by_id[c.case_id] for c in members if c.case_id in by_id]
+        counts = Counter(row["outcome"] for row in seen)
+        through = sum(row["outcome"] == "passed" and row.get("through_tunnels") is True for row in seen)
+        out[name] = {"cases": len(members), "rows": len(seen), "outcomes": {o: counts[o] for o in OUTCOMES},
+                     "passed_through": through, "pass_through_rate": through / len(seen) if seen else None}
+    return {"margin_m": FEASIBLE_MARGIN, **out}
 
 
 def _numeric(value: Any) -> bool:
@@ -151,6 +186,7 @@ def summarize_sweep(spec: SweepSpec, cases: list[Case], rows: list[dict]) -> dic
         "axes": spec.axes, "seeds": spec.seeds, "draws": spec.draws,
         "solve_time": solve_time_stats(rows),
         "feasibility": feasibility(cases, rows),
+        "geometric_classes": geometric_classes(cases, rows),
         "by_axis": {key: levels(rows, key) for key in spec.axes},
     }
 
@@ -177,24 +213,40 @@ def markdown(summary: dict) -> str:
         lines += ["", f"Solve time per MPC step: median of the case medians {solve['median_of_case_medians_ms']:.2f}"
                       f" ms, largest case p95 {solve['max_case_p95_ms']:.2f} ms, max {solve['max_ms']:.1f} ms; "
                       f"{solve['steps_over_dt']} of {solve['steps']} steps over the interval dt."]
+    classes = summary.get("geometric_classes")
+    if classes:
+        lines += ["", "## Geometrically feasible and infeasible cases", "",
+                  f"Feasible: every tunnel's gap at least the system's smallest vertical extent (load radius + "
+                  f"shortest cable + half the rotor disc) plus {classes['margin_m'] * 100:.0f} cm. Passed through: "
+                  f"passed, and between the plates of every tunnel (`through_tunnels`).", "",
+                  "| class | cases | rows | " + " | ".join(o.replace("_", " ") for o in OUTCOMES)
+                  + " | passed through | pass-through rate |", "|---" * (len(OUTCOMES) + 5) + "|"]
+        for name in ("feasible", "infeasible"):
+            c = classes[name]
+            rate = "" if c["pass_through_rate"] is None else f"{c['pass_through_rate']:.1%}"
+            lines.append(f"| {name} | {c['cases']} | {c['rows']} | " + " | ".join(str(c["outcomes"][o])
+                                                                                for o in OUTCOMES)
+                         + f" | {c['passed_through']} | {rate} |")
     fmap = summary["feasibility"]
     if fmap:
         lines += ["", "## Feasibility map (first tunnel)", "",
                   "Rows: gap height (m); columns: tunnel length (m). `pass` (min clearance in cm), `detour` passed "
-                  "around or over the tunnel instead of between its plates, `COLL` collided, `stall` goal not "
-                  "reached, `FAIL` run failed; k/n passed where a cell holds several cases.", "",
+                  "around or over the tunnel instead of between its plates, "
+                  + ", ".join(f"`{LABELS[o]}` {MEANINGS[o]}" for o in OUTCOMES[1:])
+                  + "; k/n passed where a cell holds several cases.", "",
                   "| gap \\ length | " + " | ".join(_fmt(v) for v in fmap["length_m"]) + " |",
                   "|---" * (len(fmap["length_m"]) + 1) + "|"]
         for gap, cells in reversed(list(zip(fmap["gap_m"], fmap["cells"], strict=True))):
             lines.append(f"| {_fmt(gap)} | " + " | ".join(_cell_text(c) for c in cells) + " |")
     for key, rows in summary["by_axis"].items():
-        lines += ["", f"## Success against `{key}`", "", "| value | cases | passed | rate | collided | not reached | "
-                                                          "failed |", "|---|---|---|---|---|---|---|"]
+        lines += ["", f"## Success against `{key}`", "",
+                  "| value | cases | passed | rate | " + " | ".join(o.replace("_", " ") for o in OUTCOMES[1:]) + " |",
+                  "|---" * (len(OUTCOMES) + 3) + "|"]
         for level in rows:
             value = (f"[{level['low']:.4g}, {level['high']:.4g})" if "low" in level else _fmt(level["value"]))
             rate_text = "" if level["rate"] is None else f"{level['rate']:.0%}"
-            lines.append(f"| {value} | {level['n']} | {level['passed']} | {rate_text} | {level['collided']} | "
-                         f"{level['not_reached']} | {level['failed']} |")
+            lines.append(f"| {value} | {level['n']} | {level['passed']} | {rate_text} | "
+                         + " | ".join(str(level[o]) for o in OUTCOMES[1:]) + " |")
     return "\n".join(lines) + "\n"
 
 
