@@ -241,10 +241,12 @@ class Cluster:
         self.folder, self.processes, self.logs = folder, [], []
         folder.mkdir(exist_ok=True)
 
-    def _popen(self, name: str, command: list[str], env: dict | None = None) -> subprocess.Popen:
+    def _popen(self, name: str, command: list[str], env: dict | None = None, cwd: Path | None = None
+               ) -> subprocess.Popen:
         log = (self.folder / f"{name}.log").open("ab")
         self.logs.append(log)
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=env,
+                                   cwd=cwd)
         self.processes.append(process)
         return process
 
@@ -262,11 +264,11 @@ class Cluster:
         return process, json.loads(scheduler_file.read_text(encoding="utf-8"))["address"]
 
     def worker(self, address: str, name: str, *, python: list[str] | None = None, env: dict | None = None,
-               nanny: bool = True) -> subprocess.Popen:
+               nanny: bool = True, cwd: Path | None = None) -> subprocess.Popen:
         """One worker process of 1 thread (under a nanny that restarts it, unless ``nanny`` is False)."""
         command = [*(python or [sys.executable]), "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
                    "--name", name, "--no-dashboard", "--local-directory", str(self.folder)]
-        return self._popen(f"worker-{name}", [*command, "--nanny" if nanny else "--no-nanny"], env)
+        return self._popen(f"worker-{name}", [*command, "--nanny" if nanny else "--no-nanny"], env, cwd)
 
     def close(self) -> None:
         for process in reversed(self.processes):
@@ -341,11 +343,13 @@ def test_a_worker_that_cannot_import_the_package_is_named_with_exit_2(tmp_path, 
     spec, out = _spec(tmp_path, SHORT, "short"), tmp_path / "out"
     _, address = cluster.scheduler(_free_port())
     cluster.worker(address, "good")
-    # a Python with dask but without pulley_verify: no site processing (so no editable install), and the
-    # environment's packages on its path as plain folders
+    # a Python with dask but without pulley_verify: no site processing (so no editable install), the environment's
+    # packages on its path as plain folders, started outside the checkout (`-m` puts the working directory first)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PYTHONPATH"] = sysconfig.get_paths()["purelib"]
-    cluster.worker(address, "broken", python=[sys.executable, "-S"], env=env, nanny=False)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    cluster.worker(address, "broken", python=[sys.executable, "-S"], env=env, nanny=False, cwd=elsewhere)
     workers = _workers(address, 2)
     (broken,) = [w for w, data in workers.items() if data["name"] == "broken"]
     result = subprocess.run([*CLI, "sweep", str(spec), "--out", str(out), "--scheduler", address, "--quiet"],
