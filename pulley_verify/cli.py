@@ -79,8 +79,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pulley_verify.bench import bench, format_table
     from pulley_verify.io import write_json
+    from pulley_verify.names import QP_BACKENDS
     from pulley_verify.params import load_params
-    from pulley_verify.scenario import QP_BACKENDS, load_scenario
+    from pulley_verify.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.N is not None and args.N < 2:

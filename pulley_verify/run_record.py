@@ -308,6 +308,10 @@ class Trajectory:
     fault_messages: tuple[str, ...] = ()
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray | None = None
+    #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from the
+    #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
+    preparation_time: np.ndarray | None = None
+    feedback_time: np.ndarray | None = None
 
     def save(self, path: str | Path) -> Path:
         """Write the arrays (and status, fault messages) to ``path`` as .npz, atomically."""

@@ -1,7 +1,12 @@
 """Gauss-Newton SQP on the multiple-shooting NLP: the real-time iteration (RTI) and a full SQP with line search.
 
-RTI (Diehl et al. 2002, the paper's Sec. 3.3): each MPC step embeds the measured state, linearizes all intervals at
-once, solves one QP and takes the full step, then shifts the iterate by one interval for the next step.
+RTI (Diehl et al. 2002, the paper's Sec. 3.3) in its two phases, as acados runs it:
+- *preparation* (`RtiSolver.prepare`, before the measurement): linearize all intervals at once at the shifted plan,
+  whose node 0 is the predicted state, and assemble the QP;
+- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP),
+  solve it, take the full step and return u_0; then shift the plan by one interval for the next preparation.
+`RtiSolver.step` is both phases at once. The closed loop (`pulley_verify.mpc.run_mpc`) calls ``feedback`` at each
+step and ``prepare`` for the next step right after it, so the latency from measurement to u_0 is the feedback phase.
 Full SQP ("without RTI"): the same QP iterated to convergence from the shifted iterate, globalized by a backtracking
 line search on the l1 merit function J + mu |gaps|_1.
 """
@@ -15,7 +20,9 @@ import numpy as np
 
 from pulley_verify import state as S
 from pulley_verify.errors import NumericalFault
-from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
+from pulley_verify.ocp.backends.base import QpResult, StageQp
+from pulley_verify.ocp.linearization import Linearization
+from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
@@ -28,7 +35,9 @@ class StepStats:
     linearize: float = 0.0
     assemble: float = 0.0
     qp: float = 0.0
-    total: float = 0.0
+    total: float = 0.0  #: the whole step: preparation + feedback
+    preparation: float = 0.0  #: the preparation phase (linearize and assemble), before the measurement
+    feedback: float = 0.0  #: the feedback phase: from the measurement to u_0
     qp_iterations: int = 0
     sqp_iterations: int = 0
     qp_status: str = ""
@@ -43,10 +52,35 @@ class Iterate:
 
     xs: np.ndarray  #: (N + 1, 20)
     us: np.ndarray  #: (N, 5)
-    y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    y: np.ndarray = field(default_factory=lambda: np.zeros((0, S.NX)))  #: (N, 20) multipliers of the shooting gaps
 
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
+
+
+#: s: a preparation serves the feedback at a time this close to its own
+PREPARED_TIME_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class RecordedQp:
+    """One QP as assembled in a closed loop, with the linearization point it came from (see `record_qps`)."""
+
+    lin: Linearization
+    xs: np.ndarray  #: (N + 1, 20)
+    us: np.ndarray  #: (N, 5)
+    data: StageQp  #: dx_0 = 0
+
+
+@dataclass
+class PreparedStep:
+    """What the preparation phase leaves for the feedback phase of the step at time ``t``."""
+
+    t: float  #: s
+    iterate: Iterate  #: the plan linearized (node 0 at the predicted state)
+    data: StageQp | None  #: the QP assembled at it, dx_0 = 0 (None when the preparation failed)
+    stats: StepStats  #: the preparation's timings
+    fault: str = ""  #: why the preparation failed (empty when it did not)
 
 
 class GaussNewtonSqp:
@@ -57,55 +91,75 @@ class GaussNewtonSqp:
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
         sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
-                                fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
-        self.iterate: Iterate | None = None  #: the shifted iterate the next step starts from
+        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
+                                backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
+                                max_iter=sv.qp_max_iter)
+        self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
         self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
-        self.last_qp_data = None  #: the QP of the last SQP iteration (its gradient prices the line search)
+        self.last_qp_data: StageQp | None = None  #: the last QP assembled
+        self.recorded: list[RecordedQp] | None = None  #: every QP assembled, once `record_qps` is called
+
+    def record_qps(self) -> list[RecordedQp]:
+        """From now on, keep every QP assembled (for tests and benchmarks that re-solve the QPs of a real loop)."""
+        self.recorded = []
+        return self.recorded
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
-                       np.zeros(self.qp.n_eq + self.qp.n_ineq))
+                       np.zeros((self.N, S.NX)))
 
-    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray, dict]:
+    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
+                                                                                     Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
+        data, ws, lin = self.linearize_and_assemble(it, ps, stats)
+        return self.solve_qp(data, stats), ws, lin
+
+    def linearize_and_assemble(self, it: Iterate, ps: np.ndarray,
+                               stats: StepStats) -> tuple[StageQp, np.ndarray, Linearization]:
+        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises NumericalFault if not finite."""
         t0 = time.perf_counter()
         ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
         t1 = time.perf_counter()
         stats.linearize += t1 - t0
-        bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
+        bad = lin.non_finite()
         if bad or not np.all(np.isfinite(ws)):
             raise NumericalFault(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
+        stats.assemble += time.perf_counter() - t1
+        self.last_qp_data = data
+        if self.recorded is not None:
+            self.recorded.append(RecordedQp(lin, it.xs.copy(), it.us.copy(), data))
+        return data, ws, lin
+
+    def solve_qp(self, data: StageQp, stats: StepStats) -> QpResult:
+        """Solve one assembled QP, counting its time, iterations and fallbacks into ``stats``."""
+        return self._counted(lambda: self.qp.solve(data), stats)
+
+    def solve_loaded_qp(self, x0: np.ndarray, stats: StepStats) -> QpResult:
+        """Solve the QP the preparation handed over, with dx_0 = ``x0``, counting it into ``stats``."""
+        return self._counted(lambda: self.qp.solve_loaded(x0), stats)
+
+    def _counted(self, solve, stats: StepStats) -> QpResult:
         t2 = time.perf_counter()
-        result = self.qp.solve(data)
-        t3 = time.perf_counter()
-        stats.assemble += t2 - t1
-        stats.qp += t3 - t2
+        result = solve()
+        stats.qp += time.perf_counter() - t2
         stats.qp_iterations += result.iterations
         stats.sqp_iterations += 1
         stats.qp_status = result.status
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
-        self.last_qp_data = data
-        return result, ws, lin
+        return result
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
-        dxs, dus = self.qp.split(result.dz)
-        new = Iterate(it.xs + alpha * dxs, it.us + alpha * dus, result.y.copy())
-        return new
+        return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy())
 
     def shift(self, it: Iterate) -> Iterate:
         """Shift the primal and dual iterate by one interval (the last node repeated)."""
         xs = np.vstack([it.xs[1:], it.xs[-1:]])
         us = np.vstack([it.us[1:], it.us[-1:]])
-        y = it.y
-        if y.size:
-            nx = S.NX
-            eq = y[:self.qp.n_eq].reshape(self.N, nx)
-            y = np.concatenate([np.vstack([eq[1:], eq[-1:]]).ravel(), y[self.qp.n_eq:]])
+        y = np.vstack([it.y[1:], it.y[-1:]]) if it.y.size else it.y
         return Iterate(xs, us, y)
 
     def embed(self, x_hat: np.ndarray) -> Iterate:
@@ -120,6 +174,16 @@ class GaussNewtonSqp:
             stats.fault = "measured state is not finite"
             return False
         return True
+
+    def prepare(self, t: float) -> None:
+        """The preparation phase of the step at time ``t`` (s), before its measurement; nothing to prepare here."""
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Input u_0 for the measured state ``x_hat`` at time ``t``: the whole step (this solver has one phase)."""
+        return self.step(x_hat, t)
+
+    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        raise NotImplementedError
 
     def fallback(self, stats: StepStats, reason: str) -> np.ndarray:
         """Keep flying on the shifted previous solution."""
@@ -136,31 +200,68 @@ class RtiSolver(GaussNewtonSqp):
 
     name = "rti"
 
-    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
-        """Input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's statistics."""
-        stats = StepStats()
+    def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
+        super().__init__(params, scenario, transcription)
+        self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+
+    def prepare(self, t: float) -> None:
+        """Preparation phase of the step at time ``t`` (s): linearize and assemble at the shifted plan (node 0 at the
+        predicted state), before the measurement. A failure is kept and reported by the feedback phase."""
         start = time.perf_counter()
-        if not self.check_measurement(x_hat, stats):
-            return self.fallback(stats, stats.fault), stats
-        it = self.embed(x_hat)
-        ps = self.ocp.node_parameters(t)
+        stats = StepStats()
+        if self.iterate is None:  # no plan yet: the first feedback prepares at its measurement
+            self.prepared = None
+            return
+        it = self.iterate
+        data, fault = None, ""
         try:
-            result, _, _ = self.sqp_iteration(it, ps, stats)
+            data, _, _ = self.linearize_and_assemble(it, self.ocp.node_parameters(t), stats)
+            loading = time.perf_counter()
+            self.qp.load(data)  # every number handed to the QP solver now: the feedback changes only dx_0
+            stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, f"linearization failed: {exc}"), stats
+            fault = f"linearization failed: {exc}"
+        stats.preparation = time.perf_counter() - start
+        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault)
+
+    def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Feedback phase: input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's
+        statistics (its preparation included). Without a preparation for ``t``, it first prepares at ``x_hat``."""
+        if self.prepared is None or abs(self.prepared.t - t) > PREPARED_TIME_TOLERANCE:
+            if self.iterate is None:
+                self.iterate = self.initial_iterate(x_hat)
+            self.prepare(t)
+        prepared, self.prepared = self.prepared, None
+        start = time.perf_counter()
+        stats = prepared.stats
+        u0 = self._feedback(prepared, x_hat, stats)
+        stats.feedback = time.perf_counter() - start
+        stats.total = stats.preparation + stats.feedback
+        return u0, stats
+
+    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats) -> np.ndarray:
+        if not self.check_measurement(x_hat, stats):
+            return self.fallback(stats, stats.fault)
+        if prepared.fault:
+            return self.fallback(stats, prepared.fault)
+        it = prepared.iterate
+        x0 = x_hat - it.xs[0]
+        result = self.solve_loaded_qp(x0, stats)
+        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
         if not result.solved:
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, f"QP {result.status}"), stats
+            return self.fallback(stats, f"QP {result.status}")
         new = self.apply(it, result)
+        new.xs[0] = x_hat  # the plan starts at the measurement (the QP holds dx_0 to its feasibility tolerance)
         if not (np.all(np.isfinite(new.xs)) and np.all(np.isfinite(new.us))):
-            stats.total = time.perf_counter() - start
-            return self.fallback(stats, "step is not finite"), stats
-        u0 = new.us[0].copy()
+            return self.fallback(stats, "step is not finite")
         self.solution = new
         self.iterate = self.shift(new)
-        stats.total = time.perf_counter() - start
-        return u0, stats
+        return new.us[0].copy()
+
+    def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
+        """Both phases at once: prepare at the predicted state, then embed ``x_hat`` and solve."""
+        self.prepare(t)
+        return self.feedback(x_hat, t)
 
     def converge(self, x_hat: np.ndarray, t: float, tol: float = 1e-10, max_iter: int = 200) -> Iterate:
         """RTI iterated to convergence at a fixed measured state (no shift): full steps until |dz| < tol."""
@@ -172,7 +273,7 @@ class RtiSolver(GaussNewtonSqp):
             if not result.solved:
                 raise NumericalFault(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
-            if np.max(np.abs(result.dz)) < tol:
+            if result.step_size < tol:
                 return it
         raise RuntimeError(f"RTI did not converge in {max_iter} iterations")
 
@@ -197,12 +298,12 @@ class FullSqpSolver(GaussNewtonSqp):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
                 raise NumericalFault(f"QP {result.status}")
-            step = float(np.max(np.abs(result.dz)))
+            step = result.step_size
             if step < self.tol:
                 return self.apply(it, result)
-            mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
-            gaps = np.sum(np.abs(lin["x_next"] - it.xs[1:]))
-            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
+            mu = max(mu, 1.1 * float(np.max(np.abs(result.solution.dynamics), initial=0.0)))
+            gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
+            slope = self.last_qp_data.linear_cost(result.solution, self.qp.soft) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0
             while alpha > 1e-6:
@@ -224,14 +325,14 @@ class FullSqpSolver(GaussNewtonSqp):
         try:
             solution = self.solve_nlp(x_hat, t, stats)
         except NumericalFault as exc:
-            stats.total = time.perf_counter() - start
+            stats.total = stats.feedback = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
         if not (np.all(np.isfinite(solution.xs)) and np.all(np.isfinite(solution.us))):
-            stats.total = time.perf_counter() - start
+            stats.total = stats.feedback = time.perf_counter() - start
             return self.fallback(stats, "step is not finite"), stats
         self.solution = solution
         self.iterate = self.shift(solution)
-        stats.total = time.perf_counter() - start
+        stats.total = stats.feedback = time.perf_counter() - start  # one phase: all of it is latency
         return solution.us[0].copy(), stats
 
 
