@@ -7,13 +7,14 @@ import csv
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pulley_verify.cli import main
 from pulley_verify.errors import ConfigError
-from pulley_verify.sweep.evaluate import outcome_of, through_tunnels
+from pulley_verify.sweep.outcomes import OUTCOMES, outcome_of, plant_is_model
 from pulley_verify.sweep.spec import load_sweep, packaged_sweeps, parse_key, resolve_spec_path
-from pulley_verify.sweep.summary import feasibility, levels
+from pulley_verify.sweep.summary import current_rows, feasibility, levels
 from pulley_verify.sweep.table import ResultsTable, read_rows, table_columns
 
 GOOD = """
@@ -82,11 +83,32 @@ BAD_SPECS = [
     ("seeds and measurement.seed", 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"measurement.seed" = [1, 2]\n',
      "conflicts with grid.measurement.seed"),
     ("params as a table", 'base = "fig4a.toml"\n[params]\npulley = 1\n', "expected a parameter file name"),
+    ("bad direction", 'base = "fig4a.toml"\n[grid]\n"course.direction" = ["+x", "+z"]\n',
+     "grid.course.direction = '+z': expected one of '+x', '+y', '-x', '-y'"),
+    ("unknown course key", 'base = "fig4a.toml"\n[grid]\n"course.speed" = [1.0]\n', "not a course key"),
+    ("negative run-out", 'base = "fig4a.toml"\n[overrides]\n"course.run_out" = -1.0\n',
+     "overrides.course.run_out = -1.0: expected a number > 0 (m)"),
+    ("tunnel count beyond the base", 'base = "fig4a.toml"\n[random]\ndraws = 2\n"tunnels.count" = '
+     '{ integers = [1, 2] }\n', "random.tunnels.count = 2: expected an integer from 0 to 1"),
+    ("spacing of the first tunnel", 'base = "fig4a.toml"\n[grid]\n"tunnels[0].spacing" = [2.0]\n',
+     "tunnels[0] has none"),
+    ("spacing and entrance of one tunnel", 'base = "two.toml"\n[grid]\n"tunnels[1].entrance" = [5.0]\n'
+     '"tunnels[1].spacing" = [1.0]\n', "grid.tunnels[1].spacing: conflicts with grid.tunnels[1].entrance"),
+    ("run-out and the goal", 'base = "fig4a.toml"\n[overrides]\n"course.run_out" = 2.0\n[grid]\n'
+     '"goal.load_position[0]" = [5.0]\n', "grid.goal.load_position[0]: conflicts with overrides.course.run_out"),
+    ("time per metre and duration", 'base = "fig4a.toml"\n[overrides]\nduration = 5.0\n[grid]\n'
+     '"course.time_per_metre" = [1.5]\n', "grid.course.time_per_metre: conflicts with overrides.duration"),
+    ("an overridden tunnel's key beyond the list", 'base = "fig4a.toml"\n[overrides]\n'
+     'tunnels = [{ x = [2.0, 3.0], y = [-0.5, 0.5], z = [1.2, 1.8] }]\n[grid]\n"tunnels[1].gap" = [0.4]\n',
+     "index 1 out of range: the base has 1 tunnels"),
 ]
+#: A base of two tunnels, copied beside the sweep files of the tests that name it.
+TWO_TUNNELS = Path(__file__).resolve().parent / "scenarios" / "two_tunnels.toml"
 
 
 @pytest.mark.parametrize(("name", "text", "fragment"), BAD_SPECS, ids=[c[0] for c in BAD_SPECS])
 def test_bad_sweep_is_exit_2_one_line_nothing_written(capsys, tmp_path, name, text, fragment):
+    (tmp_path / "two.toml").write_bytes(TWO_TUNNELS.read_bytes())
     spec = _write(tmp_path, text)
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--quiet"]) == 2
@@ -116,7 +138,7 @@ def test_bad_command_line_options_are_exit_2_nothing_written(capsys, tmp_path, m
 
 def test_the_packaged_sweeps_load_and_are_found_by_name():
     names = {p.stem for p in packaged_sweeps()}
-    assert {"smoke", "feasibility", "robustness"} <= names
+    assert {"smoke", "feasibility", "robustness", "campaign"} <= names
     assert resolve_spec_path("smoke") == resolve_spec_path("smoke.toml")
     smoke = load_sweep(resolve_spec_path("smoke"))
     assert len(smoke.cases()) >= 8
@@ -181,6 +203,92 @@ def test_cases_cross_grid_draws_and_seeds_with_stable_ids(tmp_path):
     assert same.cases()[0].case_id == plain.cases()[0].case_id
 
 
+def test_course_keys_count_place_time_and_turn_the_course(tmp_path):
+    """Two tunnels added by an override, the second placed by its spacing, the goal beyond the last kept one, the
+    duration from the distance, and the whole course turned to each direction about the start."""
+    spec = load_sweep(_write(tmp_path, """
+        base = "fig4a.toml"
+        [overrides]
+        tunnels = [{ x = [2.0, 4.0], y = [-0.5, 0.5], z = [1.2, 1.8] },
+                   { x = [6.0, 8.0], y = [-0.5, 0.5], z = [1.2, 1.8], velocity = [0.1, 0.2, 0.0] }]
+        "course.run_out" = 2.0
+        "course.time_per_metre" = 1.5
+        "start.load_position" = [1.0, 1.0, 1.2]
+        [grid]
+        "tunnels.count" = [1, 2]
+        "course.direction" = ["+x", "+y", "-x", "-y"]
+        "tunnels[0].entrance" = [2.5]
+        "tunnels[0].lateral_offset" = [1.3]
+        "tunnels[1].spacing" = [1.5]
+        "tunnels[1].length" = [0.5]
+    """))
+    cases = spec.cases()
+    assert len(cases) == 8
+    by = {(len(c.scenario.tunnels), c.values["course.direction"]): c.scenario for c in cases}
+    one, two = by[(1, "+x")], by[(2, "+x")]
+    assert one.tunnels[0].x == (2.5, 4.5) and one.tunnels[0].y == (0.8, 1.8)
+    assert one.goal_load_position.tolist() == [6.5, 0.0, 1.0] and one.duration == pytest.approx(1.5 * np.hypot(5.5, 1))
+    assert two.tunnels[1].x == (6.0, 6.5) and two.tunnels[1].velocity == (0.1, 0.2, 0.0)
+    assert two.goal_load_position.tolist() == [8.5, 0.0, 1.0]
+    # turned about the vertical through the start (1, 1): +y maps (x, y) -> (1 - (y - 1), 1 + (x - 1))
+    up = by[(2, "+y")]
+    assert up.start_load_position.tolist() == [1.0, 1.0, 1.2]
+    assert up.goal_load_position.tolist() == pytest.approx([2.0, 8.5, 1.0])
+    assert up.tunnels[0].x == pytest.approx((0.2, 1.2)) and up.tunnels[0].y == pytest.approx((2.5, 4.5))
+    assert up.tunnels[1].velocity == pytest.approx((-0.2, 0.1, 0.0))
+    back = by[(2, "-x")]
+    assert back.goal_load_position.tolist() == pytest.approx([-6.5, 2.0, 1.0])
+    assert back.tunnels[1].x == pytest.approx((-4.5, -4.0))
+    assert back.tunnels[1].velocity == pytest.approx((-0.1, -0.2, 0.0))
+    down = by[(1, "-y")]
+    assert down.goal_load_position.tolist() == pytest.approx([0.0, -4.5, 1.0])
+    for scenario in by.values():  # the distance and so the duration do not depend on the direction
+        same = by[(len(scenario.tunnels), "+x")]
+        assert scenario.duration == pytest.approx(same.duration) and scenario.tunnels[0].z == same.tunnels[0].z
+
+
+def test_the_campaign_expands_to_200_valid_seeded_cases(tmp_path):
+    from pulley_verify.sweep.plots import write_report
+    from pulley_verify.sweep.summary import FEASIBLE_MARGIN, gap_margin
+
+    spec = load_sweep(resolve_spec_path("campaign"))
+    cases = spec.cases()
+    assert len(cases) == 200 == len({c.case_id for c in cases}) and spec.check == "verify"
+    assert {len(c.scenario.tunnels) for c in cases} == {1, 2}
+    assert {c.values["course.direction"] for c in cases} == {"+x", "-x", "+y", "-y"}
+    for case in cases:
+        scenario, values = case.scenario, case.values
+        start, goal = scenario.start_load_position, scenario.goal_load_position
+        assert 0.8 <= start[2] <= 1.6 and 0.8 <= goal[2] <= 1.6 and 0.6 <= scenario.goal_cable_length <= 1.2
+        axis = {"x": 0, "y": 1}[values["course.direction"][1]]
+        sign = 1.0 if values["course.direction"][0] == "+" else -1.0
+        for i, tunnel in enumerate(scenario.tunnels):
+            along = tunnel.x if axis == 0 else tunnel.y
+            across = tunnel.y if axis == 0 else tunnel.x
+            assert 0.25 <= tunnel.gap <= 1.0 and 1.2 <= sum(tunnel.z) / 2 <= 1.8
+            assert 0.5 <= along[1] - along[0] <= 5.0 and 0.6 <= across[1] - across[0] <= 2.0
+            assert abs(sum(across) / 2 - start[1 - axis]) <= 0.5 + 1e-9
+            near = min(sign * (along[0] - start[axis]), sign * (along[1] - start[axis]))
+            assert 1.5 - 1e-9 <= near <= (3.0 if i == 0 else 3.0 + 5.0 + 3.0) + 1e-9
+        # the goal on the far side of every tunnel along the direction
+        far = max(sign * (v - start[axis]) for t in scenario.tunnels for v in (t.x if axis == 0 else t.y))
+        assert sign * (goal[axis] - start[axis]) == pytest.approx(far + 2.0)
+    # seeded: the same file gives the same cases
+    assert [c.case_id for c in load_sweep(resolve_spec_path("campaign")).cases()] == [c.case_id for c in cases]
+    # its report, from constructed rows: the two classes, their figure, no feasibility map of 200 x 200 draws
+    feasible = {c.case_id for c in cases if gap_margin(c) >= FEASIBLE_MARGIN}
+    with ResultsTable(tmp_path, table_columns(spec.axes)) as table:
+        for c in cases:
+            table.append({"case_id": c.case_id, "case": c.index, **c.values, "through_tunnels": True,
+                          "outcome": "passed" if c.case_id in feasible else "blocked"})
+    summary = write_report(tmp_path, spec, cases)
+    classes = summary["geometric_classes"]
+    assert classes["feasible"]["cases"] == len(feasible) > 150 and classes["infeasible"]["cases"] == 200 - len(feasible)
+    assert classes["feasible"]["pass_through_rate"] == 1.0 and classes["infeasible"]["outcomes"]["blocked"] > 0
+    assert summary["feasibility"] is None and {"feasible_classes.png", "success_vs_other.png"} <= set(
+        summary["figures"])
+
+
 def test_key_syntax():
     assert parse_key("tunnels[0].z[1]") == ["tunnels", 0, "z", 1]
     assert parse_key("measurement.position_noise") == ["measurement", "position_noise"]
@@ -221,40 +329,73 @@ def test_table_appends_one_line_per_row_and_repairs_what_a_kill_leaves(tmp_path)
     header = next(csv.reader([path.read_text(encoding="utf-8").splitlines()[0]]))
     assert header[:4] == ["case_id", "case", "tunnels[0].gap", "plant.load_mass_factor"]
     assert [r["case_id"] for r in read_rows(path)] == ["a", "c"]
+    # a case id of hex digits that reads as a number stays the text it is
+    with ResultsTable(tmp_path, columns) as table:
+        table.append(_row("1859189078220765", reason="1.5"))
+        table.append(_row("12e4567890abcdef"[:4] + "567890123456"))
+    ids = [r["case_id"] for r in read_rows(path)]
+    assert ids[2:] == ["1859189078220765", "12e4567890123456"] and read_rows(path)[2]["reason"] == "1.5"
 
 
-def test_outcomes_and_the_tunnel_pass_test(tmp_path):
-    base = {"collision_free": True, "status": "completed", "reached": True, "final_error_m": 0.01,
-            "min_clearance_m": 0.02}
-    assert outcome_of(base) == ("passed", "")
-    assert outcome_of({**base, "reached": False, "final_error_m": 0.3})[0] == "not_reached"
-    assert outcome_of({**base, "status": "stopped: 10 consecutive solver faults"}) == (
-        "failed", "stopped: 10 consecutive solver faults")
-    collided = outcome_of({**base, "collision_free": False, "min_clearance_m": -0.004, "reached": False},
-                          "load / tunnel 0 lower plate at t = 1.20 s")
-    assert collided == ("collided", "load / tunnel 0 lower plate at t = 1.20 s (min clearance -0.40 cm)")
-    import numpy as np
+# A verified run with nothing wrong; each constructed row below changes one thing.
+CLEAN = {"collision_free": True, "status": "completed", "reached": True, "final_error_m": 0.01,
+         "min_clearance_m": 0.02, "taut": True, "min_tension_N": 2.1, "step_consistent": True,
+         "max_step_defect": 1e-12, "verify_passed": True, "verify_failures": ""}
 
-    from pulley_verify import state as S
-    from pulley_verify.resources import data_dir
-    from pulley_verify.scenario import load_scenario
 
-    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")  # x in [2, 4], y in [-0.5, 0.5], z in [1.2, 1.8]
-    t = np.linspace(0.0, 6.0, 61)
-    x = np.zeros((61, S.NX))
-    x[:, 0] = t
-    for height, through in ((1.5, True), (1.9, False)):  # between the plates, or over the upper one
-        x[:, 2] = height
-        assert through_tunnels(t, x, scenario) is through
-    x[:, 2], x[:, 1] = 1.5, 0.7  # beside the tunnel
-    assert through_tunnels(t, x, scenario) is False
+@pytest.mark.parametrize(("change", "expected"), [
+    ({}, ("passed", "")),
+    ({"reached": False, "final_error_m": 0.3}, ("stalled", "final error 0.300 m")),
+    # the three feasibility-map rows that were "passed" with a slack cable
+    ({"taut": False, "min_tension_N": -1.13, "verify_passed": False, "verify_failures": "slack cable"},
+     ("slack", "slack cable (min tension -1.13 N)")),
+    ({"step_consistent": False, "max_step_defect": 3e-4, "verify_passed": False,
+      "verify_failures": "step defect over tolerance"}, ("step_defect", "step defect over tolerance (max 3.00e-04)")),
+    ({"status": "blocked: tunnel 0 gap 0.25 m below the system's 0.26 m extent", "reached": False},
+     ("blocked", "blocked: tunnel 0 gap 0.25 m below the system's 0.26 m extent")),
+    ({"status": "stopped: 10 consecutive solver faults", "reached": False},
+     ("failed", "stopped: 10 consecutive solver faults")),
+    ({"verify_error": "trajectory.npz: x: contains non-finite values"},
+     ("failed", "not verified: trajectory.npz: x: contains non-finite values")),
+    # on a plant that is not the model the step defect is the mismatch measured, not a defect of the run
+    ({"step_consistent": False, "max_step_defect": 0.02, "verify_passed": False, "plant_is_model": False},
+     ("passed", "")),
+    # the analytic check has no replay: a missing step verdict is not a failure
+    ({"step_consistent": None, "max_step_defect": None, "verify_passed": None, "verify_failures": None},
+     ("passed", "")),
+])
+def test_a_case_outcome_is_the_full_verdict(change, expected):
+    assert outcome_of({**CLEAN, **change}) == expected
+
+
+def test_the_worst_finding_decides_the_outcome():
+    slack = {"taut": False, "min_tension_N": -0.5, "verify_passed": False}
+    collided = {"collision_free": False, "min_clearance_m": -0.004, "verify_passed": False}
+    # a collision hides everything; a slack cable hides a reached goal, a block, a stall and a step defect
+    assert outcome_of({**CLEAN, **collided, **slack}, "load / tunnel 0 lower plate at t = 1.20 s") == (
+        "collided", "load / tunnel 0 lower plate at t = 1.20 s (min clearance -0.40 cm)")
+    assert outcome_of({**CLEAN, **collided, "status": "diverged: the plant state is not finite"})[0] == "collided"
+    for other in ({"status": "blocked: tunnel 0", "reached": False}, {"reached": False},
+                  {"step_consistent": False}):
+        assert outcome_of({**CLEAN, **slack, **other})[0] == "slack"
+    # a blocked run that verify fails is not blocked
+    assert outcome_of({**CLEAN, "status": "blocked: tunnel 0", "reached": False, "step_consistent": False,
+                       "verify_passed": False})[0] == "step_defect"
+    assert set(OUTCOMES) == {"passed", "blocked", "stalled", "step_defect", "slack", "collided", "failed"}
+    from pulley_verify.scenario import PlantSettings
+
+    assert plant_is_model(PlantSettings("closed_form", 0.001, False))
+    assert plant_is_model(PlantSettings("drake", 0.001, False))
+    assert not plant_is_model(PlantSettings("drake-hifi", 0.001, False))
+    assert not plant_is_model(PlantSettings("closed_form", 0.001, False, load_mass_factor=1.2))
+    assert not plant_is_model(PlantSettings("closed_form", 0.001, False, pulley_inertia_factor=0.5))
 
 
 def test_feasibility_cells_and_levels(tmp_path):
     spec = load_sweep(_write(tmp_path, 'base = "fig4a.toml"\nseeds = 2\n[grid]\n"tunnels[0].gap" = [0.4, 0.6]\n'
                                        '"tunnels[0].length" = [1.0, 2.0]\n"measurement.position_noise" = [0.001]\n'))
     cases = spec.cases()
-    outcomes = ["passed", "collided", "passed", "passed", "not_reached", "not_reached", "passed", "failed"]
+    outcomes = ["passed", "collided", "passed", "passed", "stalled", "stalled", "passed", "failed"]
     rows = [{"case_id": c.case_id, "outcome": o, "min_clearance_m": 0.01 * (i - 1), "through_tunnels": i != 2,
              **c.values} for i, (c, o) in enumerate(zip(cases, outcomes, strict=True))]
     fmap = feasibility(cases, rows[:-1])
@@ -268,3 +409,42 @@ def test_feasibility_cells_and_levels(tmp_path):
     many = [{"outcome": "passed" if i % 3 else "failed", "k": i / 10} for i in range(40)]
     binned = levels(many, "k")
     assert len(binned) == 8 and sum(lv["n"] for lv in binned) == 40 and "low" in binned[0]
+    # a table written before the rename of not_reached reads as stalled
+    old = current_rows(cases[:1], [{**rows[0], "outcome": "not_reached"}])
+    assert old[0]["outcome"] == "stalled"
+
+
+def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_path):
+    from pulley_verify.geometry import smallest_vertical_extent
+    from pulley_verify.sweep.plots import write_report
+    from pulley_verify.sweep.summary import FEASIBLE_MARGIN, gap_margin
+
+    spec = load_sweep(_write(tmp_path, """
+        base = "fig4a.toml"
+        [grid]
+        "tunnels[0].gap" = [0.25, 0.279, 0.281, 0.4, 0.6]
+        "course.direction" = ["+x", "-y"]
+    """))
+    cases = spec.cases()
+    extent = smallest_vertical_extent(cases[0].params, cases[0].scenario.bounds)
+    assert extent == pytest.approx(0.26) and FEASIBLE_MARGIN == 0.02
+    assert [round(gap_margin(c), 3) for c in cases[::2]] == [-0.01, 0.019, 0.021, 0.14, 0.34]
+    outcomes = {0.25: "blocked", 0.279: "collided", 0.281: "passed", 0.4: "passed", 0.6: "slack"}
+    columns = table_columns(spec.axes)
+    with ResultsTable(tmp_path / "out", columns) as table:
+        for case in cases:
+            gap = case.values["tunnels[0].gap"]
+            detour = gap == 0.4 and case.values["course.direction"] == "-y"
+            table.append({"case_id": case.case_id, "case": case.index, **case.values, "outcome": outcomes[gap],
+                          "through_tunnels": not detour, "min_clearance_m": 0.01})
+    summary = write_report(tmp_path / "out", spec, cases)
+    classes = summary["geometric_classes"]
+    feasible, infeasible = classes["feasible"], classes["infeasible"]
+    assert (feasible["cases"], feasible["rows"], infeasible["cases"]) == (6, 6, 4)
+    assert feasible["outcomes"]["passed"] == 4 and feasible["outcomes"]["slack"] == 2
+    assert infeasible["outcomes"]["blocked"] == 2 and infeasible["outcomes"]["collided"] == 2
+    assert feasible["passed_through"] == 3 and feasible["pass_through_rate"] == pytest.approx(0.5)
+    assert (tmp_path / "out" / "feasible_classes.png").read_bytes().startswith(b"\x89PNG")
+    assert "feasible_classes.png" in summary["figures"]
+    text = (tmp_path / "out" / "summary.md").read_text(encoding="utf-8")
+    assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% |" in text
