@@ -64,6 +64,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           f"(final error {summary['final_error_m']:.3f} m); "
           + ("no obstacle" if clearance is None else
              f"min clearance {clearance * 100:.1f} cm ({'collision-free' if clearance > 0 else 'COLLISION'})")
+          + ("" if summary["min_tension_N"] is None else
+             f"; min tension {summary['min_tension_N']:.2f} N ({'taut' if summary['taut'] else 'SLACK CABLE'})")
           + f"; L in [{summary['cable_length_range_m'][0]:.2f}, {summary['cable_length_range_m'][1]:.2f}] m; "
           f"solve time mean {summary['solve_time_ms']['mean']:.1f} ms, max {summary['solve_time_ms']['max']:.1f} ms; "
           f"wrote {args.out}")
@@ -74,8 +76,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
               f"max |L difference| {d['max_cable_length_m']:.3g} m")
     if summary["status"] == "interrupted":
         return 130
-    ok = summary["reached"] and summary["collision_free"] and summary["status"] == "completed"
-    return 0 if ok else 1
+    ok = (summary["reached"] and summary["collision_free"] and summary["taut"]
+          and summary["status"] == "completed")
+    return 0 if ok else 1  # a blocked run (status "blocked: ...") did not reach its goal: 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.scenario import Scenario
 from pulley_verify.sensor import Sensor
+from pulley_verify.verify.tension import tension_along
 
 
 @dataclass
@@ -43,6 +44,13 @@ class Trajectory:
     fault_messages: list[str] = field(default_factory=list)
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    #: (T - 1,) largest slack of the soft rows per step (m for geometry rows, N for tension rows; 0: all met)
+    max_slack: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    max_geometry_slack: np.ndarray = field(default_factory=lambda: np.zeros(0))  #: (T - 1,) m
+    #: (T - 1,) full SQP: KKT residual at the step's returned iterate (NaN for RTI), converged, failed line search
+    kkt_residual: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    converged: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    line_search_failed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
     def save(self, path: str | Path) -> Path:
         arrays = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
@@ -88,11 +96,12 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     mpc = solver_object or SOLVERS[solver](params, scenario)
     steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    sensor = Sensor(scenario.measurement)
+    mpc.prepare(x)  # the first OCP solved to convergence at the (known) start state before the clock starts
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
     consecutive, status, messages = 0, "completed", []
-    sensor = Sensor(scenario.measurement)
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
     with DeferredInterrupt() as interrupt:
         for k in range(steps):
@@ -125,6 +134,9 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
                 break
     bar.close()
     n = len(us)
+    blocked = getattr(mpc.ocp, "blocked", ())
+    if blocked and status == "completed":
+        status = "blocked: " + "; ".join(p.reason for p in blocked)
 
     def col(name):
         return np.array([getattr(s, name) for s in stats_list[:n]], dtype=float)
@@ -134,7 +146,9 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
-        qp_fallbacks=col("qp_fallbacks").astype(int),
+        qp_fallbacks=col("qp_fallbacks").astype(int), max_slack=col("max_slack"),
+        max_geometry_slack=col("max_geometry_slack"), kkt_residual=col("kkt_residual"),
+        converged=col("converged").astype(bool), line_search_failed=col("line_search_failed").astype(bool),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=messages)
@@ -168,12 +182,35 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> d
         "solve_time_ms": {"mean": float(solve_ms.mean()) if len(solve_ms) else None,
                           "median": float(np.median(solve_ms)) if len(solve_ms) else None,
                           "max": float(solve_ms.max()) if len(solve_ms) else None},
+        **_tension_summary(traj, params, scenario),
+        "max_slack": float(traj.max_slack.max()) if traj.max_slack.size else 0.0,
+        "max_geometry_slack_m": float(traj.max_geometry_slack.max()) if traj.max_geometry_slack.size else 0.0,
+        **_convergence_summary(traj),
         "faults": int(traj.fault.sum()),
         "qp_fallbacks": int(traj.qp_fallbacks.sum()),
         "fault_messages": traj.fault_messages[:20],
         "steps": len(u),
         "horizon": {"N": scenario.horizon.N, "dt": scenario.horizon.dt},
     }
+
+
+def _tension_summary(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
+    """``min_tension_N`` at every fine (1 ms) sample and ``taut``: the same function and criterion as `verify`."""
+    if not len(traj.u):
+        return {"min_tension_N": None, "taut": True}
+    substeps = (len(traj.t_fine) - 1) // len(traj.u)
+    report = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, substeps, params,
+                           locked_pulley=scenario.plant.lock_pulley)
+    return {"min_tension_N": report.min_tension, "taut": report.taut}
+
+
+def _convergence_summary(traj: Trajectory) -> dict:
+    """Full SQP: steps that did not converge (KKT residual over tolerance) or whose line search failed."""
+    if not np.any(np.isfinite(traj.kkt_residual)):
+        return {}
+    return {"sqp_unconverged_steps": int(np.sum(~traj.converged)),
+            "sqp_line_search_failures": int(np.sum(traj.line_search_failed)),
+            "max_kkt_residual": float(np.nanmax(traj.kkt_residual))}
 
 
 def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) -> bool:

@@ -1,29 +1,51 @@
-"""Tunnel obstacles: the paper's plate potential (13)-(15) and the cost extensions that use tunnel geometry.
+"""Tunnel obstacles: the paper's plate potential (13)-(15) ("strict" mode) and the constraint rows of the
+"extended" mode, plus the geometric decision whether a tunnel can be passed at all.
 
 A tunnel is two horizontal plates (paper Fig. 2). Its geometry enters the CasADi functions as a *parameter*
-vector of `TUNNEL_PARAMS` numbers per tunnel and shooting node, so a moved, appearing or changed tunnel needs no
-rebuild: ``[x1, x2, y1, y2, z1, z2, active, L_short, lead, gamma]``.
+vector of `TUNNEL_PARAMS` numbers per tunnel and shooting node, so a moved tunnel needs no rebuild:
+``[x1, x2, y1, y2, z1, z2, active, gamma, blocked, n_x, n_y]`` (gamma: of (13), "strict"; blocked, n: a tunnel
+that cannot be passed and the outward normal of its footprint face on the vehicle's side).
+
+Constraint rows (docs/obstacles.md). The free space between a tunnel's plates is a convex slab; if the load and the
+quadrotor both lie in it, so does the cable between them. So four rows per tunnel at a state keep the system in the
+slab: the load sphere's bottom above the lower plate and its top below the upper, the tilted rotor disc's top below
+the upper plate and its bottom above the lower (each with a margin). They are weighted by a smooth "load, cable
+midpoint or quadrotor inside the widened footprint" factor, frozen at the linearization point: no travel direction,
+any number of tunnels, approach from any side. A blocked tunnel's rows are instead a keep-out half-space on the
+vehicle's side (`decide_passages`).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.dynamics import rotation_zyx_sym
+from pulley_verify.geometry import smallest_vertical_extent
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario, Tunnel
 
-TUNNEL_PARAMS = 10
-X1, X2, Y1, Y2, Z1, Z2, ACTIVE, L_SHORT, LEAD, GAMMA = range(TUNNEL_PARAMS)
+TUNNEL_PARAMS = 11
+X1, X2, Y1, Y2, Z1, Z2, ACTIVE, GAMMA, BLOCKED, NORMAL_X, NORMAL_Y = range(TUNNEL_PARAMS)
 #: Number of points along the cable where the potential is evaluated: x_sys^i = x_L - (i/10) L p, i = 0..10.
 CABLE_POINTS = 11
+#: Rows per tunnel at one state: load bottom, load top, disc top, disc bottom (or four keep-out rows if blocked).
+ROWS_PER_TUNNEL = 4
 #: The argument of the exponent in (13) is capped here: exp(-50) is 2e-22, and a diverged iterate cannot overflow.
 _EXPONENT_CAP = 50.0
+#: m: smoothing of the tilted disc's vertical half-extent sqrt(R31^2 + R32^2 + eps^2) (level: +R eps, conservative)
+_DISC_SMOOTHING = 1e-3
+#: Edge widths of the footprint weight inside the widening: the weight is >= 0.98 per edge at the plates' edge.
+_EDGE_WIDTHS = 4.0
 
+
+# --- the paper's potential (13)-(15), "strict" mode -------------------------------------------------------------
 
 def cable_points_sym(x):
-    """The 11 points x_sys^i = x_L - (i/10) L p (3 x 11, CasADi)."""
+    """The 11 points x_sys^i = x_L - (i/10) L p of (15) (3 x 11, CasADi)."""
     x_l, p, length = x[S.X_L], x[S.P], x[S.L]
     return ca.horzcat(*[x_l - (i / (CABLE_POINTS - 1)) * length * p for i in range(CABLE_POINTS)])
 
@@ -47,99 +69,172 @@ def tunnel_field_sym(point, tunnel, alpha: int, beta: float):
                              + plate_potential_sym(point, tunnel, tunnel[Z2], alpha, beta))
 
 
-#: Points on the quadrotor's rotor-disc rim (body +-x, +-y at the disc radius) added to Lambda in "extended" mode.
-RIM_POINTS = 4
-
-
-def rim_points_sym(x, radius: float):
-    """The quadrotor's rim points x_Q +- radius R e_1, x_Q +- radius R e_2 (3 x 4, CasADi)."""
-    from pulley_verify.dynamics import rotation_zyx_sym
-
-    rotation = rotation_zyx_sym(x[S.PHI])
-    centre = x[S.X_L] - x[S.L] * x[S.P]
-    return ca.horzcat(*[centre + sign * radius * rotation[:, axis] for axis in (0, 1) for sign in (1.0, -1.0)])
-
-
-def potential_vector_sym(x, tunnels: list, alpha: int, beta: float, rim_radius: float | None = None):
-    """Lambda(x) of (15): the field of all tunnels at the 11 cable points, then (with ``rim_radius``) at the 4 rim
-    points of the quadrotor, whose tilted rotor disc the cable points do not see."""
+def potential_vector_sym(x, tunnels: list, alpha: int, beta: float):
+    """Lambda(x) of (15): the field of all tunnels at the 11 cable points (11,)."""
     points = cable_points_sym(x)
-    if rim_radius is not None:
-        points = ca.horzcat(points, rim_points_sym(x, rim_radius))
-    values = []
-    for i in range(points.shape[1]):
-        values.append(sum((tunnel_field_sym(points[:, i], t, alpha, beta) for t in tunnels), ca.SX(0)))
-    return ca.vertcat(*values)
+    return ca.vertcat(*[sum((tunnel_field_sym(points[:, i], t, alpha, beta) for t in tunnels), ca.SX(0))
+                        for i in range(CABLE_POINTS)])
 
+
+# --- constraint rows, "extended" mode ---------------------------------------------------------------------------
 
 def _logistic(z):
     return 0.5 * (1.0 + ca.tanh(0.5 * z))
 
 
-def window_sym(load_position, tunnel, softness: float, lateral_margin: float, lag: float):
-    """Smooth window (0..1) around a tunnel: 1 from `lead` before its entrance to `lag` after its exit, within its y
-    extent widened by ``lateral_margin``; logistic edges of width ``softness`` (m)."""
-    x, y = load_position[0], load_position[1]
-    return tunnel[ACTIVE] * (_logistic((x - (tunnel[X1] - tunnel[LEAD])) / softness)
-                             * _logistic(((tunnel[X2] + lag) - x) / softness)
-                             * _logistic((y - (tunnel[Y1] - lateral_margin)) / softness)
-                             * _logistic(((tunnel[Y2] + lateral_margin) - y) / softness))
+def quadrotor_position_sym(x):
+    """x_Q = x_L - L p (3,)."""
+    return x[S.X_L] - x[S.L] * x[S.P]
 
 
-def tunnel_parameters(scenario: Scenario, params: PhysicalParams, t: float, tunnels=None) -> np.ndarray:
+def quadrotor_velocity_sym(x):
+    """v_Q = v_L - L' p - L (omega x p) (3,), the derivative of x_Q."""
+    return x[S.V_L] - x[S.LDOT] * x[S.P] - x[S.L] * ca.cross(x[S.OMEGA], x[S.P])
+
+
+def footprint_widening_sym(x, quadrotor_radius: float, edge: float, half_interval: float):
+    """W (m): how far a tunnel's footprint is widened at state ``x``: the rotor disc's radius (the quadrotor's centre
+    that far from the footprint can already be over a plate), `_EDGE_WIDTHS` logistic edges, and the horizontal
+    distance the faster of load and quadrotor covers in ``half_interval`` (s) at its current speed (a body between
+    two row samples is within that of one of them)."""
+    v_l, v_q = x[S.V_L], quadrotor_velocity_sym(x)
+    speed_sq = ca.fmax(v_l[0] ** 2 + v_l[1] ** 2, v_q[0] ** 2 + v_q[1] ** 2)
+    return quadrotor_radius + _EDGE_WIDTHS * edge + half_interval * ca.sqrt(speed_sq + 1e-12)
+
+
+def footprint_factor_sym(point, tunnel, widening, edge: float):
+    """Smooth indicator (0..1) that a point's (x, y) lies in the tunnel's footprint widened by ``widening`` (m)."""
+    return (_logistic((point[0] - (tunnel[X1] - widening)) / edge)
+            * _logistic(((tunnel[X2] + widening) - point[0]) / edge)
+            * _logistic((point[1] - (tunnel[Y1] - widening)) / edge)
+            * _logistic(((tunnel[Y2] + widening) - point[1]) / edge))
+
+
+def footprint_weight_sym(x, tunnel, widening, edge: float):
+    """w = 1 - (1 - f_L)(1 - f_C)(1 - f_Q): load, cable midpoint or quadrotor inside the widened footprint."""
+    quad = quadrotor_position_sym(x)
+    points = (x[S.X_L], 0.5 * (x[S.X_L] + quad), quad)
+    outside = ca.SX(1)
+    for point in points:
+        outside = outside * (1.0 - footprint_factor_sym(point, tunnel, widening, edge))
+    return tunnel[ACTIVE] * (1.0 - outside)
+
+
+def disc_vertical_half_extent_sym(phi_theta_psi, radius: float, height: float):
+    """Half the vertical extent (m) of the rotor disc (a cylinder of ``radius`` and ``height``) tilted by R:
+    R sqrt(R31^2 + R32^2) + (h/2) R33, the rim's highest point plus the half height along the body axis."""
+    row = rotation_zyx_sym(phi_theta_psi)[2, :]
+    return radius * ca.sqrt(row[0] ** 2 + row[1] ** 2 + _DISC_SMOOTHING ** 2) + 0.5 * height * row[2]
+
+
+def slab_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, quadrotor_height: float,
+                  margin: float):
+    """The four slab rows (m, <= 0 when met) at state ``x``: z1 + m - (z_L - r_L), (z_L + r_L) - (z2 - m),
+    disc top - (z2 - m), z1 + m - disc bottom."""
+    z_load = x[S.X_L][2]
+    z_quad = quadrotor_position_sym(x)[2]
+    half = disc_vertical_half_extent_sym(x[S.PHI], quadrotor_radius, quadrotor_height)
+    low, high = tunnel[Z1] + margin, tunnel[Z2] - margin
+    return ca.vertcat(low - (z_load - load_radius), (z_load + load_radius) - high,
+                      (z_quad + half) - high, low - (z_quad - half))
+
+
+def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, stop_distance: float):
+    """Four rows (m, <= 0 when met) keeping load, cable midpoint and quadrotor disc in the half-space
+    n . q >= h(n) + stop_distance + radius, h(n) the support of the tunnel's footprint in the direction n."""
+    normal = ca.vertcat(tunnel[NORMAL_X], tunnel[NORMAL_Y])
+    support = (ca.fmax(normal[0] * tunnel[X1], normal[0] * tunnel[X2])
+               + ca.fmax(normal[1] * tunnel[Y1], normal[1] * tunnel[Y2]))
+    quad = quadrotor_position_sym(x)
+    offset = support + stop_distance
+    rows = [offset + radius - ca.dot(normal, point[:2]) for point, radius in (
+        (x[S.X_L], load_radius), (0.5 * (x[S.X_L] + quad), 0.0), (quad, quadrotor_radius))]
+    return ca.vertcat(*rows, -stop_distance)
+
+
+def tunnel_rows_sym(x, tunnel, weight, params: PhysicalParams, margin: float, stop_distance: float):
+    """The `ROWS_PER_TUNNEL` rows of one tunnel at ``x``: the slab rows times the frozen footprint ``weight`` for a
+    passable tunnel, the keep-out rows for a blocked one (``blocked`` is 0 or 1)."""
+    g = params.geometry
+    slab = slab_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, g.quadrotor_height, margin)
+    keep_out = keep_out_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, stop_distance)
+    blocked = tunnel[BLOCKED]
+    return tunnel[ACTIVE] * ((1.0 - blocked) * weight * slab + blocked * keep_out)
+
+
+# --- can a tunnel be passed? -------------------------------------------------------------------------------------
+
+#: Outward normals of a footprint's four faces (-x, +x, -y, +y).
+_FACE_NORMALS = ((-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class Passage:
+    """Whether tunnel ``index`` can be passed, decided by geometry before the run."""
+
+    index: int
+    gap: float  #: m
+    extent: float  #: m, the system's smallest vertical extent (`geometry.smallest_vertical_extent`)
+    blocked: bool  #: gap < extent + [constraints] blocked_margin
+    normal: tuple[float, float]  #: outward normal of the footprint face on the start's side (keep-out side)
+
+    @property
+    def reason(self) -> str:
+        return f"tunnel {self.index} gap {self.gap:.2f} m below the system's {self.extent:.2f} m extent"
+
+
+def face_toward(tunnel: Tunnel, point: np.ndarray) -> tuple[float, float]:
+    """The outward normal of the tunnel footprint's face that ``point`` (m) lies furthest outside of."""
+    q = np.asarray(point, dtype=float)
+    distances = (tunnel.x[0] - q[0], q[0] - tunnel.x[1], tunnel.y[0] - q[1], q[1] - tunnel.y[1])
+    return _FACE_NORMALS[int(np.argmax(distances))]
+
+
+def decide_passages(scenario: Scenario, params: PhysicalParams) -> tuple[Passage, ...]:
+    """For each tunnel (at t = 0), whether its gap admits the system (strict mode: always, the paper's question)."""
+    extent = smallest_vertical_extent(params, scenario.bounds)
+    out = []
+    for j, tunnel in enumerate(scenario.tunnels):
+        blocked = (scenario.cost.mode == "extended"
+                   and tunnel.gap < extent + scenario.constraints.blocked_margin)
+        out.append(Passage(index=j, gap=tunnel.gap, extent=extent, blocked=blocked,
+                           normal=face_toward(tunnel, scenario.start_load_position)))
+    return tuple(out)
+
+
+def stop_point(scenario: Scenario, params: PhysicalParams, passages: tuple[Passage, ...]) -> np.ndarray:
+    """The goal (m), moved onto the allowed side of every blocked tunnel's keep-out plane with the quadrotor's radius
+    and another ``stop_distance`` to spare: where the vehicle stops in front of a tunnel it cannot pass."""
+    goal = np.array(scenario.goal_load_position, dtype=float)
+    spare = scenario.constraints.stop_distance
+    for _ in range(4):  # a few rounds of projection onto the (axis-aligned) half-spaces
+        for passage in passages:
+            if not passage.blocked:
+                continue
+            tunnel = scenario.tunnels[passage.index]
+            n = np.array(passage.normal)
+            support = max(n[0] * tunnel.x[0], n[0] * tunnel.x[1]) + max(n[1] * tunnel.y[0], n[1] * tunnel.y[1])
+            wanted = support + 2.0 * spare + params.geometry.quadrotor_radius
+            short = wanted - float(n @ goal[:2])
+            if short > 0:
+                goal[:2] += short * n
+    return goal
+
+
+def tunnel_parameters(scenario: Scenario, params: PhysicalParams, t: float, tunnels=None,
+                      passages: tuple[Passage, ...] | None = None) -> np.ndarray:
     """Parameter vector (n_tunnels * TUNNEL_PARAMS) of the scenario's tunnels at time ``t`` (s)."""
     tunnels = scenario.tunnels if tunnels is None else tunnels
+    passages = decide_passages(scenario, params) if passages is None else passages
     out = np.zeros(len(tunnels) * TUNNEL_PARAMS)
     for j, tunnel in enumerate(tunnels):
-        out[j * TUNNEL_PARAMS:(j + 1) * TUNNEL_PARAMS] = _one_tunnel(scenario, params, tunnel.at(t))
+        moved = tunnel.at(t)
+        values = out[j * TUNNEL_PARAMS:(j + 1) * TUNNEL_PARAMS]
+        values[[X1, X2]] = moved.x
+        values[[Y1, Y2]] = moved.y
+        values[[Z1, Z2]] = moved.z
+        values[ACTIVE] = 1.0
+        values[GAMMA] = scenario.potential.gamma
+        values[BLOCKED] = float(passages[j].blocked)
+        values[[NORMAL_X, NORMAL_Y]] = passages[j].normal
     return out
-
-
-def short_cable_length(scenario: Scenario, params: PhysicalParams, tunnel: Tunnel) -> float:
-    """L_ref inside a tunnel (m): the gap minus the load's and the quadrotor's half sizes and a clearance margin
-    above and below, clipped to the tightened cable-length bounds."""
-    geometry, bounds = params.geometry, scenario.bounds
-    low = bounds.cable_length[0] + bounds.cable_length_tightening
-    high = min(bounds.cable_length[1] - bounds.cable_length_tightening, scenario.goal_cable_length)
-    free = (tunnel.gap - geometry.load_radius - 0.5 * geometry.quadrotor_height
-            - 2.0 * scenario.cost.clearance_margin)
-    return float(np.clip(free, low, max(low, high)))
-
-
-def _one_tunnel(scenario: Scenario, params: PhysicalParams, tunnel: Tunnel) -> np.ndarray:
-    cost, potential = scenario.cost, scenario.potential
-    values = np.zeros(TUNNEL_PARAMS)
-    values[[X1, X2]] = tunnel.x
-    values[[Y1, Y2]] = tunnel.y
-    values[[Z1, Z2]] = tunnel.z
-    values[ACTIVE] = 1.0
-    if cost.mode == "strict":
-        values[L_SHORT] = scenario.goal_cable_length
-        values[LEAD] = 0.0
-        values[GAMMA] = potential.gamma
-        return values
-    length_short = short_cable_length(scenario, params, tunnel)
-    values[L_SHORT] = length_short
-    values[LEAD] = cost.window_lead + cost.window_lead_per_length * tunnel.length
-    free_each_end = max(0.5 * (tunnel.gap - length_short), 1e-3)
-    values[GAMMA] = max(potential.gamma, cost.potential_at_margin / free_each_end**2)
-    return values
-
-
-def crossing_penalty_sym(x, tunnel, alpha: int, beta: float, softness: float = 0.05):
-    """Smooth indicator (0..1, per plate: 2,) that the cable spans a plate's height inside the plate's soft footprint.
-
-    The point of the cable at the plate's height, c = x_L + s (x_Q - x_L) with s = (z_L - z_plate) / (z_L - z_Q),
-    exists when 0 < s < 1; the penalty is bump(s) times the footprint factors of (13) at c. It sees a plate that
-    falls between two of the 11 points of (15), which a thin plate and a long cable otherwise allow.
-    """
-    x_l, p, length = x[S.X_L], x[S.P], x[S.L]
-    rise = ca.fmax(-length * p[2], 1e-3)  # z_Q - z_L (> 0 when the quadrotor is above the load)
-    out = []
-    for z_plate in (tunnel[Z1], tunnel[Z2]):
-        s = (z_plate - x_l[2]) / rise
-        point = x_l - s * length * p
-        bump = _logistic(s / softness) * _logistic((1.0 - s) / softness)
-        out.append(tunnel[ACTIVE] * bump * _soft_box_factor(point[0], tunnel[X1], tunnel[X2], alpha, beta)
-                   * _soft_box_factor(point[1], tunnel[Y1], tunnel[Y2], alpha, beta))
-    return ca.vertcat(*out)

@@ -53,17 +53,23 @@ class Horizon:
 
 @dataclass(frozen=True)
 class CostSettings:
-    mode: str  #: "extended" or "strict"
-    huber_delta: float
-    window_softness: float
-    window_lead: float
-    window_lead_per_length: float
-    window_lag: float
-    window_lateral_margin: float
-    clearance_margin: float
-    potential_at_margin: float
-    min_tension: float  #: N: below this cable tension the tension penalty rises ("extended")
-    tension_softness: float  #: N: width of the penalty's softplus
+    mode: str  #: "extended" (tracking cost, obstacles and tension as constraints) or "strict" (the paper's (12))
+    huber_delta: float  #: m: the pseudo-Huber position cost grows linearly beyond this distance ("extended")
+
+
+@dataclass(frozen=True)
+class ConstraintSettings:
+    """Soft inequality rows of the "extended" mode (`pulley_verify.obstacles`, docs/obstacles.md)."""
+
+    margin: float  #: m: clearance the rows keep from each plate
+    footprint_edge: float  #: m: logistic edge width of a tunnel's widened-footprint weight
+    min_tension: float  #: N: T of (6) >= this at every node and interval midpoint
+    geometry_l1: float  #: 1/m: linear price of a geometry row's slack
+    geometry_l2: float  #: 1/m^2: quadratic price of a geometry row's slack
+    tension_l1: float  #: 1/N
+    tension_l2: float  #: 1/N^2
+    blocked_margin: float  #: m: a tunnel whose gap is below the smallest vertical extent plus this is blocked
+    stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its widened footprint
 
 
 @dataclass(frozen=True)
@@ -80,10 +86,7 @@ class Weights:
     moment: float
     pulley_torque: float
     terminal_factor: float
-    obstacle: float
-    tunnel_mid_height: float
-    plate_crossing: float
-    tension: float
+    obstacle: float  #: Q2 of (12) on the potential (15) ("strict" only)
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,7 @@ class SolverSettings:
     qp_backend: str  #: "hpipm" (default) or "clarabel"
     qp_fallback: str  #: backend tried when the first fails on a QP: "clarabel" (default), "hpipm" or "none"
     codegen: str  #: "auto", "never" or "always": CasADi functions compiled to C
+    kkt_tolerance: float = 1e-6  #: full SQP: a step is converged when its KKT residual is below this
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,6 +169,7 @@ class Scenario:
     cost: CostSettings
     weights: Weights
     potential: Potential
+    constraints: ConstraintSettings
     bounds: Bounds
     plant: PlantSettings
     solver: SolverSettings
@@ -206,7 +211,7 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         sections = {}
-        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver", "measurement"):
+        for name in ("horizon", "cost", "weights", "potential", "constraints", "bounds", "plant", "solver", "measurement"):
             sections[name] = dataclasses.asdict(getattr(self, name))
         return {
             "duration": self.duration,
@@ -312,14 +317,14 @@ def _build(root: Table, path: Path) -> Scenario:
 
     cost = root.table("cost")
     cost_values = CostSettings(mode=cost.string("mode", choices=("extended", "strict")),
-                               **{f.name: cost.number(f.name, nonnegative=True)
-                                  for f in dataclasses.fields(CostSettings) if f.name != "mode"})
+                               huber_delta=cost.number("huber_delta", positive=True))
     cost.finish()
-    if cost_values.tension_softness <= 0:
-        raise ConfigError("must be > 0", file=path, key="cost.tension_softness", value=cost_values.tension_softness)
-    if cost_values.huber_delta <= 0 or cost_values.window_softness <= 0:
-        raise ConfigError("must be > 0", file=path, key="cost.huber_delta / cost.window_softness",
-                          value=(cost_values.huber_delta, cost_values.window_softness))
+    constraints = root.table("constraints")
+    positive = ("footprint_edge", "geometry_l2", "tension_l2")
+    constraint_values = ConstraintSettings(**{f.name: constraints.number(f.name, positive=f.name in positive,
+                                                                         nonnegative=f.name not in positive)
+                                              for f in dataclasses.fields(ConstraintSettings)})
+    constraints.finish()
     weights = _section(root, "weights", Weights, number_reader)
     potential = root.table("potential")
     alpha = potential.integer("alpha", minimum=2, maximum=64)
@@ -352,7 +357,8 @@ def _build(root: Table, path: Path) -> Scenario:
                                    goal_tolerance=solver.number("goal_tolerance", positive=True),
                                    qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
                                    qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
-                                   codegen=solver.string("codegen", choices=CODEGEN_MODES))
+                                   codegen=solver.string("codegen", choices=CODEGEN_MODES),
+                                   kkt_tolerance=solver.number("kkt_tolerance", positive=True))
     solver.finish()
     measurement = root.table("measurement")
     measurement_values = Measurement(
@@ -376,7 +382,7 @@ def _build(root: Table, path: Path) -> Scenario:
     return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
                     start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
                     tunnels=tuple(tunnels), horizon=horizon_values, cost=cost_values, weights=weights,
-                    potential=potential_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
+                    potential=potential_values, constraints=constraint_values, bounds=bounds_values, plant=plant_values, solver=solver_values,
                     measurement=measurement_values, source=str(path))
 
 

@@ -33,7 +33,11 @@ class StepStats:
     qp_status: str = ""
     qp_fallbacks: int = 0  #: QPs of this step solved by the fallback backend after the primary failed
     fault: str = ""  #: empty when the step produced a usable solution
-    kkt_residual: float = float("nan")
+    kkt_residual: float = float("nan")  #: full SQP: max(|P dz|_inf, |shooting gaps|_inf) at the returned iterate
+    converged: bool = True  #: full SQP: the KKT residual fell below its tolerance (RTI: always True, one QP)
+    line_search_failed: bool = False  #: full SQP: a backtracking line search found no decrease
+    max_slack: float = 0.0  #: largest slack of the soft rows in the last QP (m for geometry, N for tension rows)
+    max_geometry_slack: float = 0.0  #: m, the largest among the geometry rows
 
 
 @dataclass
@@ -46,6 +50,10 @@ class Iterate:
 
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
+
+
+#: SQP iterations allowed for the converged plan the run starts from (`GaussNewtonSqp.prepare`).
+PREPARE_MAX_ITER = 200
 
 
 class GaussNewtonSqp:
@@ -72,7 +80,7 @@ class GaussNewtonSqp:
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
         t1 = time.perf_counter()
         stats.linearize += t1 - t0
-        bad = [name for name, value in lin.items() if not np.all(np.isfinite(value))]
+        bad = lin.non_finite()
         if bad or not np.all(np.isfinite(ws)):
             raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
@@ -86,8 +94,19 @@ class GaussNewtonSqp:
         stats.qp_status = result.status
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
+        if result.solved and lin.ng:
+            stats.max_slack, stats.max_geometry_slack = self.row_slacks(lin, result)
         self.last_qp_data = data
         return result, ws, lin
+
+    def row_slacks(self, lin, result: QpResult) -> tuple[float, float]:
+        """(largest slack of all rows, of the geometry rows) at the QP's step: max(g + Gx dx + Gu du, 0)."""
+        dxs, dus = self.qp.split(result.dz)
+        dus = np.vstack([dus, np.zeros((1, S.NU))])
+        predicted = lin.g + np.einsum("kgx,kx->kg", lin.Gx, dxs) + np.einsum("kgu,ku->kg", lin.Gu, dus)
+        slack = np.maximum(predicted, 0.0)
+        geometry = slack[:, :self.ocp.ng - 2]
+        return float(slack.max()), float(geometry.max()) if geometry.size else 0.0
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
         dxs, dus = self.qp.split(result.dz)
@@ -126,6 +145,62 @@ class GaussNewtonSqp:
         u0 = self.iterate.us[0].copy()
         self.iterate = self.shift(self.iterate)
         return u0
+
+
+    def merit(self, it: Iterate, ps: np.ndarray, ws: np.ndarray, mu: float) -> float:
+        """l1 merit: the soft-constrained objective plus mu |shooting gaps|_1."""
+        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us))))
+
+    def kkt_residual(self, lin, it: Iterate, result: QpResult) -> float:
+        """max(|P dz|_inf, |gaps|_inf): with the QP's multipliers, P dz is minus the gradient of the NLP's Lagrangian
+        at the iterate (the QP's stationarity P dz + q + A' y = 0), and the gaps its primal infeasibility."""
+        stationarity = self.qp.hessian(self.last_qp_data) @ result.dz
+        gaps = lin.x_next - it.xs[1:]
+        return float(max(np.max(np.abs(stationarity)), np.max(np.abs(gaps))))
+
+    def solve_nlp(self, it: Iterate, t: float, stats: StepStats, *, max_iter: int) -> Iterate:
+        """Gauss-Newton SQP from ``it`` (node 0 the measured state) until the KKT residual is below
+        ``[solver] kkt_tolerance``, with a backtracking line search on the l1 merit; sets ``stats.kkt_residual``,
+        ``converged`` and ``line_search_failed``. Raises RuntimeError when a QP fails."""
+        ps = self.ocp.node_parameters(t)
+        tol = self.scenario.solver.kkt_tolerance
+        mu = 1.0
+        stats.converged = False
+        for _ in range(max_iter):
+            result, ws, lin = self.sqp_iteration(it, ps, stats)
+            if not result.solved:
+                raise RuntimeError(f"QP {result.status}")
+            stats.kkt_residual = self.kkt_residual(lin, it, result)
+            if stats.kkt_residual < tol:
+                stats.converged = True
+                return self.apply(it, result)
+            mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
+            gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
+            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
+            phi0 = self.merit(it, ps, ws, mu)
+            alpha = 1.0
+            while True:
+                trial = self.apply(it, result, alpha)
+                phi = self.merit(trial, ps, ws, mu)
+                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+                    break
+                alpha *= 0.5
+                if alpha < 1e-6:
+                    stats.line_search_failed = True
+                    return it
+            it = trial
+        return it
+
+    def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
+        """Solve the OCP at ``x_hat`` to convergence (from all nodes at ``x_hat``, inputs at hover) and keep it as the
+        iterate: the run starts from a converged plan, not from an all-hover guess. Before the clock starts."""
+        stats = StepStats()
+        start = time.perf_counter()
+        self.iterate = None
+        solution = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
+        self.iterate = solution
+        stats.total = time.perf_counter() - start
+        return stats
 
 
 class RtiSolver(GaussNewtonSqp):
@@ -175,43 +250,17 @@ class RtiSolver(GaussNewtonSqp):
 
 
 class FullSqpSolver(GaussNewtonSqp):
-    """The NLP solved to convergence at every MPC step (the paper's "without RTI"), with an l1-merit line search."""
+    """The NLP solved to convergence at every MPC step (the paper's "without RTI"), with an l1-merit line search.
+
+    A step whose KKT residual did not fall below ``[solver] kkt_tolerance`` within ``max_iter`` SQP iterations, or
+    whose line search found no decrease, is flagged in its `StepStats` (``converged``, ``line_search_failed``) and
+    counted in the run's summary; its iterate is still flown (it is the best the solver has)."""
 
     name = "full_sqp"
 
-    def __init__(self, params, scenario, transcription=None, *, tol: float = 1e-8, max_iter: int = 100) -> None:
+    def __init__(self, params, scenario, transcription=None, *, max_iter: int = 100) -> None:
         super().__init__(params, scenario, transcription)
-        self.tol, self.max_iter = tol, max_iter
-
-    def merit(self, it: Iterate, ps: np.ndarray, ws: np.ndarray, mu: float) -> float:
-        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us))))
-
-    def solve_nlp(self, x_hat: np.ndarray, t: float, stats: StepStats) -> Iterate:
-        it = self.embed(x_hat)
-        ps = self.ocp.node_parameters(t)
-        mu = 1.0
-        for _ in range(self.max_iter):
-            result, ws, lin = self.sqp_iteration(it, ps, stats)
-            if not result.solved:
-                raise RuntimeError(f"QP {result.status}")
-            step = float(np.max(np.abs(result.dz)))
-            if step < self.tol:
-                return self.apply(it, result)
-            mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
-            gaps = np.sum(np.abs(lin["x_next"] - it.xs[1:]))
-            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
-            phi0 = self.merit(it, ps, ws, mu)
-            alpha = 1.0
-            while alpha > 1e-6:
-                trial = self.apply(it, result, alpha)
-                phi = self.merit(trial, ps, ws, mu)
-                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0):
-                    break
-                alpha *= 0.5
-            it = trial
-            if alpha * step < self.tol:
-                return it
-        return it
+        self.max_iter = max_iter
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         stats = StepStats()
@@ -219,7 +268,7 @@ class FullSqpSolver(GaussNewtonSqp):
         if not self.check_measurement(x_hat, stats):
             return self.fallback(stats, stats.fault), stats
         try:
-            solution = self.solve_nlp(x_hat, t, stats)
+            solution = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=self.max_iter)
         except (RuntimeError, FloatingPointError) as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats

@@ -1,14 +1,18 @@
-"""Direct multiple shooting of the OCP (17)-(20): RK4 intervals, J1 + J2 as least-squares residuals, bounds.
+"""Direct multiple shooting of the OCP (17)-(20): RK4 intervals, the cost (12) as least-squares residuals, soft
+inequality rows, bounds.
 
 Every function is built once per (parameters, scenario structure) and evaluated for all shooting intervals at once
 (`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
-moving tunnel needs no rebuild.
+moving tunnel needs no rebuild. The cost's terms are the named functions of `pulley_verify.ocp.cost`, the rows
+those of `pulley_verify.obstacles`; this module only assembles them.
 
-Stage residual r_k (42 + 2 per tunnel): [position (3), p (3), Phi (3), v_L (3), omega (3), Omega (3), L - L_ref (1),
-Ldot (1), u - u_des (5), sqrt(Q2) Lambda (11 + 4 rim points), mid-height pull (1), plate crossings (2 per tunnel),
-tension penalty (1)],
-each scaled by the square root of its weight, so that
-J1 + J2 = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2 and the Gauss-Newton Hessian J^T J is exact for the quadratic part of J1.
+Stage residual r_k: load position (3), the rest of the state (17), input (5) and, in "strict" mode with tunnels, the
+potential (11); the terminal residual has the 20 state entries. J = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2.
+
+Inequality rows ("extended" mode; `Linearization`): at each node k = 0..N-1, for every tunnel the four rows of
+`obstacles.tunnel_rows_sym` at x_k and at the interval's midpoint x_{k+1/2} (an RK4 half step from x_k with u_k),
+then the tension rows T_min - T(x_k, u_k) and T_min - T(x_{k+1/2}, u_k) (N). At node N the four rows at x_N
+(no input: the midpoint and tension slots are constant -1, always met). Geometry rows are in m, tension rows in N.
 """
 
 from __future__ import annotations
@@ -22,16 +26,22 @@ from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
 from pulley_verify.dynamics import build_dynamics, build_tension, hover_input, paper_hover_input, rk4_step_function
+from pulley_verify.ocp import cost as C
+from pulley_verify.ocp.linearization import Linearization, SoftRowWeights
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
 NR_STATE = 20  #: residual entries on the state (the terminal residual has these only)
 
 
-def stage_residual_size(n_tunnels: int) -> int:
-    """Entries of the stage residual: state (20), input (5), potential (11 cable + 4 rim points), mid-height pull (1),
-    one plate-crossing penalty per plate (2 per tunnel), and the tension penalty (1)."""
-    return NR_STATE + S.NU + ob.CABLE_POINTS + ob.RIM_POINTS + 1 + 2 * n_tunnels + 1
+def stage_residual_size(n_tunnels: int, mode: str) -> int:
+    """Entries of the stage residual: state (20), input (5) and, in "strict" mode with tunnels, the potential (11)."""
+    return NR_STATE + S.NU + (ob.CABLE_POINTS if mode == "strict" and n_tunnels else 0)
+
+
+def row_count(n_tunnels: int, mode: str) -> int:
+    """Inequality rows per node: 2 x 4 per tunnel (node and midpoint) and 2 tension rows ("extended"), else 0."""
+    return 2 * ob.ROWS_PER_TUNNEL * n_tunnels + 2 if mode == "extended" else 0
 
 
 @dataclass(frozen=True)
@@ -46,7 +56,8 @@ class BoundsVectors:
 
 
 class Transcription:
-    """The NLP of one scenario: dynamics, residuals, windows, bounds and parameters, as built CasADi functions."""
+    """The NLP of one scenario: dynamics, residuals, rows, footprint weights, bounds and parameters, as built
+    CasADi functions."""
 
     def __init__(self, params: PhysicalParams, scenario: Scenario) -> None:
         self.params, self.scenario = params, scenario
@@ -54,18 +65,27 @@ class Transcription:
         self.N, self.dt = h.N, h.dt
         self.n_tunnels = len(scenario.tunnels)
         self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS
-        self.nr = stage_residual_size(self.n_tunnels)
-        self.extended = scenario.cost.mode == "extended"
+        mode = scenario.cost.mode
+        self.extended = mode == "extended"
+        self.nr = stage_residual_size(self.n_tunnels, mode)
+        self.ng = row_count(self.n_tunnels, mode)
+        #: which tunnels can be passed (geometry, before the run), and the goal or the stop point in front of a
+        #: blocked tunnel
+        self.passages = ob.decide_passages(scenario, params)
+        self.goal_position = ob.stop_point(scenario, params, self.passages)
         locked = scenario.plant.lock_pulley
         self.f = build_dynamics(params, locked_pulley=locked)
         self.tension = build_tension(params, locked_pulley=locked)
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
+        self.F_half = rk4_step_function(self.f, 0.5 * h.dt, h.rk4_steps, name="F_half")
         self._build()
         self.bounds = self._bounds()
+        self.soft_rows = self._soft_row_weights()
         # node parameters of static tunnels are computed once, not per MPC step
         self._moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in scenario.tunnels)
         self._static_parameters = np.concatenate([self.x_des(), self.u_des(),
-                                                  ob.tunnel_parameters(scenario, params, 0.0)])
+                                                  ob.tunnel_parameters(scenario, params, 0.0,
+                                                                       passages=self.passages)])
         self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
         self._static_columns.setflags(write=False)
         self._parameter_velocity = np.zeros(self.n_p)  # d(parameters)/dt of moving tunnels
@@ -77,10 +97,18 @@ class Transcription:
 
     # --- parameters --------------------------------------------------------------------------------------------
     def x_des(self) -> np.ndarray:
-        return S.hanging_state(self.scenario.goal_load_position, self.scenario.goal_cable_length)
+        """The desired hanging state: at the goal, or at the stop point in front of a blocked tunnel."""
+        return S.hanging_state(self.goal_position, self.scenario.goal_cable_length)
 
     def u_des(self) -> np.ndarray:
         return hover_input(self.params) if self.extended else paper_hover_input(self.params)
+
+    @property
+    def blocked(self) -> tuple[ob.Passage, ...]:
+        """The blocked tunnels that moved the goal to a stop point (empty when the goal is reachable)."""
+        if np.array_equal(self.goal_position, self.scenario.goal_load_position):
+            return ()
+        return tuple(p for p in self.passages if p.blocked)
 
     def node_parameters(self, t: float) -> np.ndarray:
         """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s), each at its own time.
@@ -99,95 +127,83 @@ class Transcription:
         base = S.NX + S.NU
         return [p[base + j * ob.TUNNEL_PARAMS: base + (j + 1) * ob.TUNNEL_PARAMS] for j in range(self.n_tunnels)]
 
-    def _state_residual(self, x, p, w):
-        sc, wt = self.scenario, self.scenario.weights
-        x_des = p[:S.NX]
-        tunnels = self._tunnels(p)
-        e_pos = x[S.X_L] - x_des[S.X_L]
-        if self.extended:
-            rho = ca.dot(e_pos, e_pos)
-            delta = sc.cost.huber_delta
-            e_pos = e_pos * ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + rho / delta**2)))
-        length_ref = x_des[S.L]
-        for j, tunnel in enumerate(tunnels):
-            length_ref = length_ref + w[j] * (tunnel[ob.L_SHORT] - x_des[S.L])
-        blocks = [
-            np.sqrt(wt.load_position) * e_pos,
-            np.sqrt(wt.cable_direction) * (x[S.P] - x_des[S.P]),
-            np.sqrt(wt.attitude) * (x[S.PHI] - x_des[S.PHI]),
-            np.sqrt(wt.load_velocity) * x[S.V_L],
-            np.sqrt(wt.cable_rate) * x[S.OMEGA],
-            np.sqrt(wt.body_rate) * x[S.OMEGA_B],
-            np.sqrt(wt.cable_length) * (x[S.L] - length_ref),
-            np.sqrt(wt.cable_length_rate) * x[S.LDOT],
-        ]
+    def _huber(self) -> float | None:
+        return self.scenario.cost.huber_delta if self.extended else None
+
+    def _stage_residual(self, x, u, p):
+        """(12) at one stage: the terms of `pulley_verify.ocp.cost` this mode uses, stacked."""
+        sc = self.scenario
+        x_des, u_des = p[:S.NX], p[S.NX:S.NX + S.NU]
+        blocks = [C.load_position_residual(x, x_des, sc.weights, self._huber()),
+                  C.state_residual(x, x_des, sc.weights), C.input_residual(u, u_des, sc.weights)]
+        if not self.extended and self.n_tunnels:
+            blocks.append(C.potential_residual(x, self._tunnels(p), sc.potential, sc.weights))
         return ca.vertcat(*blocks)
 
-    def _stage_residual(self, x, u, p, w):
-        sc, wt = self.scenario, self.scenario.weights
-        u_des = p[S.NX:S.NX + S.NU]
-        input_weights = np.sqrt([wt.thrust, wt.moment, wt.moment, wt.moment, wt.pulley_torque])
-        tunnels = self._tunnels(p)
-        if tunnels:
-            potential = ob.potential_vector_sym(x, tunnels, sc.potential.alpha, sc.potential.beta,
-                                                self.params.geometry.quadrotor_radius if self.extended else None)
-            if not self.extended:
-                potential = ca.vertcat(potential, ca.SX.zeros(ob.RIM_POINTS))
-        else:
-            potential = ca.SX.zeros(ob.CABLE_POINTS + ob.RIM_POINTS)
-        mid = ca.SX(0)
-        crossings = []
-        if self.extended:
-            mid_z = x[S.X_L][2] - 0.5 * x[S.L] * x[S.P][2]
-            for j, tunnel in enumerate(tunnels):
-                mid = mid + w[j] * (mid_z - 0.5 * (tunnel[ob.Z1] + tunnel[ob.Z2]))
-                crossings.append(ob.crossing_penalty_sym(x, tunnel, sc.potential.alpha, sc.potential.beta))
-        else:
-            crossings = [ca.SX.zeros(2) for _ in tunnels]
-        if self.extended:
-            # the cable must stay taut: softplus((T_min - T) / s) * s, zero to machine precision at hover
-            softness = sc.cost.tension_softness
-            shortfall = (sc.cost.min_tension - self.tension(x, u)) / softness
-            slack = softness * ca.if_else(shortfall > 30, shortfall, ca.log1p(ca.exp(shortfall)))
-        else:
-            slack = ca.SX(0)
-        return ca.vertcat(self._state_residual(x, p, w), input_weights * (u - u_des),
-                          np.sqrt(wt.obstacle) * potential, np.sqrt(wt.tunnel_mid_height) * mid,
-                          np.sqrt(wt.plate_crossing) * ca.vertcat(*crossings, ca.SX.zeros(0)),
-                          np.sqrt(wt.tension) * slack)
+    def _rows_at(self, x, p, w):
+        """The geometry rows of every tunnel at one state (4 n_tunnels,)."""
+        c = self.scenario.constraints
+        rows = [ob.tunnel_rows_sym(x, t, w[j], self.params, c.margin, c.stop_distance)
+                for j, t in enumerate(self._tunnels(p))]
+        return ca.vertcat(*rows, ca.SX.zeros(0))
+
+    def _stage_rows(self, x, u, p, w, w_mid):
+        """Rows of node k (ng,): geometry at x_k and x_{k+1/2}, then tension at both (see the module docstring)."""
+        x_mid = self.F_half(x, u)
+        t_min = self.scenario.constraints.min_tension
+        return ca.vertcat(self._rows_at(x, p, w), self._rows_at(x_mid, p, w_mid),
+                          t_min - self.tension(x, u), t_min - self.tension(x_mid, u))
+
+    def _terminal_rows(self, x, p, w):
+        inactive = -ca.DM.ones(ob.ROWS_PER_TUNNEL * self.n_tunnels + 2)
+        return ca.vertcat(self._rows_at(x, p, w), inactive)
 
     def _build(self) -> None:
         """Build each per-node function once, compile them to C (cached), and map them over the horizon."""
         N, nt = self.N, max(self.n_tunnels, 1)
         sc = self.scenario
         x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
-        p, w = ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt)
+        p, w, w_mid = ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt), ca.SX.sym("w_mid", nt)
         x_next = self.F(x, u)
         a, b = ca.jacobian(x_next, x), ca.jacobian(x_next, u)
         dynamics = ca.Function("dynamics_linearization", [x, u], [x_next, a, b], ["x", "u"], ["x_next", "A", "B"])
         shoot = ca.Function("shoot", [x, u], [x_next], ["x", "u"], ["x_next"])
-        r = self._stage_residual(x, u, p, w)
+        r = self._stage_residual(x, u, p)
         jx, ju = ca.jacobian(r, x), ca.jacobian(r, u)
-        stage = ca.Function("stage_residual", [x, u, p, w], [r], ["x", "u", "p", "w"], ["r"])
-        stage_lin = ca.Function("stage_linearization", [x, u, p, w], [r, jx, ju], ["x", "u", "p", "w"],
-                                ["r", "Jx", "Ju"])
-        r_terminal = np.sqrt(sc.weights.terminal_factor) * self._state_residual(x, p, w)
+        stage = ca.Function("stage_residual", [x, u, p], [r], ["x", "u", "p"], ["r"])
+        stage_lin = ca.Function("stage_linearization", [x, u, p], [r, jx, ju], ["x", "u", "p"], ["r", "Jx", "Ju"])
+        r_terminal = C.terminal_residual(x, p[:S.NX], sc.weights, self._huber())
         jx_terminal = ca.jacobian(r_terminal, x)
-        terminal = ca.Function("terminal_residual", [x, p, w], [r_terminal], ["x", "p", "w"], ["r"])
-        terminal_lin = ca.Function("terminal_linearization", [x, p, w], [r_terminal, jx_terminal],
-                                   ["x", "p", "w"], ["r", "Jx"])
-        windows = [ob.window_sym(x[S.X_L], t, sc.cost.window_softness, sc.cost.window_lateral_margin,
-                                 sc.cost.window_lag) for t in self._tunnels(p)] if self.extended else []
-        while len(windows) < nt:
-            windows.append(ca.SX(0))
-        window = ca.Function("window", [x, p], [ca.vertcat(*windows)], ["x", "p"], ["w"])
+        terminal = ca.Function("terminal_residual", [x, p], [r_terminal], ["x", "p"], ["r"])
+        terminal_lin = ca.Function("terminal_linearization", [x, p], [r_terminal, jx_terminal], ["x", "p"],
+                                   ["r", "Jx"])
+        c = sc.constraints
+        widening = ob.footprint_widening_sym(x, self.params.geometry.quadrotor_radius, c.footprint_edge,
+                                             0.5 * self.dt)
+        weights = [ob.footprint_weight_sym(x, t, widening, c.footprint_edge) for t in self._tunnels(p)]
+        while len(weights) < nt:
+            weights.append(ca.SX(0))
+        window = ca.Function("window", [x, p], [ca.vertcat(*weights)], ["x", "p"], ["w"])
+        groups = [("dynamics", [dynamics, shoot]), ("cost", [stage, stage_lin, terminal, terminal_lin, window])]
+        patterns_g = {"Gx": np.zeros((0, S.NX), dtype=bool), "Gu": np.zeros((0, S.NU), dtype=bool)}
+        if self.ng:
+            g = self._stage_rows(x, u, p, w, w_mid)
+            gx, gu = ca.jacobian(g, x), ca.jacobian(g, u)
+            g_n = self._terminal_rows(x, p, w)
+            gx_n = ca.jacobian(g_n, x)
+            rows = ca.Function("rows", [x, u, p, w, w_mid], [g], ["x", "u", "p", "w", "w_mid"], ["g"])
+            rows_lin = ca.Function("rows_linearization", [x, u, p, w, w_mid], [g, gx, gu],
+                                   ["x", "u", "p", "w", "w_mid"], ["g", "Gx", "Gu"])
+            terminal_rows = ca.Function("terminal_rows", [x, p, w], [g_n, gx_n], ["x", "p", "w"], ["g", "Gx"])
+            groups.append(("rows", [rows, rows_lin, terminal_rows]))
+            patterns_g = {"Gx": _pattern(gx) | _pattern(gx_n), "Gu": _pattern(gu)}
         #: structural nonzeros of the per-interval Jacobians (exact zeros elsewhere, at every point)
         self.patterns = {
             "A": _pattern(a), "B": _pattern(b), "Jx": _pattern(jx), "Ju": _pattern(ju), "Jx_N": _pattern(jx_terminal),
+            **patterns_g,
         }
         mode = sc.solver.codegen
-        self.codegen = [compile_functions("dynamics", [dynamics, shoot], mode),
-                        compile_functions("cost", [stage, stage_lin, terminal, terminal_lin, window], mode)]
+        self.codegen = [compile_functions(name, functions, mode) for name, functions in groups]
         fn = {name: f for group in self.codegen for name, f in group.functions.items()}
         self.dynamics_linearization = fn["dynamics_linearization"].map(N)
         self.shoot = fn["shoot"].map(N)
@@ -196,9 +212,24 @@ class Transcription:
         self.terminal = fn["terminal_residual"]
         self.terminal_linearization = fn["terminal_linearization"]
         self.window = fn["window"].map(N + 1)
-        self._calls = {name: BufferedCall(getattr(self, name)) for name in (
-            "dynamics_linearization", "shoot", "stage_map", "stage_linearization", "terminal",
-            "terminal_linearization", "window")}
+        names = ["dynamics_linearization", "shoot", "stage_map", "stage_linearization", "terminal",
+                 "terminal_linearization", "window"]
+        if self.ng:
+            self.rows = fn["rows"].map(N)
+            self.rows_linearization = fn["rows_linearization"].map(N)
+            self.terminal_rows = fn["terminal_rows"]
+            names += ["rows", "rows_linearization", "terminal_rows"]
+        self._calls = {name: BufferedCall(getattr(self, name)) for name in names}
+
+    def _soft_row_weights(self) -> SoftRowWeights:
+        """Slack prices per row (`[constraints]`): geometry rows per m, tension rows per N."""
+        if not self.ng:
+            return SoftRowWeights.none()
+        c = self.scenario.constraints
+        geometry = 2 * ob.ROWS_PER_TUNNEL * self.n_tunnels
+        l1 = np.concatenate([np.full(geometry, c.geometry_l1), np.full(2, c.tension_l1)])
+        l2 = np.concatenate([np.full(geometry, c.geometry_l2), np.full(2, c.tension_l2)])
+        return SoftRowWeights(l1, l2)
 
     @property
     def compiled(self) -> bool:
@@ -211,31 +242,64 @@ class Transcription:
 
     # --- numeric evaluation ------------------------------------------------------------------------------------
     def windows(self, xs: np.ndarray, ps: np.ndarray) -> np.ndarray:
-        """Window values (n_windows, N + 1) at the node states ``xs`` (N + 1, 20), frozen for the Jacobians."""
+        """Footprint weights (max(n_tunnels, 1), N + 1) of each tunnel at the node states ``xs`` (N + 1, 20), frozen
+        at the linearization point (`obstacles.footprint_weight_sym`)."""
         return self._calls["window"](xs.T, ps)[0]
 
-    def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> dict[str, np.ndarray]:
-        """All intervals at once: x_next, A, B (dynamics) and r, Jx, Ju (stage), r_N, Jx_N (terminal)."""
-        N, nx, nu = self.N, S.NX, S.NU
+    def _row_inputs(self, xs, us, ps, ws):
+        """Arguments of the mapped row functions: the midpoint rows take the larger of the two nodes' weights."""
+        N = self.N
+        return xs[:N].T, us.T, ps[:, :N], ws[:, :N], np.maximum(ws[:, :N], ws[:, 1:])
+
+    def linearize(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> Linearization:
+        """All intervals at once: x_next, A, B (dynamics), r, Jx, Ju (stage), r_N, Jx_N (terminal) and the
+        inequality rows g, Gx, Gu of nodes 0..N (footprint weights ``ws`` frozen)."""
+        N, nx, nu, ng = self.N, S.NX, S.NU, self.ng
         x_next, a, b = self._calls["dynamics_linearization"](xs[:N].T, us.T)
-        r, jx, ju = self._calls["stage_linearization"](xs[:N].T, us.T, ps[:, :N], ws[:, :N])
-        r_n, jx_n = self._calls["terminal_linearization"](xs[N], ps[:, N], ws[:, N])
-        return {
-            "x_next": x_next.T,
-            "A": a.reshape(nx, N, nx).transpose(1, 0, 2),
-            "B": b.reshape(nx, N, nu).transpose(1, 0, 2),
-            "r": r.T,
-            "Jx": jx.reshape(self.nr, N, nx).transpose(1, 0, 2),
-            "Ju": ju.reshape(self.nr, N, nu).transpose(1, 0, 2),
-            "r_N": r_n.ravel(),
-            "Jx_N": jx_n,
-        }
+        r, jx, ju = self._calls["stage_linearization"](xs[:N].T, us.T, ps[:, :N])
+        r_n, jx_n = self._calls["terminal_linearization"](xs[N], ps[:, N])
+        g, gx, gu = np.zeros((N + 1, ng)), np.zeros((N + 1, ng, nx)), np.zeros((N + 1, ng, nu))
+        if ng:
+            g_k, gx_k, gu_k = self._calls["rows_linearization"](*self._row_inputs(xs, us, ps, ws))
+            g_n, gx_n = self._calls["terminal_rows"](xs[N], ps[:, N], ws[:, N])
+            g[:N], g[N] = g_k.T, g_n.ravel()
+            gx[:N] = gx_k.reshape(ng, N, nx).transpose(1, 0, 2)
+            gu[:N] = gu_k.reshape(ng, N, nu).transpose(1, 0, 2)
+            gx[N] = gx_n
+        return Linearization(
+            x_next=x_next.T,
+            A=a.reshape(nx, N, nx).transpose(1, 0, 2),
+            B=b.reshape(nx, N, nu).transpose(1, 0, 2),
+            r=r.T,
+            Jx=jx.reshape(self.nr, N, nx).transpose(1, 0, 2),
+            Ju=ju.reshape(self.nr, N, nu).transpose(1, 0, 2),
+            r_N=r_n.ravel(),
+            Jx_N=jx_n,
+            g=g, Gx=gx, Gu=gu,
+        )
+
+    def row_values(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> np.ndarray:
+        """The inequality rows g (N + 1, ng) at (xs, us), footprint weights ``ws`` frozen (<= 0 where met)."""
+        g = np.zeros((self.N + 1, self.ng))
+        if self.ng:
+            g[:self.N] = self._calls["rows"](*self._row_inputs(xs, us, ps, ws))[0].T
+            g[self.N] = self._calls["terminal_rows"](xs[self.N], ps[:, self.N], ws[:, self.N])[0].ravel()
+        return g
+
+    def tracking_cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray) -> float:
+        """J of (12) as assembled here: sum 1/2 |r_k|^2 + 1/2 |r_N|^2."""
+        r = self._calls["stage_map"](xs[:self.N].T, us.T, ps[:, :self.N])[0]
+        r_n = self._calls["terminal"](xs[self.N], ps[:, self.N])[0].ravel()
+        return 0.5 * float(np.sum(r * r) + r_n @ r_n)
 
     def cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray) -> float:
-        """J1 + J2 = sum 1/2 |r_k|^2 + 1/2 |r_N|^2 (with the windows ``ws`` frozen)."""
-        r = self._calls["stage_map"](xs[:self.N].T, us.T, ps[:, :self.N], ws[:, :self.N])[0]
-        r_n = self._calls["terminal"](xs[self.N], ps[:, self.N], ws[:, self.N])[0].ravel()
-        return 0.5 * float(np.sum(r * r) + r_n @ r_n)
+        """The soft-constrained NLP's objective: J plus the exact penalty sum l1 v + 1/2 l2 v^2 of the rows'
+        violations v = max(g, 0) (the footprint weights ``ws`` frozen)."""
+        total = self.tracking_cost(xs, us, ps)
+        if self.ng:
+            v = np.maximum(self.row_values(xs, us, ps, ws), 0.0)
+            total += float(np.sum(v @ self.soft_rows.l1 + 0.5 * (v * v) @ self.soft_rows.l2))
+        return total
 
     def defects(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         """Shooting gaps F(x_k, u_k) - x_{k+1} (N, 20)."""
