@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.ocp.linearization import Linearization
 from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
@@ -64,8 +65,9 @@ class GaussNewtonSqp:
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
         sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, backend=sv.qp_backend,
-                                fallback=sv.qp_fallback, tolerance=sv.qp_tolerance, max_iter=sv.qp_max_iter)
+        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
+                                backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
+                                max_iter=sv.qp_max_iter)
         self.iterate: Iterate | None = None
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
@@ -73,7 +75,8 @@ class GaussNewtonSqp:
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
                        np.zeros(self.qp.n_eq + self.qp.n_ineq))
 
-    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray, dict]:
+    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
+                                                                                     Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
         t0 = time.perf_counter()
         ws = self.ocp.windows(it.xs, ps)
@@ -95,18 +98,11 @@ class GaussNewtonSqp:
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
         if result.solved and lin.ng:
-            stats.max_slack, stats.max_geometry_slack = self.row_slacks(lin, result)
+            slack = self.qp.slacks(result.dz)
+            stats.max_slack = float(np.max(slack))
+            stats.max_geometry_slack = float(np.max(slack[:, :self.ocp.ng - 2], initial=0.0))
         self.last_qp_data = data
         return result, ws, lin
-
-    def row_slacks(self, lin, result: QpResult) -> tuple[float, float]:
-        """(largest slack of all rows, of the geometry rows) at the QP's step: max(g + Gx dx + Gu du, 0)."""
-        dxs, dus = self.qp.split(result.dz)
-        dus = np.vstack([dus, np.zeros((1, S.NU))])
-        predicted = lin.g + np.einsum("kgx,kx->kg", lin.Gx, dxs) + np.einsum("kgu,ku->kg", lin.Gu, dus)
-        slack = np.maximum(predicted, 0.0)
-        geometry = slack[:, :self.ocp.ng - 2]
-        return float(slack.max()), float(geometry.max()) if geometry.size else 0.0
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
         dxs, dus = self.qp.split(result.dz)
@@ -154,7 +150,8 @@ class GaussNewtonSqp:
     def kkt_residual(self, lin, it: Iterate, result: QpResult) -> float:
         """max(|P dz|_inf, |gaps|_inf): with the QP's multipliers, P dz is minus the gradient of the NLP's Lagrangian
         at the iterate (the QP's stationarity P dz + q + A' y = 0), and the gaps its primal infeasibility."""
-        stationarity = self.qp.hessian(self.last_qp_data) @ result.dz
+        n = self.qp.n_primal  # P has no primal-slack cross terms; the slacks are re-solved by every QP
+        stationarity = self.qp.hessian(self.last_qp_data)[:n, :n] @ result.dz[:n]
         gaps = lin.x_next - it.xs[1:]
         return float(max(np.max(np.abs(stationarity)), np.max(np.abs(gaps))))
 
@@ -244,7 +241,7 @@ class RtiSolver(GaussNewtonSqp):
             if not result.solved:
                 raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
-            if np.max(np.abs(result.dz)) < tol:
+            if np.max(np.abs(result.dz[:self.qp.n_primal])) < tol:
                 return it
         raise RuntimeError(f"RTI did not converge in {max_iter} iterations")
 
