@@ -1,0 +1,175 @@
+"""Constraint-row twins and the passage decision: the rows of `pulley_verify.obstacles` and the transcription's
+compiled rows against plain numpy restatements at seeded random states; the tilted disc's vertical extent
+against a dense sampling of the cylinder; blocked tunnels, their keep-out side and stop point from geometry."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from pulley_verify import obstacles as ob
+from pulley_verify import state as S
+from pulley_verify.dynamics import ClosedFormModel, hover_input
+from pulley_verify.geometry import smallest_vertical_extent
+from pulley_verify.ocp.transcription import Transcription
+from pulley_verify.resources import data_dir
+from pulley_verify.scenario import Tunnel, load_scenario
+
+RNG_SEED = 21
+
+
+def logistic(z):
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+def np_quadrotor_velocity(x):
+    return x[S.V_L] - x[S.LDOT] * x[S.P] - x[S.L] * np.cross(x[S.OMEGA], x[S.P])
+
+
+def np_widening(x, radius, edge, half_interval):
+    v_l, v_q = x[S.V_L], np_quadrotor_velocity(x)
+    speed = np.sqrt(max(v_l[0] ** 2 + v_l[1] ** 2, v_q[0] ** 2 + v_q[1] ** 2) + 1e-12)
+    return radius + 4.0 * edge + half_interval * speed
+
+
+def np_footprint_weight(x, tunnel: Tunnel, widening, edge):
+    quad = S.quadrotor_position(x)
+    outside = 1.0
+    for q in (x[S.X_L], 0.5 * (x[S.X_L] + quad), quad):
+        f = (logistic((q[0] - tunnel.x[0] + widening) / edge) * logistic((tunnel.x[1] + widening - q[0]) / edge)
+             * logistic((q[1] - tunnel.y[0] + widening) / edge) * logistic((tunnel.y[1] + widening - q[1]) / edge))
+        outside *= 1.0 - f
+    return 1.0 - outside
+
+
+def np_disc_half_extent(x, radius, height):
+    row = S.rotation_zyx(x[S.PHI])[2]
+    return radius * np.sqrt(row[0] ** 2 + row[1] ** 2 + 1e-6) + 0.5 * height * row[2]
+
+
+def np_slab_rows(x, tunnel: Tunnel, g, margin):
+    z_l, z_q = x[2], S.quadrotor_position(x)[2]
+    half = np_disc_half_extent(x, g.quadrotor_radius, g.quadrotor_height)
+    low, high = tunnel.z[0] + margin, tunnel.z[1] - margin
+    return np.array([low - (z_l - g.load_radius), z_l + g.load_radius - high, z_q + half - high, low - (z_q - half)])
+
+
+def np_keep_out_rows(x, tunnel: Tunnel, normal, g, stop):
+    n = np.asarray(normal)
+    support = max(n[0] * tunnel.x[0], n[0] * tunnel.x[1]) + max(n[1] * tunnel.y[0], n[1] * tunnel.y[1])
+    quad = S.quadrotor_position(x)
+    points = ((x[S.X_L], g.load_radius), (0.5 * (x[S.X_L] + quad), 0.0), (quad, g.quadrotor_radius))
+    return np.array([support + stop + r - n @ q[:2] for q, r in points] + [-stop])
+
+
+def test_disc_vertical_half_extent_is_the_highest_point_of_the_tilted_cylinder(params):
+    g = params.geometry
+    rng = np.random.default_rng(RNG_SEED)
+    phi = ca.SX.sym("phi", 3)
+    half = ca.Function("h", [phi], [ob.disc_vertical_half_extent_sym(phi, g.quadrotor_radius, g.quadrotor_height)])
+    angles = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
+    for _ in range(20):
+        attitude = rng.uniform(-0.6, 0.6, 3)
+        rotation = S.rotation_zyx(attitude)
+        rim = (g.quadrotor_radius * (np.cos(angles)[:, None] * rotation[:, 0] + np.sin(angles)[:, None] * rotation[:, 1])
+               + 0.5 * g.quadrotor_height * rotation[:, 2])
+        sampled = rim[:, 2].max()  # the top face's rim is the highest part for a tilt below 90 deg
+        assert float(half(attitude)) == pytest.approx(sampled, abs=2e-6)
+        assert float(half(attitude)) >= sampled - 1e-9  # never below the true extent (smoothing adds R eps)
+
+
+def test_row_functions_equal_their_numpy_restatements(params, random_state):
+    g = params.geometry
+    tunnel = Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.2, 1.8))
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")
+    margin, edge, stop = 0.01, 0.02, 0.2
+    x, w = ca.SX.sym("x", S.NX), ca.SX.sym("w")
+    rng = np.random.default_rng(RNG_SEED + 1)
+    for blocked, normal in ((False, (-1.0, 0.0)), (True, (-1.0, 0.0)), (True, (0.0, 1.0))):
+        passage = (ob.Passage(0, tunnel.gap, 0.26, blocked, normal),)
+        p = ca.DM(ob.tunnel_parameters(scenario.replace(tunnels=(tunnel,)), params, 0.0, passages=passage))
+        widening = ob.footprint_widening_sym(x, g.quadrotor_radius, edge, 0.03)
+        weight = ca.Function("w", [x], [ob.footprint_weight_sym(x, p, widening, edge)])
+        rows = ca.Function("g", [x, w], [ob.tunnel_rows_sym(x, p, w, params, margin, stop)])
+        for _ in range(40):
+            state = random_state(rng)
+            state[0] = rng.uniform(1.0, 5.0)
+            state[1] = rng.uniform(-1.2, 1.2)
+            wk = np_footprint_weight(state, tunnel, np_widening(state, g.quadrotor_radius, edge, 0.03), edge)
+            assert float(weight(state)) == pytest.approx(wk, rel=1e-10, abs=1e-14)
+            expected = (np_keep_out_rows(state, tunnel, normal, g, stop) if blocked
+                        else wk * np_slab_rows(state, tunnel, g, margin))
+            np.testing.assert_allclose(np.asarray(rows(state, wk)).ravel(), expected, rtol=1e-10, atol=1e-12)
+
+
+def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoints(params, random_state):
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=8, dt=0.06)
+    ocp = Transcription(params, scenario)
+    model = ClosedFormModel(params)
+    c, g, tunnel = scenario.constraints, params.geometry, scenario.tunnels[0]
+    rng = np.random.default_rng(RNG_SEED + 2)
+    xs = np.array([random_state(rng) for _ in range(ocp.N + 1)])
+    xs[:, 0] = rng.uniform(1.5, 4.5, ocp.N + 1)
+    us = hover_input(params) + 0.3 * rng.standard_normal((ocp.N, S.NU))
+    ps = ocp.node_parameters(0.0)
+    ws = ocp.windows(xs, ps)
+    lin = ocp.linearize(xs, us, ps, ws)
+    np.testing.assert_allclose(lin.g, ocp.row_values(xs, us, ps, ws), rtol=1e-12, atol=1e-12)
+    for k in range(ocp.N + 1):
+        wk = np_footprint_weight(xs[k], tunnel, np_widening(xs[k], g.quadrotor_radius, c.footprint_edge, 0.03),
+                                 c.footprint_edge)
+        assert ws[0, k] == pytest.approx(wk, rel=1e-10, abs=1e-14)
+    for k in range(ocp.N):
+        x_mid = np.asarray(ocp.F_half(xs[k], us[k])).ravel()
+        w_mid = max(ws[0, k], ws[0, k + 1])
+        expected = np.concatenate([ws[0, k] * np_slab_rows(xs[k], tunnel, g, c.margin),
+                                   w_mid * np_slab_rows(x_mid, tunnel, g, c.margin),
+                                   [c.min_tension - model.tension(xs[k], us[k]),
+                                    c.min_tension - model.tension(x_mid, us[k])]])
+        np.testing.assert_allclose(lin.g[k], expected, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([ws[0, -1] * np_slab_rows(xs[-1], tunnel, g, c.margin),
+                                                            -np.ones(6)]), rtol=1e-9, atol=1e-10)
+    assert not lin.Gu[ocp.N].any()
+    # the rows' Jacobians against central differences at one node
+    k, h = 3, 1e-6
+    for i in range(S.NX):
+        e = np.zeros(S.NX)
+        e[i] = h
+        plus, minus = xs.copy(), xs.copy()
+        plus[k] += e
+        minus[k] -= e
+        diff = (ocp.row_values(plus, us, ps, ws)[k] - ocp.row_values(minus, us, ps, ws)[k]) / (2 * h)
+        np.testing.assert_allclose(lin.Gx[k][:, i], diff, rtol=1e-5, atol=1e-6)
+
+
+def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
+    base = load_scenario(data_dir("ocp") / "fig4a.toml")
+    extent = smallest_vertical_extent(params, base.bounds)
+    margin = base.constraints.blocked_margin
+    cases = [  # (tunnel, start, expected blocked, expected face normal)
+        (Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.375, 1.625)), (0.0, 0.0, 1.0), True, (-1.0, 0.0)),
+        (Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.35, 1.65)), (0.0, 0.0, 1.0), False, (-1.0, 0.0)),
+        (Tunnel(x=(-4.0, -2.0), y=(-0.5, 0.5), z=(1.4, 1.6)), (0.0, 0.0, 1.0), True, (1.0, 0.0)),
+        (Tunnel(x=(-0.5, 0.5), y=(2.0, 3.0), z=(1.4, 1.6)), (0.0, 0.0, 1.0), True, (0.0, -1.0)),
+    ]
+    for tunnel, start, blocked, normal in cases:
+        scenario = base.replace(tunnels=(tunnel,), start_load_position=np.array(start))
+        (passage,) = ob.decide_passages(scenario, params)
+        assert passage.blocked == (tunnel.gap < extent + margin) == blocked
+        assert passage.normal == normal
+        if blocked:
+            assert passage.reason == f"tunnel 0 gap {tunnel.gap:.2f} m below the system's {extent:.2f} m extent"
+    # the stop point: the goal moved onto the start's side, the quadrotor's radius and twice stop_distance clear
+    scenario = base.replace(tunnels=(cases[0][0],))
+    passages = ob.decide_passages(scenario, params)
+    stop = ob.stop_point(scenario, params, passages)
+    expected_x = 2.0 - params.geometry.quadrotor_radius - 2 * base.constraints.stop_distance
+    np.testing.assert_allclose(stop, [expected_x, 0.0, 1.0])
+    assert Transcription(params, scenario).blocked == passages
+    # strict mode asks the paper's question: nothing is blocked
+    strict = scenario.replace(cost=dataclasses.replace(scenario.cost, mode="strict"))
+    assert not any(p.blocked for p in ob.decide_passages(strict, params))
+    assert Transcription(params, strict).ng == 0
