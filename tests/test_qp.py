@@ -31,7 +31,10 @@ QP_TOLERANCE = 1e-11
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    # tight moment and tilt bounds, so that bounds are active in the recorded QPs (the run starts from a converged
+    # plan, gently)
+    return base.replace(bounds=dataclasses.replace(base.bounds, tilt=0.25))
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +50,14 @@ def recorded(params, scenario):
         return result, ws, lin
 
     solver.sqp_iteration = recording
+    prepare = solver.prepare
+
+    def prepare_unrecorded(x_hat):  # the converged plan the run starts from is not one of the loop's QPs
+        stats = prepare(x_hat)
+        records.clear()
+        return stats
+
+    solver.prepare = prepare_unrecorded
     traj = run_mpc(params, scenario, solver_object=solver)
     assert traj.status == "completed"
     return solver, records
@@ -69,6 +80,13 @@ def _compare(solution, reference, what):
             assert error < STEP_TOLERANCE, f"{what}: {name} differs from the reference by {error:.2e} (relative)"
 
 
+def _without_rows(lin):
+    """``lin`` with its inequality rows (the scenario's obstacle and tension rows) removed: ng = 0."""
+    N = lin.N
+    return dataclasses.replace(lin, g=np.zeros((N + 1, 0)), Gx=np.zeros((N + 1, 0, S.NX)),
+                               Gu=np.zeros((N + 1, 0, S.NU)))
+
+
 def _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step):
     """``lin`` with ng random rows per node whose bounds cut through ``step`` (the solution without rows): about a
     third of them violated there (so active or slack in the new solution), a third just satisfied, a third loose."""
@@ -88,10 +106,12 @@ def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenar
     """Recorded QPs with active bounds and no rows: step and multipliers equal the reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE)
+    patterns = {**ocp.patterns, "Gx": ocp.patterns["Gx"][:0], "Gu": ocp.patterns["Gu"][:0]}
+    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE)
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
+        lin = _without_rows(lin)
         result = qp.solve(qp.assemble(lin, xs, us))
         assert result.solved, result.status
         solution = qp.stagewise(result)
@@ -116,11 +136,12 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     pattern_u = rng.random((ng, S.NU)) < 0.5
     patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
     soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
-    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
+    plain = GaussNewtonQp(ocp.N, {**patterns, "Gx": pattern_x[:0], "Gu": pattern_u[:0]}, ocp.bounds)
     qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE)
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, soft)
     positive_slacks = active_rows = active_bounds = 0
     for lin, xs, us in records:
+        lin = _without_rows(lin)
         step = plain.split(plain.solve(plain.assemble(lin, xs, us)).dz)
         rows = _with_random_rows(lin, xs, us, rng, ng, pattern_x, pattern_u, step)
         result = qp.solve(qp.assemble(rows, xs, us))
@@ -140,8 +161,8 @@ def test_structural_pattern_assembles_the_same_matrices_as_dense_blocks(params, 
     solver, records = recorded
     ocp = solver.ocp
     dense = {name: np.ones_like(pattern) for name, pattern in ocp.patterns.items()}
-    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
-    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds)
+    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows)
+    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds, soft=ocp.soft_rows)
     assert sparse_qp.P_map.nnz < dense_qp.P_map.nnz and sparse_qp.A_map.nnz < dense_qp.A_map.nnz
     for lin, xs, us in records[::5]:
         a, b = sparse_qp.assemble(lin, xs, us), dense_qp.assemble(lin, xs, us)
