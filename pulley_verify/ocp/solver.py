@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.ocp.backends.base import QpResult, StageQp
 from pulley_verify.ocp.linearization import Linearization
-from pulley_verify.ocp.qp import GaussNewtonQp, QpResult
+from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
@@ -34,7 +35,7 @@ class StepStats:
     qp_status: str = ""
     qp_fallbacks: int = 0  #: QPs of this step solved by the fallback backend after the primary failed
     fault: str = ""  #: empty when the step produced a usable solution
-    kkt_residual: float = float("nan")  #: full SQP: max(|P dz|_inf, |shooting gaps|_inf) at the returned iterate
+    kkt_residual: float = float("nan")  #: full SQP: max(|H dz|_inf, |shooting gaps|_inf) at the returned iterate
     converged: bool = True  #: full SQP: the KKT residual fell below its tolerance (RTI: always True, one QP)
     line_search_failed: bool = False  #: full SQP: a backtracking line search found no decrease
     max_slack: float = 0.0  #: largest slack of the soft rows in the last QP (m for geometry, N for tension rows)
@@ -47,7 +48,7 @@ class Iterate:
 
     xs: np.ndarray  #: (N + 1, 20)
     us: np.ndarray  #: (N, 5)
-    y: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    y: np.ndarray = field(default_factory=lambda: np.zeros((0, S.NX)))  #: (N, 20) multipliers of the shooting gaps
 
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
@@ -68,12 +69,14 @@ class GaussNewtonSqp:
         self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
                                 backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
                                 max_iter=sv.qp_max_iter)
-        self.iterate: Iterate | None = None
+        self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
+        self.solution: Iterate | None = None  #: the plan of the last successful step
+        self.last_qp_data: StageQp | None = None  #: the last QP assembled
 
     def initial_iterate(self, x_hat: np.ndarray) -> Iterate:
         """All nodes at the measured state, inputs at the hover input."""
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
-                       np.zeros(self.qp.n_eq + self.qp.n_ineq))
+                       np.zeros((self.N, S.NX)))
 
     def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
                                                                                      Linearization]:
@@ -98,26 +101,20 @@ class GaussNewtonSqp:
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
         if result.solved and lin.ng:
-            slack = self.qp.slacks(result.dz)
+            slack = result.slacks
             stats.max_slack = float(np.max(slack))
             stats.max_geometry_slack = float(np.max(slack[:, :self.ocp.ng - 2], initial=0.0))
         self.last_qp_data = data
         return result, ws, lin
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
-        dxs, dus = self.qp.split(result.dz)
-        new = Iterate(it.xs + alpha * dxs, it.us + alpha * dus, result.y.copy())
-        return new
+        return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy())
 
     def shift(self, it: Iterate) -> Iterate:
         """Shift the primal and dual iterate by one interval (the last node repeated)."""
         xs = np.vstack([it.xs[1:], it.xs[-1:]])
         us = np.vstack([it.us[1:], it.us[-1:]])
-        y = it.y
-        if y.size:
-            nx = S.NX
-            eq = y[:self.qp.n_eq].reshape(self.N, nx)
-            y = np.concatenate([np.vstack([eq[1:], eq[-1:]]).ravel(), y[self.qp.n_eq:]])
+        y = np.vstack([it.y[1:], it.y[-1:]]) if it.y.size else it.y
         return Iterate(xs, us, y)
 
     def embed(self, x_hat: np.ndarray) -> Iterate:
@@ -147,13 +144,17 @@ class GaussNewtonSqp:
         """l1 merit: the soft-constrained objective plus mu |shooting gaps|_1."""
         return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us))))
 
-    def kkt_residual(self, lin, it: Iterate, result: QpResult) -> float:
-        """max(|P dz|_inf, |gaps|_inf): with the QP's multipliers, P dz is minus the gradient of the NLP's Lagrangian
-        at the iterate (the QP's stationarity P dz + q + A' y = 0), and the gaps its primal infeasibility."""
-        n = self.qp.n_primal  # P has no primal-slack cross terms; the slacks are re-solved by every QP
-        stationarity = self.qp.hessian(self.last_qp_data)[:n, :n] @ result.dz[:n]
+    def kkt_residual(self, lin: Linearization, it: Iterate, result: QpResult) -> float:
+        """max(|H dz|_inf, |gaps|_inf) of the QP at ``it``: with the QP's multipliers, H dz (the Gauss-Newton
+        Hessian times the primal step, stage by stage) is minus the gradient of the NLP's Lagrangian at the iterate
+        (the QP's stationarity H dz + grad + constraint terms = 0), and the gaps are its primal infeasibility."""
+        d, dxs, dus = self.last_qp_data, result.dxs, result.dus
+        hx = np.einsum("kij,kj->ki", d.Q, dxs)
+        hx[:-1] += np.einsum("kji,kj->ki", d.S, dus)
+        hu = np.einsum("kij,kj->ki", d.S, dxs[:-1]) + np.einsum("kij,kj->ki", d.R, dus)
+        hx[0] = 0.0  # dx_0 is fixed: no stationarity condition there
         gaps = lin.x_next - it.xs[1:]
-        return float(max(np.max(np.abs(stationarity)), np.max(np.abs(gaps))))
+        return float(max(np.max(np.abs(hx)), np.max(np.abs(hu)), np.max(np.abs(gaps))))
 
     def solve_nlp(self, it: Iterate, t: float, stats: StepStats, *, max_iter: int) -> Iterate:
         """Gauss-Newton SQP from ``it`` (node 0 the measured state) until the KKT residual is below
@@ -171,9 +172,9 @@ class GaussNewtonSqp:
             if stats.kkt_residual < tol:
                 stats.converged = True
                 return self.apply(it, result)
-            mu = max(mu, 1.1 * float(np.max(np.abs(result.y[:self.qp.n_eq]), initial=0.0)))
+            mu = max(mu, 1.1 * float(np.max(np.abs(result.solution.dynamics), initial=0.0)))
             gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
-            slope = float(self.last_qp_data.q @ result.dz) - mu * gaps
+            slope = self.last_qp_data.linear_cost(result.solution, self.qp.soft) - mu * gaps
             phi0 = self.merit(it, ps, ws, mu)
             alpha = 1.0
             while True:
@@ -194,8 +195,7 @@ class GaussNewtonSqp:
         stats = StepStats()
         start = time.perf_counter()
         self.iterate = None
-        solution = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
-        self.iterate = solution
+        self.iterate = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
         stats.total = time.perf_counter() - start
         return stats
 
@@ -241,7 +241,7 @@ class RtiSolver(GaussNewtonSqp):
             if not result.solved:
                 raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
-            if np.max(np.abs(result.dz[:self.qp.n_primal])) < tol:
+            if result.step_size < tol:
                 return it
         raise RuntimeError(f"RTI did not converge in {max_iter} iterations")
 
