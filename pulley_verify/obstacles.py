@@ -40,6 +40,9 @@ _EXPONENT_CAP = 50.0
 _DISC_SMOOTHING = 1e-3
 #: Edge widths of the footprint weight inside the widening: the weight is >= 0.98 per edge at the plates' edge.
 _EDGE_WIDTHS = 4.0
+#: m: a slab row away from a tunnel reads -INACTIVE_ROW (strictly met, so its multiplier is zero and unique):
+#: row = w slab - (1 - w) INACTIVE_ROW, i.e. slab <= INACTIVE_ROW (1 - w) / w (0.2 mm at the plates' edge)
+INACTIVE_ROW = 0.01
 
 
 # --- the paper's potential (13)-(15), "strict" mode -------------------------------------------------------------
@@ -153,13 +156,15 @@ def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, st
 
 
 def tunnel_rows_sym(x, tunnel, weight, params: PhysicalParams, margin: float, stop_distance: float):
-    """The `ROWS_PER_TUNNEL` rows of one tunnel at ``x``: the slab rows times the frozen footprint ``weight`` for a
-    passable tunnel, the keep-out rows for a blocked one (``blocked`` is 0 or 1)."""
+    """The `ROWS_PER_TUNNEL` rows of one tunnel at ``x``: for a passable tunnel the slab rows blended by the frozen
+    footprint ``weight`` w with a strictly met constant, w slab - (1 - w) `INACTIVE_ROW`; for a blocked one
+    (``blocked`` is 0 or 1) the keep-out rows."""
     g = params.geometry
     slab = slab_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, g.quadrotor_height, margin)
     keep_out = keep_out_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, stop_distance)
     blocked = tunnel[BLOCKED]
-    return tunnel[ACTIVE] * ((1.0 - blocked) * weight * slab + blocked * keep_out)
+    passable = weight * slab - (1.0 - weight) * INACTIVE_ROW
+    return tunnel[ACTIVE] * ((1.0 - blocked) * passable + blocked * keep_out)
 
 
 # --- can a tunnel be passed? -------------------------------------------------------------------------------------

@@ -101,7 +101,7 @@ def test_row_functions_equal_their_numpy_restatements(params, random_state):
             wk = np_footprint_weight(state, tunnel, np_widening(state, g.quadrotor_radius, edge, 0.03), edge)
             assert float(weight(state)) == pytest.approx(wk, rel=1e-10, abs=1e-14)
             expected = (np_keep_out_rows(state, tunnel, normal, g, stop) if blocked
-                        else wk * np_slab_rows(state, tunnel, g, margin))
+                        else wk * np_slab_rows(state, tunnel, g, margin) - (1 - wk) * ob.INACTIVE_ROW)
             np.testing.assert_allclose(np.asarray(rows(state, wk)).ravel(), expected, rtol=1e-10, atol=1e-12)
 
 
@@ -110,6 +110,7 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
     ocp = Transcription(params, scenario)
     model = ClosedFormModel(params)
     c, g, tunnel = scenario.constraints, params.geometry, scenario.tunnels[0]
+    inactive = ob.INACTIVE_ROW
     rng = np.random.default_rng(RNG_SEED + 2)
     xs = np.array([random_state(rng) for _ in range(ocp.N + 1)])
     xs[:, 0] = rng.uniform(1.5, 4.5, ocp.N + 1)
@@ -125,13 +126,13 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
     for k in range(ocp.N):
         x_mid = np.asarray(ocp.F_half(xs[k], us[k])).ravel()
         w_mid = max(ws[0, k], ws[0, k + 1])
-        expected = np.concatenate([ws[0, k] * np_slab_rows(xs[k], tunnel, g, c.margin),
-                                   w_mid * np_slab_rows(x_mid, tunnel, g, c.margin),
+        expected = np.concatenate([ws[0, k] * np_slab_rows(xs[k], tunnel, g, c.margin) - (1 - ws[0, k]) * inactive,
+                                   w_mid * np_slab_rows(x_mid, tunnel, g, c.margin) - (1 - w_mid) * inactive,
                                    [c.min_tension - model.tension(xs[k], us[k]),
                                     c.min_tension - model.tension(x_mid, us[k])]])
         np.testing.assert_allclose(lin.g[k], expected, rtol=1e-9, atol=1e-10)
-    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([ws[0, -1] * np_slab_rows(xs[-1], tunnel, g, c.margin),
-                                                            -np.ones(6)]), rtol=1e-9, atol=1e-10)
+    last = ws[0, -1] * np_slab_rows(xs[-1], tunnel, g, c.margin) - (1 - ws[0, -1]) * inactive
+    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([last, -np.ones(6)]), rtol=1e-9, atol=1e-10)
     assert not lin.Gu[ocp.N].any()
     # the rows' Jacobians against central differences at one node
     k, h = 3, 1e-6

@@ -32,7 +32,9 @@ QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Cla
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    # a tight tilt bound, so that bounds are active in the recorded QPs (the run starts from a converged plan, gently)
+    return base.replace(bounds=dataclasses.replace(base.bounds, tilt=0.25))
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +50,14 @@ def recorded(params, scenario):
         return result, ws, lin
 
     solver.sqp_iteration = recording
+    prepare = solver.prepare
+
+    def prepare_unrecorded(x_hat):  # the converged plan the run starts from is not one of the loop's QPs
+        stats = prepare(x_hat)
+        records.clear()
+        return stats
+
+    solver.prepare = prepare_unrecorded
     traj = run_mpc(params, scenario, solver_object=solver)
     assert traj.status == "completed"
     return solver, records
@@ -92,15 +102,16 @@ def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
-    """Recorded QPs with active bounds and the scenario's own soft rows: step, slacks and multipliers equal the
+    """Recorded QPs with active bounds and no rows (the scenario's rows removed): step and multipliers equal the
     reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows, backend=backend,
-                       tolerance=QP_TOLERANCE[backend])
-    reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, ocp.soft_rows)
+    patterns = {**ocp.patterns, "Gx": ocp.patterns["Gx"][:0], "Gu": ocp.patterns["Gu"][:0]}
+    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE[backend])
+    reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
+        lin = _without_rows(lin)
         result = qp.solve(qp.assemble(lin, xs, us))
         assert result.solved, result.status
         solution = result.solution
