@@ -97,11 +97,14 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     sensor = Sensor(scenario.measurement)
-    mpc.prepare(x)  # the first OCP solved to convergence at the (known) start state before the clock starts
+    prepared = mpc.prepare(x)  # the first OCP solved to convergence at the (known) start state, before the clock
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
     consecutive, status, messages = 0, "completed", []
+    if prepared.fault or not prepared.converged:
+        messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
+                        f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
     with DeferredInterrupt() as interrupt:
         for k in range(steps):

@@ -195,7 +195,11 @@ class GaussNewtonSqp:
         stats = StepStats()
         start = time.perf_counter()
         self.iterate = None
-        self.iterate = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
+        try:
+            self.iterate = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
+        except (RuntimeError, FloatingPointError) as exc:  # the loop then starts from hover, and says so
+            self.iterate = None
+            stats.fault = f"converged start plan failed: {exc}"
         stats.total = time.perf_counter() - start
         return stats
 
