@@ -52,7 +52,9 @@ def kkt_residuals(data, solution, soft, x_bounded):
 
 @pytest.mark.parametrize("backend", QP_BACKENDS)
 def test_each_qp_solution_meets_its_kkt_conditions(params, scenario, backend):
-    scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend))
+    # a tight tilt bound, so that the first steps from hover reach it
+    scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend),
+                                bounds=dataclasses.replace(scenario.bounds, tilt=0.1))
     solver = RtiSolver(params, scenario)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     tol = 10 * scenario.solver.qp_tolerance
@@ -72,13 +74,36 @@ def test_each_qp_solution_meets_its_kkt_conditions(params, scenario, backend):
     assert active_bounds > 0  # the check covered active inequality constraints too
 
 
+def _tight(scenario):
+    """The scenario with the full SQP's KKT tolerance at 1e-9."""
+    return scenario.replace(solver=dataclasses.replace(scenario.solver, kkt_tolerance=1e-9))
+
+
+def test_a_full_sqp_step_that_hits_its_iteration_limit_is_flagged(params, scenario):
+    """Two SQP iterations cannot reach a KKT residual of 1e-14: every step says so (converged False, its residual
+    over the tolerance), and the run's summary counts them."""
+    from pulley_verify.mpc import run_mpc, summarize
+
+    short = scenario.replace(duration=3 * scenario.horizon.dt,
+                             solver=dataclasses.replace(scenario.solver, kkt_tolerance=1e-14))
+    sqp = FullSqpSolver(params, short, max_iter=2)
+    traj = run_mpc(params, short, solver_object=sqp)
+    assert traj.kkt_residual.shape == (3,) and np.all(np.isfinite(traj.kkt_residual))
+    summary = summarize(traj, params, short)
+    assert summary["sqp_unconverged_steps"] == 3 and not traj.converged.any()
+    assert np.all(traj.kkt_residual >= 1e-14) and np.all(traj.sqp_iterations == 2)
+    assert summary["max_kkt_residual"] == pytest.approx(traj.kkt_residual.max())
+
+
 def test_rti_iterated_to_convergence_equals_full_sqp(params):
     """Free flight (a unique solution): both reach the same point from the same start."""
     scenario = load_scenario(TESTS / "free_flight.toml").with_horizon(N=20, dt=0.12)
     x0 = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     rti = RtiSolver(params, scenario).converge(x0, 0.0, tol=1e-11)
-    sqp = FullSqpSolver(params, scenario, tol=1e-11, max_iter=200)
-    full = sqp.solve_nlp(x0, 0.0, StepStats())
+    sqp = FullSqpSolver(params, _tight(scenario), max_iter=200)
+    stats = StepStats()
+    full = sqp.solve_nlp(sqp.embed(x0), 0.0, stats, max_iter=200)
+    assert stats.converged and stats.kkt_residual < 1e-9 and not stats.line_search_failed
     assert np.max(np.abs(rti.xs - full.xs)) < 1e-6
     assert np.max(np.abs(rti.us - full.us)) < 1e-6
     assert np.max(np.abs(sqp.ocp.defects(full.xs, full.us))) < 1e-8  # a feasible point of the NLP
@@ -89,7 +114,10 @@ def test_full_sqp_solution_is_a_fixed_point_of_rti(params, scenario):
     """With a tunnel the NLP is non-convex (the two may find different local minima from hover); the full SQP's
     solution must still be a stationary point that RTI iterations do not leave."""
     x0 = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
-    full = FullSqpSolver(params, scenario, tol=1e-11, max_iter=200).solve_nlp(x0, 0.0, StepStats())
+    sqp = FullSqpSolver(params, _tight(scenario))
+    stats = StepStats()
+    full = sqp.solve_nlp(sqp.embed(x0), 0.0, stats, max_iter=200)
+    assert stats.converged, stats.kkt_residual
     rti = RtiSolver(params, scenario)
     rti.iterate = full.copy()
     again = rti.converge(x0, 0.0, tol=1e-11)

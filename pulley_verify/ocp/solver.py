@@ -180,7 +180,8 @@ class GaussNewtonSqp:
             while True:
                 trial = self.apply(it, result, alpha)
                 phi = self.merit(trial, ps, ws, mu)
-                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+                # Armijo, with the merit's round-off (1e-12 relative) forgiven near convergence
+                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) + 1e-12 * abs(phi0):
                     break
                 alpha *= 0.5
                 if alpha < 1e-6:

@@ -1,0 +1,64 @@
+"""Closed loops with obstacles as constraints, judged by `verify` (Drake geometry, step replay, tension at every
+1 ms sample): tunnels approached against +x and along y are passed through; a tunnel whose gap is below the
+system's smallest vertical extent is not entered: the vehicle stops clear of it and `plan` says "blocked" (exit 1).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pulley_verify import state as S
+from pulley_verify.geometry import smallest_vertical_extent
+from pulley_verify.mpc import plan
+from pulley_verify.scenario import load_scenario
+from pulley_verify.verify import verify_run
+
+TESTS = Path(__file__).resolve().parent / "scenarios"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["reverse_tunnel", "tunnel_along_y"])
+def test_a_tunnel_from_another_side_is_passed_through(params, tmp_path, name):
+    scenario = load_scenario(TESTS / f"{name}.toml")
+    traj, summary = plan(scenario, tmp_path, params)
+    report = verify_run(tmp_path, params=params)
+    assert report["passed"], report["failures"]
+    assert summary["reached"] and summary["taut"] and summary["status"] == "completed"
+    # through, not around: the load was inside the tunnel's footprint, between its plates
+    tunnel = scenario.tunnels[0]
+    load = traj.x_fine[:, S.X_L]
+    inside = ((load[:, 0] > tunnel.x[0]) & (load[:, 0] < tunnel.x[1]) & (load[:, 1] > tunnel.y[0])
+              & (load[:, 1] < tunnel.y[1]))
+    assert inside.any()
+    assert np.all((load[inside, 2] > tunnel.z[0]) & (load[inside, 2] < tunnel.z[1]))
+
+
+@pytest.mark.slow
+def test_a_gap_below_the_systems_extent_is_blocked_a_safe_stop(params, tmp_path):
+    path = TESTS / "blocked_tunnel.toml"
+    scenario = load_scenario(path)
+    extent = smallest_vertical_extent(params, scenario.bounds)
+    out = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "pulley_verify", "plan", str(path), "--out", str(out), "--quiet"],
+                            capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 1, result.stderr  # the goal was not reached, though nothing collided
+    expected = f"blocked: tunnel 0 gap 0.25 m below the system's {extent:.2f} m extent"
+    assert expected in result.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == expected and not summary["reached"] and summary["taut"]
+    report = verify_run(out, params=params)
+    assert report["passed"] and report["collision_free"], report["failures"]
+    # stopped in front: every body stays on the start's side of the plates, the load near the stop point
+    tunnel = scenario.tunnels[0]
+    data = np.load(out / "trajectory.npz")
+    quad = S.quadrotor_position(data["x_fine"])
+    radius = params.geometry.quadrotor_radius
+    assert np.all(quad[:, 0] + radius < tunnel.x[0]) and np.all(data["x_fine"][:, 0] < tunnel.x[0])
+    stop_x = tunnel.x[0] - radius - 2 * scenario.constraints.stop_distance
+    assert abs(data["x"][-1, 0] - stop_x) < scenario.solver.goal_tolerance
