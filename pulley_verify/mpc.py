@@ -101,7 +101,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
-    consecutive, status, messages = 0, "completed", []
+    consecutive, stuck, status, messages = 0, 0, "completed", []
     if prepared.fault or not prepared.converged:
         messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
                         f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
@@ -116,6 +116,13 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
             stats_list.append(stats)
             sol = getattr(mpc, "solution", None)
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
+            stuck = stuck + 1 if stats.max_geometry_slack > scenario.constraints.stuck_slack else 0
+            if stuck >= scenario.constraints.stuck_steps:  # the rows cannot be met: stop in front instead
+                why = (f"constraints not met (geometry slack {stats.max_geometry_slack * 100:.1f} cm for "
+                       f"{stuck} steps)")
+                mpc.ocp.block(stats.worst_tunnel, x[S.X_L], t, why)
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {stats.worst_tunnel} blocked: {why}")
+                stuck = 0
             if stats.fault:
                 consecutive += 1
                 messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")

@@ -182,9 +182,12 @@ class Passage:
     extent: float  #: m, the system's smallest vertical extent (`geometry.smallest_vertical_extent`)
     blocked: bool  #: gap < extent + [constraints] blocked_margin
     normal: tuple[float, float]  #: outward normal of the footprint face on the start's side (keep-out side)
+    why: str = ""  #: set when blocked during the run because its rows could not be met (`Transcription.block`)
 
     @property
     def reason(self) -> str:
+        if self.why:
+            return f"tunnel {self.index} {self.why}"
         return f"tunnel {self.index} gap {self.gap:.2f} m below the system's {self.extent:.2f} m extent"
 
 

@@ -67,7 +67,9 @@ class ConstraintSettings:
     tension_l1: float  #: 1/N
     tension_l2: float  #: 1/N^2
     blocked_margin: float  #: m: a tunnel whose gap is below the smallest vertical extent plus this is blocked
-    stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its widened footprint
+    stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its footprint
+    stuck_slack: float  #: m: a geometry slack above this ...
+    stuck_steps: int  #: ... for this many MPC steps in a row blocks that tunnel during the run
 
 
 @dataclass(frozen=True)
@@ -319,9 +321,10 @@ def _build(root: Table, path: Path) -> Scenario:
     cost.finish()
     constraints = root.table("constraints")
     positive = ("footprint_edge", "geometry_l2", "tension_l2")
-    constraint_values = ConstraintSettings(**{f.name: constraints.number(f.name, positive=f.name in positive,
-                                                                         nonnegative=f.name not in positive)
-                                              for f in dataclasses.fields(ConstraintSettings)})
+    constraint_values = ConstraintSettings(
+        **{f.name: constraints.number(f.name, positive=f.name in positive, nonnegative=f.name not in positive)
+           for f in dataclasses.fields(ConstraintSettings) if f.name != "stuck_steps"},
+        stuck_steps=constraints.integer("stuck_steps", minimum=1))
     constraints.finish()
     weights = _section(root, "weights", Weights, number_reader)
     potential = root.table("potential")

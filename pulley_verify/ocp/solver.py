@@ -40,6 +40,7 @@ class StepStats:
     line_search_failed: bool = False  #: full SQP: a backtracking line search found no decrease
     max_slack: float = 0.0  #: largest slack of the soft rows in the last QP (m for geometry, N for tension rows)
     max_geometry_slack: float = 0.0  #: m, the largest among the geometry rows
+    worst_tunnel: int = -1  #: the tunnel whose rows have that slack (-1: none)
 
 
 @dataclass
@@ -103,7 +104,10 @@ class GaussNewtonSqp:
         if result.solved and lin.ng:
             slack = result.slacks
             stats.max_slack = float(np.max(slack))
-            stats.max_geometry_slack = float(np.max(slack[:, :self.ocp.ng - 2], initial=0.0))
+            per_tunnel = self.ocp.geometry_slack_per_tunnel(slack)
+            if per_tunnel.size:
+                stats.worst_tunnel = int(np.argmax(per_tunnel))
+                stats.max_geometry_slack = float(per_tunnel[stats.worst_tunnel])
         self.last_qp_data = data
         return result, ws, lin
 

@@ -17,6 +17,7 @@ then the tension rows T_min - T(x_k, u_k) and T_min - T(x_{k+1/2}, u_k) (N). At 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import casadi as ca
@@ -83,11 +84,7 @@ class Transcription:
         self.soft_rows = self._soft_row_weights()
         # node parameters of static tunnels are computed once, not per MPC step
         self._moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in scenario.tunnels)
-        self._static_parameters = np.concatenate([self.x_des(), self.u_des(),
-                                                  ob.tunnel_parameters(scenario, params, 0.0,
-                                                                       passages=self.passages)])
-        self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
-        self._static_columns.setflags(write=False)
+        self._set_parameters()
         self._parameter_velocity = np.zeros(self.n_p)  # d(parameters)/dt of moving tunnels
         for j, tunnel in enumerate(scenario.tunnels):
             base = S.NX + S.NU + j * ob.TUNNEL_PARAMS
@@ -96,6 +93,25 @@ class Transcription:
                 self._parameter_velocity[base + index] = speed
 
     # --- parameters --------------------------------------------------------------------------------------------
+    def _set_parameters(self) -> None:
+        """The node parameters at t = 0 (goal or stop point, u_des, tunnels) of the current passages."""
+        tunnels = ob.tunnel_parameters(self.scenario, self.params, 0.0, passages=self.passages)
+        self._static_parameters = np.concatenate([self.x_des(), self.u_des(), tunnels])
+        self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
+        self._static_columns.setflags(write=False)
+
+    def block(self, index: int, load_position: np.ndarray, t: float, why: str) -> None:
+        """Block tunnel ``index`` during the run (its rows could not be met): its rows become the keep-out
+        half-space on the side of ``load_position`` (m) at time ``t`` (s), and the goal the stop point in front of
+        it. Only parameters change: nothing is rebuilt."""
+        tunnel = self.scenario.tunnels[index].at(t)
+        passages = list(self.passages)
+        passages[index] = dataclasses.replace(passages[index], blocked=True, why=why,
+                                              normal=ob.face_toward(tunnel, load_position))
+        self.passages = tuple(passages)
+        self.goal_position = ob.stop_point(self.scenario, self.params, self.passages)
+        self._set_parameters()
+
     def x_des(self) -> np.ndarray:
         """The desired hanging state: at the goal, or at the stop point in front of a blocked tunnel."""
         return S.hanging_state(self.goal_position, self.scenario.goal_cable_length)
@@ -105,10 +121,10 @@ class Transcription:
 
     @property
     def blocked(self) -> tuple[ob.Passage, ...]:
-        """The blocked tunnels that moved the goal to a stop point (empty when the goal is reachable)."""
-        if np.array_equal(self.goal_position, self.scenario.goal_load_position):
-            return ()
-        return tuple(p for p in self.passages if p.blocked)
+        """The blocked tunnels that moved the goal to a stop point or were blocked during the run (empty when the
+        goal is reachable)."""
+        goal_moved = not np.array_equal(self.goal_position, self.scenario.goal_load_position)
+        return tuple(p for p in self.passages if p.blocked and (goal_moved or p.why))
 
     def node_parameters(self, t: float) -> np.ndarray:
         """Parameters (n_p, N + 1) of the nodes of a horizon starting at time ``t`` (s), each at its own time.
@@ -220,6 +236,12 @@ class Transcription:
             self.terminal_rows = fn["terminal_rows"]
             names += ["rows", "rows_linearization", "terminal_rows"]
         self._calls = {name: BufferedCall(getattr(self, name)) for name in names}
+
+    def geometry_slack_per_tunnel(self, slacks: np.ndarray) -> np.ndarray:
+        """The largest slack (m) of each tunnel's rows (nodes and midpoints) in a QP's slacks (N + 1, ng)."""
+        nt = self.n_tunnels
+        rows = slacks[:, :2 * ob.ROWS_PER_TUNNEL * nt].reshape(-1, 2, nt, ob.ROWS_PER_TUNNEL)
+        return rows.max(axis=(0, 1, 3)) if nt else np.zeros(0)
 
     def _soft_row_weights(self) -> SoftRowWeights:
         """Slack prices per row (`[constraints]`): geometry rows per m, tension rows per N."""
