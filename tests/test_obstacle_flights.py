@@ -1,6 +1,8 @@
 """Closed loops with obstacles as constraints, judged by `verify` (Drake geometry, step replay, tension at every
 1 ms sample): tunnels approached against +x and along y are passed through; a tunnel whose gap is below the
-system's smallest vertical extent is not entered: the vehicle stops clear of it and `plan` says "blocked" (exit 1).
+system's smallest vertical extent is not entered: the vehicle stops clear of it and `plan` says "blocked" (exit 1);
+rows that cannot be met block their tunnel during the run. (Two tunnels at different heights and a moving tunnel:
+`test_closed_loop.py`, ``two_tunnels`` and ``moving_tunnel``.)
 """
 
 from __future__ import annotations
@@ -62,3 +64,16 @@ def test_a_gap_below_the_systems_extent_is_blocked_a_safe_stop(params, tmp_path)
     assert np.all(quad[:, 0] + radius < tunnel.x[0]) and np.all(data["x_fine"][:, 0] < tunnel.x[0])
     stop_x = tunnel.x[0] - radius - 2 * scenario.constraints.stop_distance
     assert abs(data["x"][-1, 0] - stop_x) < scenario.solver.goal_tolerance
+
+
+@pytest.mark.slow
+def test_rows_that_cannot_be_met_block_the_tunnel_during_the_run(params, tmp_path):
+    """Two overlapping tunnels leave 0.15 m, though each gap alone is wide enough: the slacks persist at the
+    entrance, the tunnel is blocked during the run, and the vehicle stops clear of the plates."""
+    scenario = load_scenario(TESTS / "overlapping_tunnels.toml")
+    traj, summary = plan(scenario, tmp_path, params)
+    assert summary["status"].startswith("blocked: tunnel ") and "constraints not met" in summary["status"]
+    assert not summary["reached"] and summary["taut"]
+    report = verify_run(tmp_path, params=params)
+    assert report["passed"] and report["min_clearance_m"] > 0.05, report["failures"]
+    assert np.all(traj.x_fine[:, 0] < scenario.tunnels[0].x[0])  # the load never went under a plate
