@@ -240,8 +240,10 @@ class Transcription:
     def geometry_slack_per_tunnel(self, slacks: np.ndarray) -> np.ndarray:
         """The largest slack (m) of each tunnel's rows (nodes and midpoints) in a QP's slacks (N + 1, ng)."""
         nt = self.n_tunnels
+        if not nt:
+            return np.zeros(0)
         rows = slacks[:, :2 * ob.ROWS_PER_TUNNEL * nt].reshape(-1, 2, nt, ob.ROWS_PER_TUNNEL)
-        return rows.max(axis=(0, 1, 3)) if nt else np.zeros(0)
+        return rows.max(axis=(0, 1, 3))
 
     def _soft_row_weights(self) -> SoftRowWeights:
         """Slack prices per row (`[constraints]`): geometry rows per m, tension rows per N."""
