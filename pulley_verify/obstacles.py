@@ -180,7 +180,8 @@ class Passage:
     index: int
     gap: float  #: m
     extent: float  #: m, the system's smallest vertical extent (`geometry.smallest_vertical_extent`)
-    blocked: bool  #: gap < extent + [constraints] blocked_margin
+    margin: float  #: m, [constraints] margin: the rows keep it from each plate
+    blocked: bool  #: gap < extent + 2 margin: the rows cannot be met with the system level and the cable vertical
     normal: tuple[float, float]  #: outward normal of the footprint face on the start's side (keep-out side)
     why: str = ""  #: set when blocked during the run because its rows could not be met (`Transcription.block`)
 
@@ -188,7 +189,8 @@ class Passage:
     def reason(self) -> str:
         if self.why:
             return f"tunnel {self.index} {self.why}"
-        return f"tunnel {self.index} gap {self.gap:.2f} m below the system's {self.extent:.2f} m extent"
+        return (f"tunnel {self.index} gap {self.gap:.3g} m below the system's {self.extent:.3g} m extent "
+                f"plus 2 x {self.margin:.3g} m margin")
 
 
 def face_toward(tunnel: Tunnel, point: np.ndarray) -> tuple[float, float]:
@@ -199,13 +201,16 @@ def face_toward(tunnel: Tunnel, point: np.ndarray) -> tuple[float, float]:
 
 
 def decide_passages(scenario: Scenario, params: PhysicalParams) -> tuple[Passage, ...]:
-    """For each tunnel (at t = 0), whether its gap admits the system (strict mode: always, the paper's question)."""
+    """For each tunnel (at t = 0), whether its gap admits the system: blocked when the gap is below the smallest
+    vertical extent plus twice the rows' margin, where the rows cannot be met even with the system level and its
+    cable vertical at its shortest (strict mode: never, the paper's question)."""
     extent = smallest_vertical_extent(params, scenario.bounds)
+    margin = scenario.constraints.margin
     out = []
     for j, tunnel in enumerate(scenario.tunnels):
-        blocked = (scenario.cost.mode == "extended"
-                   and tunnel.gap < extent + scenario.constraints.blocked_margin)
-        out.append(Passage(index=j, gap=tunnel.gap, extent=extent, blocked=blocked,
+        # 1e-9 m: a gap written as 1.64 - 1.36 is 0.27999999999999997
+        blocked = scenario.cost.mode == "extended" and tunnel.gap < extent + 2.0 * margin - 1e-9
+        out.append(Passage(index=j, gap=tunnel.gap, extent=extent, margin=margin, blocked=blocked,
                            normal=face_toward(tunnel, scenario.start_load_position)))
     return tuple(out)
 

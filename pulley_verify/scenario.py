@@ -66,7 +66,6 @@ class ConstraintSettings:
     geometry_l2: float  #: 1/m^2: quadratic price of a geometry row's slack
     tension_l1: float  #: 1/N
     tension_l2: float  #: 1/N^2
-    blocked_margin: float  #: m: a tunnel whose gap is below the smallest vertical extent plus this is blocked
     stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its footprint
     stuck_slack: float  #: m: a geometry slack above this ...
     stuck_steps: int  #: ... for this many MPC steps in a row blocks that tunnel during the run

@@ -109,7 +109,7 @@ def test_pseudo_huber_is_quadratic_near_the_goal_and_linear_far_away():
 def _passable(scenario):
     from pulley_verify.obstacles import Passage
 
-    return tuple(Passage(j, t.gap, 0.0, False, (-1.0, 0.0)) for j, t in enumerate(scenario.tunnels))
+    return tuple(Passage(j, t.gap, 0.0, 0.0, False, (-1.0, 0.0)) for j, t in enumerate(scenario.tunnels))
 
 
 @pytest.mark.parametrize("mode", ["extended", "strict"])

@@ -89,7 +89,7 @@ def test_row_functions_equal_their_numpy_restatements(params, random_state):
     x, w = ca.SX.sym("x", S.NX), ca.SX.sym("w")
     rng = np.random.default_rng(RNG_SEED + 1)
     for blocked, normal in ((False, (-1.0, 0.0)), (True, (-1.0, 0.0)), (True, (0.0, 1.0))):
-        passage = (ob.Passage(0, tunnel.gap, 0.26, blocked, normal),)
+        passage = (ob.Passage(0, tunnel.gap, 0.26, margin, blocked, normal),)
         p = ca.DM(ob.tunnel_parameters(scenario.replace(tunnels=(tunnel,)), params, 0.0, passages=passage))
         widening = ob.footprint_widening_sym(x, g.quadrotor_radius, edge, 0.03)
         weight = ca.Function("w", [x], [ob.footprint_weight_sym(x, p, widening, edge)])
@@ -149,7 +149,7 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
 def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
     extent = smallest_vertical_extent(params, base.bounds)
-    margin = base.constraints.blocked_margin
+    margin = 2 * base.constraints.margin
     cases = [  # (tunnel, start, expected blocked, expected face normal)
         (Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.375, 1.625)), (0.0, 0.0, 1.0), True, (-1.0, 0.0)),
         (Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.35, 1.65)), (0.0, 0.0, 1.0), False, (-1.0, 0.0)),
@@ -159,10 +159,11 @@ def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
     for tunnel, start, blocked, normal in cases:
         scenario = base.replace(tunnels=(tunnel,), start_load_position=np.array(start))
         (passage,) = ob.decide_passages(scenario, params)
-        assert passage.blocked == (tunnel.gap < extent + margin) == blocked
+        assert passage.blocked == (tunnel.gap < extent + margin - 1e-9) == blocked
         assert passage.normal == normal
         if blocked:
-            assert passage.reason == f"tunnel 0 gap {tunnel.gap:.2f} m below the system's {extent:.2f} m extent"
+            assert passage.reason == (f"tunnel 0 gap {tunnel.gap:.3g} m below the system's {extent:.3g} m extent "
+                                      "plus 2 x 0.01 m margin")
     # the stop point: the goal moved onto the start's side, the quadrotor's radius and twice stop_distance clear
     scenario = base.replace(tunnels=(cases[0][0],))
     passages = ob.decide_passages(scenario, params)
