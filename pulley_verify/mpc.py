@@ -97,12 +97,14 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = "rti", 
     steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     sensor = Sensor(scenario.measurement)
-    prepared = mpc.prepare(x)  # the first OCP solved to convergence at the (known) start state, before the clock
+    # "extended": the first OCP solved to convergence at the (known) start state, before the clock starts;
+    # "strict" is the paper's method as it was first reproduced, from the all-hover guess (docs/obstacles.md)
+    prepared = mpc.prepare(x) if scenario.cost.mode == "extended" else None
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
     consecutive, stuck, status, messages = 0, 0, "completed", []
-    if prepared.fault or not prepared.converged:
+    if prepared is not None and (prepared.fault or not prepared.converged):
         messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
                         f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
