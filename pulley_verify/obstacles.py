@@ -48,13 +48,14 @@ INACTIVE_ROW = 0.01
 # --- the paper's potential (13)-(15), "strict" mode -------------------------------------------------------------
 
 def cable_points_sym(x):
-    """The 11 points x_sys^i = x_L - (i/10) L p of (15) (3 x 11, CasADi)."""
+    """The 11 points x_sys^i = x_L - (i/10) L p of Lambda (see `potential_vector_sym`), 3 x 11 (CasADi)."""
     x_l, p, length = x[S.X_L], x[S.P], x[S.L]
     return ca.horzcat(*[x_l - (i / (CABLE_POINTS - 1)) * length * p for i in range(CABLE_POINTS)])
 
 
 def _soft_box_factor(coord, low, high, alpha: int, beta):
-    """exp(-((c - mid) / (width / beta))^alpha) of (13), written as a power of a square (alpha even)."""
+    """One footprint factor of lambda_Obs (see `plate_potential_sym`), exp(-((c - mid) / (width / beta))^alpha),
+    written as a power of a square (alpha even)."""
     scaled_sq = ((coord - 0.5 * (low + high)) * beta / (high - low)) ** 2
     return ca.exp(-ca.fmin(scaled_sq ** (alpha // 2), _EXPONENT_CAP))
 

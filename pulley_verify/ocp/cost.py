@@ -1,4 +1,5 @@
-"""The cost (12) as least-squares residuals, one named function per term (CasADi SX).
+"""The cost (12) as least-squares residuals, one named function per term (CasADi SX); their sum is assembled (and
+cites (12)) in `pulley_verify.ocp.transcription.Transcription._stage_residual`.
 
 J = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2: each residual block is the square root of its weight times a deviation, so
 the Gauss-Newton Hessian J^T J is exact for the quadratic terms. (12) is J1 + J2 with
@@ -28,14 +29,15 @@ from pulley_verify.scenario import Potential, Weights
 
 
 def pseudo_huber_scale(error, delta: float):
-    """Extension of (12): the factor s(e) = sqrt(2 / (1 + sqrt(1 + |e|^2 / delta^2))) with which |s e|^2 equals the
+    """Extension of the paper's J1: the factor s(e) = sqrt(2 / (1 + sqrt(1 + |e|^2 / delta^2))) with which |s e|^2 equals the
     pseudo-Huber 2 delta^2 (sqrt(1 + |e|^2 / delta^2) - 1): quadratic near the goal, linear beyond ``delta`` (m)."""
     rho = ca.dot(error, error)
     return ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + rho / delta**2)))
 
 
 def load_position_residual(x, x_des, weights: Weights, huber_delta: float | None = None):
-    """(12), Q1 on the load position: sqrt(w) (x_L - x_L,des) (3,), pseudo-Huber scaled when ``huber_delta``."""
+    """J1's Q1 block on the load position: sqrt(w) (x_L - x_L,des), shape (3,), pseudo-Huber scaled when
+    ``huber_delta``."""
     error = x[S.X_L] - x_des[S.X_L]
     if huber_delta is not None:
         error = error * pseudo_huber_scale(error, huber_delta)
@@ -43,7 +45,8 @@ def load_position_residual(x, x_des, weights: Weights, huber_delta: float | None
 
 
 def state_residual(x, x_des, weights: Weights):
-    """(12), Q1 on the rest of the state: p - p_des, Phi - Phi_des, v_L, omega, Omega, L - L_des, Ldot (17,)."""
+    """J1's Q1 blocks on the rest of the state: p - p_des, Phi - Phi_des, v_L, omega, Omega, L - L_des, Ldot,
+    shape (17,)."""
     w = weights
     return ca.vertcat(
         np.sqrt(w.cable_direction) * (x[S.P] - x_des[S.P]),
@@ -57,19 +60,20 @@ def state_residual(x, x_des, weights: Weights):
 
 
 def input_residual(u, u_des, weights: Weights):
-    """(12), R on the input: sqrt(R) (u - u_des) (5,), R = diag(thrust, moment x 3, pulley_torque)."""
+    """J1's R block on the input: sqrt(R) (u - u_des), shape (5,), R = diag(thrust, moment x 3, pulley_torque)."""
     w = weights
     return np.sqrt([w.thrust, w.moment, w.moment, w.moment, w.pulley_torque]) * (u - u_des)
 
 
 def potential_residual(x, tunnels: list, potential: Potential, weights: Weights):
-    """(12) J2 = Q2 Lambda(x) with Lambda of (15) (and (13), (14)): sqrt(Q2) Lambda (11,), zero with no tunnel."""
+    """J2 = Q2 Lambda(x), Lambda the potential of `obstacles.potential_vector_sym`: sqrt(Q2) Lambda, shape (11,),
+    zero with no tunnel."""
     if not tunnels:
         return ca.SX.zeros(ob.CABLE_POINTS)
     return np.sqrt(weights.obstacle) * ob.potential_vector_sym(x, tunnels, potential.alpha, potential.beta)
 
 
 def terminal_residual(x, x_des, weights: Weights, huber_delta: float | None = None):
-    """(12), the terminal cost L = terminal_factor x Q1: sqrt(factor) [position; state] residuals (20,)."""
+    """J1's terminal cost L = terminal_factor x Q1: sqrt(factor) [position; state] residuals, shape (20,)."""
     return np.sqrt(weights.terminal_factor) * ca.vertcat(load_position_residual(x, x_des, weights, huber_delta),
                                                          state_residual(x, x_des, weights))

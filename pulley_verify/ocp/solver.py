@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pulley_verify import state as S
+from pulley_verify.errors import NumericalFault
 from pulley_verify.ocp.backends.base import QpResult, StageQp
 from pulley_verify.ocp.linearization import Linearization
 from pulley_verify.ocp.qp import GaussNewtonQp
@@ -89,7 +90,7 @@ class GaussNewtonSqp:
         stats.linearize += t1 - t0
         bad = lin.non_finite()
         if bad or not np.all(np.isfinite(ws)):
-            raise FloatingPointError(f"linearization is not finite ({', '.join(bad) or 'windows'})")
+            raise NumericalFault(f"linearization is not finite ({', '.join(bad) or 'windows'})")
         data = self.qp.assemble(lin, it.xs, it.us)
         t2 = time.perf_counter()
         result = self.qp.solve(data)
@@ -163,7 +164,7 @@ class GaussNewtonSqp:
     def solve_nlp(self, it: Iterate, t: float, stats: StepStats, *, max_iter: int) -> Iterate:
         """Gauss-Newton SQP from ``it`` (node 0 the measured state) until the KKT residual is below
         ``[solver] kkt_tolerance``, with a backtracking line search on the l1 merit; sets ``stats.kkt_residual``,
-        ``converged`` and ``line_search_failed``. Raises RuntimeError when a QP fails."""
+        ``converged`` and ``line_search_failed``. Raises `NumericalFault` when a QP fails."""
         ps = self.ocp.node_parameters(t)
         tol = self.scenario.solver.kkt_tolerance
         mu = 1.0
@@ -171,7 +172,7 @@ class GaussNewtonSqp:
         for _ in range(max_iter):
             result, ws, lin = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status}")
+                raise NumericalFault(f"QP {result.status}")
             stats.kkt_residual = self.kkt_residual(lin, it, result)
             if stats.kkt_residual < tol:
                 stats.converged = True
@@ -202,7 +203,7 @@ class GaussNewtonSqp:
         self.iterate = None
         try:
             self.iterate = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
-        except (RuntimeError, FloatingPointError) as exc:  # the loop then starts from hover, and says so
+        except NumericalFault as exc:  # the loop then starts from hover, and says so
             self.iterate = None
             stats.fault = f"converged start plan failed: {exc}"
         stats.total = time.perf_counter() - start
@@ -224,7 +225,7 @@ class RtiSolver(GaussNewtonSqp):
         ps = self.ocp.node_parameters(t)
         try:
             result, _, _ = self.sqp_iteration(it, ps, stats)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, f"linearization failed: {exc}"), stats
         if not result.solved:
@@ -248,7 +249,7 @@ class RtiSolver(GaussNewtonSqp):
             stats = StepStats()
             result, _, _ = self.sqp_iteration(it, ps, stats)
             if not result.solved:
-                raise RuntimeError(f"QP {result.status} while iterating RTI to convergence")
+                raise NumericalFault(f"QP {result.status} while iterating RTI to convergence")
             it = self.apply(it, result)
             if result.step_size < tol:
                 return it
@@ -275,13 +276,19 @@ class FullSqpSolver(GaussNewtonSqp):
             return self.fallback(stats, stats.fault), stats
         try:
             solution = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=self.max_iter)
-        except (RuntimeError, FloatingPointError) as exc:
+        except NumericalFault as exc:
             stats.total = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats
+        if not (np.all(np.isfinite(solution.xs)) and np.all(np.isfinite(solution.us))):
+            stats.total = time.perf_counter() - start
+            return self.fallback(stats, "step is not finite"), stats
         self.solution = solution
         self.iterate = self.shift(solution)
         stats.total = time.perf_counter() - start
         return solution.us[0].copy(), stats
 
 
-SOLVERS = {"rti": RtiSolver, "full_sqp": FullSqpSolver}
+#: The MPC solvers by name (`plan --solver`, a sweep's ``solver``).
+SOLVERS = {RtiSolver.name: RtiSolver, FullSqpSolver.name: FullSqpSolver}
+#: The solver of the paper's real-time MPC.
+DEFAULT_SOLVER = RtiSolver.name

@@ -36,7 +36,7 @@ NR_STATE = 20  #: residual entries on the state (the terminal residual has these
 
 
 def stage_residual_size(n_tunnels: int, mode: str) -> int:
-    """Entries of the stage residual: state (20), input (5) and, in "strict" mode with tunnels, the potential (11)."""
+    """Entries of the stage residual: state 20, input 5 and, in "strict" mode with tunnels, the potential 11."""
     return NR_STATE + S.NU + (ob.CABLE_POINTS if mode == "strict" and n_tunnels else 0)
 
 
@@ -147,7 +147,8 @@ class Transcription:
         return self.scenario.cost.huber_delta if self.extended else None
 
     def _stage_residual(self, x, u, p):
-        """(12) at one stage: the terms of `pulley_verify.ocp.cost` this mode uses, stacked."""
+        """Residual r_k of one stage, whose 1/2 |r_k|^2 is its cost: J1 + J2 of (12), the terms of
+        `pulley_verify.ocp.cost` this mode uses, stacked (the terminal residual: `cost.terminal_residual`)."""
         sc = self.scenario
         x_des, u_des = p[:S.NX], p[S.NX:S.NX + S.NU]
         blocks = [C.load_position_residual(x, x_des, sc.weights, self._huber()),
@@ -311,7 +312,7 @@ class Transcription:
         return g
 
     def tracking_cost(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray) -> float:
-        """J of (12) as assembled here: sum 1/2 |r_k|^2 + 1/2 |r_N|^2."""
+        """J as assembled here (see `_stage_residual`): sum 1/2 |r_k|^2 + 1/2 |r_N|^2."""
         r = self._calls["stage_map"](xs[:self.N].T, us.T, ps[:, :self.N])[0]
         r_n = self._calls["terminal"](xs[self.N], ps[:, self.N])[0].ravel()
         return 0.5 * float(np.sum(r * r) + r_n @ r_n)
@@ -330,6 +331,8 @@ class Transcription:
         return self._calls["shoot"](xs[:self.N].T, us.T)[0].T - xs[1:]
 
     def _bounds(self) -> BoundsVectors:
+        """The input bounds and (16) as L_min + tightening <= L <= L_max - tightening at nodes 1..N, with the tilt
+        bounds on roll and pitch."""
         b = self.scenario.bounds
         u_low = np.array([b.thrust[0], -b.moment, -b.moment, -b.moment, -b.pulley_torque])
         u_high = np.array([b.thrust[1], b.moment, b.moment, b.moment, b.pulley_torque])
