@@ -18,7 +18,7 @@ from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
 from pulley_verify.scenario import Scenario
 from pulley_verify.sensor import Sensor
-from pulley_verify.verify.tension import tension_along
+from pulley_verify.tension import tension_along
 
 
 def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:

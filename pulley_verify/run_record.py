@@ -178,7 +178,7 @@ class RunSummary(JsonRecord):
     solve_time_ms: SolveTimes
     faults: int
     qp_fallbacks: int = 0
-    min_tension_N: float | None = None  #: at every fine (1 ms) sample (`verify.tension.tension_along`)
+    min_tension_N: float | None = None  #: at every fine (1 ms) sample (`pulley_verify.tension.tension_along`)
     taut: bool = True  #: T > 0 at every fine sample (verify's criterion)
     max_slack: float = 0.0  #: largest soft-row slack of any step (m or N)
     max_geometry_slack_m: float = 0.0  #: largest geometry-row slack of any step
@@ -248,7 +248,7 @@ class ReplaySummary(JsonRecord):
 
 @dataclass(frozen=True, kw_only=True)
 class TensionSummary(JsonRecord):
-    """Cable tension of (6) at every fine sample (`pulley_verify.verify.tension`)."""
+    """Cable tension of (6) at every fine sample (`pulley_verify.tension`)."""
 
     min_tension_N: float
     min_tension_t_s: float

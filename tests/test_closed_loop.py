@@ -16,7 +16,7 @@ from pulley_verify.io import read_npz
 from pulley_verify.mpc import plan
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario, paper_scenarios
-from pulley_verify.verify.tension import tension_along
+from pulley_verify.tension import tension_along
 
 TESTS = Path(__file__).resolve().parent / "scenarios"
 #: Clearance (m) every body must keep from every plate, at every 1 ms plant sample.

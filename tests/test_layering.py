@@ -8,10 +8,11 @@ The layers, lowest first (a module may import its own layer and any lower one):
    ``params``, ``scenario`` (validated inputs), ``errors``, ``io`` (atomic writes), ``resources`` (data folders,
    portable paths), ``interrupt`` (deferred Ctrl-C), ``run_record`` (the run directory: the contract between plan,
    verify, report and sweep, so it sits below all of them), ``codegen`` (CasADi functions compiled to C; it imports
-   nothing of the package, and the scenario names its modes).
+   nothing of the package, and the scenario names its modes), ``names`` (registries of names, e.g. the QP backends).
 1. models: the physics and the geometry. ``dynamics`` (1)-(6), ``obstacles`` (13)-(15), ``geometry`` (exact
    clearances), ``robot_description`` (the URDF), ``multibody`` (Drake and Pinocchio models, Drake plants and scene),
-   ``consistency`` (the three model implementations compared).
+   ``consistency`` (the three model implementations compared), ``tension`` (the cable tension of a recorded run,
+   shared by plan's summary and verify).
 2. ocp: ``ocp`` (transcription, linearization, QP and its backends, RTI and full SQP).
 3. closed loop: ``mpc`` (the loop and its summary), ``plant`` (the plants it flies), ``sensor`` (what it measures),
    ``mpc_diagram`` (the same loop as one Drake Diagram), and the package's own ``__init__``: its face, which hands on
@@ -36,8 +37,9 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 LAYERS = {
     "pulley_verify.state": 0, "pulley_verify.config": 0, "pulley_verify.params": 0, "pulley_verify.scenario": 0,
     "pulley_verify.errors": 0, "pulley_verify.io": 0, "pulley_verify.resources": 0, "pulley_verify.interrupt": 0,
+    "pulley_verify.names": 0,
     "pulley_verify.run_record": 0, "pulley_verify.codegen": 0,
-    "pulley_verify.dynamics": 1, "pulley_verify.obstacles": 1, "pulley_verify.geometry": 1,
+    "pulley_verify.dynamics": 1, "pulley_verify.obstacles": 1, "pulley_verify.geometry": 1, "pulley_verify.tension": 1,
     "pulley_verify.robot_description": 1, "pulley_verify.multibody": 1, "pulley_verify.consistency": 1,
     "pulley_verify.ocp": 2,
     "pulley_verify.mpc": 3, "pulley_verify.plant": 3, "pulley_verify.sensor": 3, "pulley_verify.mpc_diagram": 3,
@@ -49,7 +51,7 @@ LAYERS = {
 LAYER_NAMES = ("base", "models", "ocp", "closed loop", "verify", "results", "command line")
 #: Cycles that exist today and are being removed on another branch: each must still be a cycle (delete its entry
 #: when it is gone). ocp/qp.py and ocp/hpipm.py import each other until the QP backends sit behind one interface.
-KNOWN_CYCLES = {frozenset({"pulley_verify.ocp.qp", "pulley_verify.ocp.hpipm"})}
+KNOWN_CYCLES: set[frozenset[str]] = set()
 
 
 def module_name(path: Path) -> str:

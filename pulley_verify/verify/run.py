@@ -11,7 +11,7 @@ from pulley_verify.run_record import ReplaySummary, VerificationReport, Verifica
 from pulley_verify.verify.collisions import check_collisions, sample_indices
 from pulley_verify.verify.consistency import replay_defects
 from pulley_verify.verify.settings import MAX_DISTANCE, STEP_DEFECT_TOLERANCE, SUBSAMPLES
-from pulley_verify.verify.tension import tension_along
+from pulley_verify.tension import tension_along
 
 #: Why a run with a locked pulley has no step replay.
 REPLAY_SKIPPED_LOCKED = "locked pulley: the Drake plant has no brake on the cable length"
