@@ -30,8 +30,8 @@ def test_a_tunnel_from_another_side_is_passed_through(params, tmp_path, name):
     scenario = load_scenario(TESTS / f"{name}.toml")
     traj, summary = plan(scenario, tmp_path, params)
     report = verify_run(tmp_path, params=params)
-    assert report["passed"], report["failures"]
-    assert summary["reached"] and summary["taut"] and summary["status"] == "completed"
+    assert report.passed, report.failures
+    assert summary.reached and summary.taut and summary.status == "completed"
     # through, not around: the load was inside the tunnel's footprint, between its plates
     tunnel = scenario.tunnels[0]
     load = traj.x_fine[:, S.X_L]
@@ -55,7 +55,7 @@ def test_a_gap_below_the_systems_extent_is_blocked_a_safe_stop(params, tmp_path)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == expected and not summary["reached"] and summary["taut"]
     report = verify_run(out, params=params)
-    assert report["passed"] and report["collision_free"], report["failures"]
+    assert report.passed and report.collisions.collision_free, report.failures
     # stopped in front: every body stays on the start's side of the plates, the load near the stop point
     tunnel = scenario.tunnels[0]
     data = np.load(out / "trajectory.npz")
@@ -72,8 +72,22 @@ def test_rows_that_cannot_be_met_block_the_tunnel_during_the_run(params, tmp_pat
     entrance, the tunnel is blocked during the run, and the vehicle stops clear of the plates."""
     scenario = load_scenario(TESTS / "overlapping_tunnels.toml")
     traj, summary = plan(scenario, tmp_path, params)
-    assert summary["status"].startswith("blocked: tunnel ") and "constraints not met" in summary["status"]
-    assert not summary["reached"] and summary["taut"]
+    assert summary.status.startswith("blocked: tunnel ") and "constraints not met" in summary.status
+    assert not summary.reached and summary.taut
     report = verify_run(tmp_path, params=params)
-    assert report["passed"] and report["min_clearance_m"] > 0.05, report["failures"]
+    assert report.passed and report.collisions.min_clearance_m > 0.05, report.failures
     assert np.all(traj.x_fine[:, 0] < scenario.tunnels[0].x[0])  # the load never went under a plate
+
+
+@pytest.mark.slow
+def test_strict_mode_is_the_papers_cost_and_still_collides(params):
+    """`mode = "strict"` (the paper's (12), no rows, the hover start) reproduces the paper's failure: the cable
+    passes through a plate."""
+    import dataclasses
+
+    from pulley_verify.resources import data_dir
+
+    base = load_scenario(data_dir("ocp") / "fig4a.toml")
+    strict = base.replace(cost=dataclasses.replace(base.cost, mode="strict"), duration=5.0)
+    _, summary = plan(strict, None, params)
+    assert summary.min_clearance_m < -0.01 and not summary.collision_free

@@ -90,9 +90,9 @@ def test_a_full_sqp_step_that_hits_its_iteration_limit_is_flagged(params, scenar
     traj = run_mpc(params, short, solver_object=sqp)
     assert traj.kkt_residual.shape == (3,) and np.all(np.isfinite(traj.kkt_residual))
     summary = summarize(traj, params, short)
-    assert summary["sqp_unconverged_steps"] == 3 and not traj.converged.any()
+    assert summary.sqp_unconverged_steps == 3 and not traj.converged.any()
     assert np.all(traj.kkt_residual >= 1e-14) and np.all(traj.sqp_iterations == 2)
-    assert summary["max_kkt_residual"] == pytest.approx(traj.kkt_residual.max())
+    assert summary.max_kkt_residual == pytest.approx(traj.kkt_residual.max())
 
 
 def test_rti_iterated_to_convergence_equals_full_sqp(params):
