@@ -49,9 +49,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
     mpc = solver_object or SOLVERS[solver](params, scenario)
     steps = round(scenario.duration / h.dt)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
-    # "extended": the first OCP solved to convergence at the (known) start state, before the clock starts;
-    # "strict" is the paper's method as it was first reproduced, from the all-hover guess (docs/obstacles.md)
-    prepared = mpc.prepare(x) if scenario.cost.mode == "extended" else None
+    prepared = mpc.start_plan(x)  # before the clock starts (docs/obstacles.md)
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []

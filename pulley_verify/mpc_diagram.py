@@ -86,8 +86,9 @@ def build_closed_loop_diagram(params: PhysicalParams, scenario: Scenario, *,
     builder = DiagramBuilder()
     plant = builder.AddSystem(model.plant)
     adapter = builder.AddSystem(PaperInputAdapter(model))
-    controller = builder.AddSystem(MpcController(SOLVERS[solver](params, scenario), model, scenario.horizon.dt,
-                                                 np.zeros(S.NU)))
+    mpc = SOLVERS[solver](params, scenario)
+    mpc.start_plan(S.hanging_state(scenario.start_load_position, scenario.start_cable_length))  # as run_mpc does
+    controller = builder.AddSystem(MpcController(mpc, model, scenario.horizon.dt, np.zeros(S.NU)))
     builder.Connect(plant.get_state_output_port(), controller.state_port)
     builder.Connect(controller.u_port, adapter.u_port)
     builder.Connect(plant.get_body_poses_output_port(), adapter.poses_port)

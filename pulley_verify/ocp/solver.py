@@ -195,6 +195,12 @@ class GaussNewtonSqp:
             it = trial
         return it
 
+    def start_plan(self, x0: np.ndarray) -> StepStats | None:
+        """The plan a run starts from at the (known) start state ``x0``: in "extended" mode the OCP solved to
+        convergence (`prepare`), before the clock starts; "strict" is the paper's method as it was first reproduced,
+        from the all-hover guess (None)."""
+        return self.prepare(x0) if self.scenario.cost.mode == "extended" else None
+
     def prepare(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
         """Solve the OCP at ``x_hat`` to convergence (from all nodes at ``x_hat``, inputs at hover) and keep it as the
         iterate: the run starts from a converged plan, not from an all-hover guess. Before the clock starts."""
