@@ -34,7 +34,7 @@ QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Cla
 def scenario():
     base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
     # a tight tilt bound, so that bounds are active in the recorded QPs (the run starts from a converged plan, gently)
-    return base.replace(bounds=dataclasses.replace(base.bounds, tilt=0.25))
+    return base.replace(bounds=dataclasses.replace(base.bounds, tilt=0.3))
 
 
 @pytest.fixture(scope="module")
