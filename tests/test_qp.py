@@ -33,8 +33,9 @@ QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Cla
 @pytest.fixture(scope="module")
 def scenario():
     base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
-    # a tight tilt bound, so that bounds are active in the recorded QPs (the run starts from a converged plan, gently)
-    return base.replace(bounds=dataclasses.replace(base.bounds, tilt=0.3))
+    # strict mode: no rows of its own (the tests add random ones) and the hover start, whose first steps reach the
+    # bounds; the extended mode's rows are tested by its twins (test_obstacles.py) and closed loops
+    return base.replace(cost=dataclasses.replace(base.cost, mode="strict"))
 
 
 @pytest.fixture(scope="module")
