@@ -65,7 +65,9 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 status = "interrupted"
                 break
             t = k * h.dt
-            u, stats = mpc.step(sensor(x), t)
+            u, stats = mpc.feedback(sensor(x), t)
+            if k + 1 < steps:
+                mpc.prepare((k + 1) * h.dt)  # the next step's preparation, right after this feedback (same t)
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
@@ -111,6 +113,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         qp_fallbacks=col("qp_fallbacks").astype(int), max_slack=col("max_slack"),
         max_geometry_slack=col("max_geometry_slack"), kkt_residual=col("kkt_residual"),
         converged=col("converged").astype(bool), line_search_failed=col("line_search_failed").astype(bool),
+        preparation_time=col("preparation"),
+        feedback_time=col("feedback"),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages))

@@ -322,6 +322,10 @@ class Trajectory:
     kkt_residual: np.ndarray | None = None
     converged: np.ndarray | None = None
     line_search_failed: np.ndarray | None = None
+    #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from the
+    #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
+    preparation_time: np.ndarray | None = None
+    feedback_time: np.ndarray | None = None
 
     def save(self, path: str | Path) -> Path:
         """Write the arrays (and status, fault messages) to ``path`` as .npz, atomically."""

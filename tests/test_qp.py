@@ -14,15 +14,17 @@ import pytest
 
 from pulley_verify import codegen
 from pulley_verify import state as S
-from pulley_verify.mpc import run_mpc
+from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
+from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
+from pulley_verify.ocp.backends.optimized import library_builds, library_choice, select_library
 from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
 from pulley_verify.ocp.solver import RtiSolver
 from pulley_verify.ocp.transcription import NR_STATE, Transcription
 from pulley_verify.resources import data_dir
-from pulley_verify.scenario import load_scenario
+from pulley_verify.scenario import load_scenario, paper_scenarios
 
 STEP_TOLERANCE = 1e-6
 #: the backends' tolerance in the comparisons with the reference: tight, so multipliers of inactive constraints
@@ -34,34 +36,18 @@ QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Cla
 def scenario():
     base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
     # strict mode: no rows of its own (the tests add random ones) and the hover start, whose first steps reach the
-    # bounds; the extended mode's rows are tested by its twins (test_obstacles.py) and closed loops
+    # bounds; the extended mode's rows are tested by their twins (test_obstacles.py) and closed loops
     return base.replace(cost=dataclasses.replace(base.cost, mode="strict"))
 
 
 @pytest.fixture(scope="module")
 def recorded(params, scenario):
-    """(lin, xs, us, ps) of every QP of a closed loop that enters the tunnel (bounds become active)."""
+    """(lin, xs, us) of every QP of a closed loop that enters the tunnel (bounds become active)."""
     solver = RtiSolver(params, scenario)
-    records = []
-    original = solver.sqp_iteration
-
-    def recording(iterate, ps, stats):
-        result, ws, lin = original(iterate, ps, stats)
-        records.append((lin, iterate.xs.copy(), iterate.us.copy()))
-        return result, ws, lin
-
-    solver.sqp_iteration = recording
-    prepare = solver.prepare
-
-    def prepare_unrecorded(x_hat):  # the converged plan the run starts from is not one of the loop's QPs
-        stats = prepare(x_hat)
-        records.clear()
-        return stats
-
-    solver.prepare = prepare_unrecorded
+    recorded = solver.record_qps()
     traj = run_mpc(params, scenario, solver_object=solver)
     assert traj.status == "completed"
-    return solver, records
+    return solver, [(record.lin, record.xs, record.us) for record in recorded]
 
 
 def _with_backend(scenario, backend):
@@ -81,13 +67,6 @@ def _compare(solution, reference, what):
             assert error < STEP_TOLERANCE, f"{what}: {name} differs from the reference by {error:.2e} (relative)"
 
 
-def _without_rows(lin):
-    """``lin`` with its inequality rows (the scenario's obstacle and tension rows) removed: ng = 0."""
-    N = lin.N
-    return dataclasses.replace(lin, g=np.zeros((N + 1, 0)), Gx=np.zeros((N + 1, 0, S.NX)),
-                               Gu=np.zeros((N + 1, 0, S.NU)))
-
-
 def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
     """``lin`` with ng random rows per node whose bounds cut through ``step`` (the solution without rows): about a
     third of them violated there (so active or slack in the new solution), a third just satisfied, a third loose."""
@@ -101,18 +80,26 @@ def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
     return dataclasses.replace(lin, g=offset - value, Gx=gx, Gu=gu)
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+#: every backend, HPIPM with each of its builds (the optimized one where it is installed: `library_builds`)
+VARIANTS = [name for name in QP_BACKENDS if name != "hpipm"] + [f"hpipm-{kind}" for kind in library_builds()]
+
+
+def _qp(ocp, variant, patterns=None, **options):
+    """The QP of ``ocp`` solved by ``variant`` ("clarabel", "hpipm-generic", "hpipm-optimized")."""
+    backend, _, kind = variant.partition("-")
+    extra = {"backend_options": {"library": select_library(kind)}} if kind else {}
+    return GaussNewtonQp(ocp.N, patterns or ocp.patterns, ocp.bounds, backend=backend, **extra, **options)
+
+
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_each_backend_matches_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
-    """Recorded QPs with active bounds and no rows (the scenario's rows removed): step and multipliers equal the
-    reference's."""
+    """Recorded QPs with active bounds and no rows: step and multipliers equal the reference's."""
     solver, records = recorded
     ocp = solver.ocp
-    patterns = {**ocp.patterns, "Gx": ocp.patterns["Gx"][:0], "Gu": ocp.patterns["Gu"][:0]}
-    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, backend=backend, tolerance=QP_TOLERANCE[backend])
+    qp = _qp(ocp, backend, tolerance=QP_TOLERANCE[backend.split("-")[0]])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     active = 0
     for lin, xs, us in records:
-        lin = _without_rows(lin)
         result = qp.solve(qp.assemble(lin, xs, us))
         assert result.solved, result.status
         solution = result.solution
@@ -125,7 +112,7 @@ def _active_bounds(solution):
     return int(sum(np.sum(getattr(solution, name) > 1e-3) for name in ("u_upper", "u_lower", "x_upper", "x_lower")))
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
     """Recorded QPs plus seeded random rows: primal step, slacks and all multipliers equal the reference's, with
     bounds and rows active and slacks both zero and positive; every other QP with dx_0 fixed away from zero (the
@@ -138,13 +125,12 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     pattern_u = rng.random((ng, S.NU)) < 0.5
     patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
     soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
-    plain = GaussNewtonQp(ocp.N, {**ocp.patterns, "Gx": pattern_x[:0], "Gu": pattern_u[:0]}, ocp.bounds)
-    qp = GaussNewtonQp(ocp.N, patterns, ocp.bounds, soft=soft, backend=backend, tolerance=QP_TOLERANCE[backend])
+    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
+    qp = _qp(ocp, backend, patterns, soft=soft, tolerance=QP_TOLERANCE[backend.split("-")[0]])
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds, soft)
     positive_slacks = active_rows = active_bounds = 0
     for index, (lin, xs, us) in enumerate(records):
         x0 = 1e-3 * rng.standard_normal(S.NX) if index % 2 else None
-        lin = _without_rows(lin)
         step = plain.solve(plain.assemble(lin, xs, us, x0))
         rows = _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step)
         result = qp.solve(qp.assemble(rows, xs, us, x0))
@@ -160,12 +146,35 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
                                                                           active_bounds)
 
 
+def test_without_the_optimized_build_the_generic_one_is_chosen_and_the_reason_said(monkeypatch, tmp_path):
+    monkeypatch.setenv("PULLEY_VERIFY_CACHE", str(tmp_path))
+    folder, reason = library_choice()
+    assert folder is None and "not installed" in reason and "pulley_verify.ocp.backends.optimized" in reason
+    assert select_library().kind == "generic" and library_builds() == ("generic",)
+    with pytest.raises(HpipmLibraryError, match="not installed"):
+        select_library("optimized")
+
+
+def test_casadis_own_hpipm_plugin_still_works_after_every_build_is_loaded():
+    """The optimized build lives in its own link namespace: CasADi's HPIPM plugin (which links libhpipm.so by
+    soname) keeps finding CasADi's own library."""
+    import casadi as ca
+
+    for kind in library_builds():
+        select_library(kind)
+    hessian, gradient, dynamics = ca.DM.eye(3), ca.DM([-1.0, -2.0, -3.0]), ca.DM([[1.0, 1.0, -1.0]])
+    solver = ca.conic("check", "hpipm", {"h": hessian.sparsity(), "a": dynamics.sparsity()},
+                      {"N": 1, "nx": [1, 1], "nu": [1, 0], "ng": [0, 0]})
+    x = np.array(solver(h=hessian, g=gradient, a=dynamics, lba=0, uba=0, lbx=-10, ubx=10)["x"]).ravel()
+    np.testing.assert_allclose(x, [1.0, 2.0, 3.0], atol=1e-6)
+
+
 def test_structural_pattern_stacks_the_same_matrices_as_dense_blocks(params, scenario, recorded):
     solver, records = recorded
     ocp = solver.ocp
     dense = {name: np.ones_like(pattern) for name, pattern in ocp.patterns.items()}
-    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows, backend="clarabel")
-    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds, soft=ocp.soft_rows, backend="clarabel")
+    sparse_qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend="clarabel")
+    dense_qp = GaussNewtonQp(ocp.N, dense, ocp.bounds, backend="clarabel")
     sparse, full = sparse_qp.backend.stacked, dense_qp.backend.stacked
     assert sparse.P_map.nnz < full.P_map.nnz and sparse.A_map.nnz < full.A_map.nnz
     for lin, xs, us in records[::5]:
@@ -188,13 +197,17 @@ def test_stage_blocks_vanish_outside_their_structural_patterns(params, scenario,
         assert np.all(data.R[:, ~patterns["R"]] == 0.0)
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
-def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, scenario, recorded, backend):
+def _recorded_qp(recorded, backend, index):
+    """(QP of ``backend``, lin, xs, us, assembled data) of the recorded QP number ``index``."""
     solver, records = recorded
-    ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows, backend=backend)
-    lin, xs, us = records[3]
-    data = qp.assemble(lin, xs, us)
+    qp = _qp(solver.ocp, backend)
+    lin, xs, us = records[index]
+    return qp, lin, xs, us, qp.assemble(lin, xs, us)
+
+
+@pytest.mark.parametrize("backend", VARIANTS)
+def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(recorded, backend):
+    qp, *_, data = _recorded_qp(recorded, backend, 3)
     poisoned = dataclasses.replace(data, q=np.where(np.arange(data.q.size).reshape(data.q.shape) == 7, np.nan,
                                                     data.q))
     result = qp.solve(poisoned)
@@ -204,18 +217,15 @@ def test_a_qp_the_solver_cannot_solve_is_a_failed_result_not_a_crash(params, sce
     assert again.solved, again.status
 
 
-@pytest.mark.parametrize("backend", QP_BACKENDS)
-def test_data_of_the_wrong_shape_is_a_clear_error(params, scenario, recorded, backend):
-    solver, records = recorded
-    ocp = solver.ocp
-    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows, backend=backend)
-    lin, xs, us = records[0]
-    data = qp.assemble(lin, xs, us)
+@pytest.mark.parametrize("backend", VARIANTS)
+def test_data_of_the_wrong_shape_is_a_clear_error(recorded, backend):
+    qp, lin, xs, us, data = _recorded_qp(recorded, backend, 0)
+    N = qp.N
     with pytest.raises(ValueError, match=r"A \(19, 20, 20\) \(expected \(20, 20, 20\)\)"):
         qp.solve(dataclasses.replace(data, A=data.A[1:]))
     with pytest.raises(ValueError, match="inequality rows"):
-        qp.assemble(dataclasses.replace(lin, g=np.zeros((ocp.N + 1, 2)), Gx=np.zeros((ocp.N + 1, 2, S.NX)),
-                                        Gu=np.zeros((ocp.N + 1, 2, S.NU))), xs, us)
+        qp.assemble(dataclasses.replace(lin, g=np.zeros((N + 1, 2)), Gx=np.zeros((N + 1, 2, S.NX)),
+                                        Gu=np.zeros((N + 1, 2, S.NU))), xs, us)
 
 
 def test_jacobians_vanish_outside_their_structural_patterns(params, scenario):
@@ -291,8 +301,16 @@ class _FailingEvery:
         self.backend, self.period, self.calls, self.name = backend, period, 0, backend.name
 
     def solve(self, data):
+        return self._count(self.backend.solve(data))
+
+    def load(self, data):
+        self.backend.load(data)
+
+    def solve_loaded(self, x0):
+        return self._count(self.backend.solve_loaded(x0))
+
+    def _count(self, result):
         self.calls += 1
-        result = self.backend.solve(data)
         if self.calls % self.period == 0:
             result.solved, result.status = False, "MaxIterations (injected)"
         return result
@@ -320,3 +338,76 @@ def test_without_a_fallback_a_failed_qp_is_a_fault_and_the_flight_goes_on(params
     assert traj.status == "completed"
     assert traj.fault.sum() == len(traj.u) // 4 and traj.qp_fallbacks.sum() == 0
     assert all("injected" in message for message in traj.fault_messages)
+
+
+# --- the two phases of the RTI ------------------------------------------------------------------------------------
+
+def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(params, scenario):
+    """The preparation linearizes at the shifted plan (node 0 at the predicted state); the feedback changes only
+    dx_0. Its QP equals the one assembled from scratch there with dx_0 = x_meas - x_pred, and its solution equals
+    the cvxpy reference's of that QP."""
+    solver = RtiSolver(params, scenario)
+    ocp = solver.ocp
+    reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
+    rng = np.random.default_rng(13)
+    x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    checked = 0
+    for k in range(12):
+        t = k * scenario.horizon.dt
+        if k:
+            solver.prepare(t)
+            prepared = solver.prepared
+            it = prepared.iterate
+            x_meas = solver.solution.xs[1] + 1e-3 * rng.standard_normal(S.NX)  # the prediction, disturbed
+            ps = ocp.node_parameters(t)
+            lin = ocp.linearize(it.xs, it.us, ps, ocp.windows(it.xs, ps))
+            one_shot = solver.qp.assemble(lin, it.xs, it.us, x_meas - it.xs[0])
+            u, stats = solver.feedback(x_meas, t)
+            assert not stats.fault and stats.preparation > 0 and stats.feedback > 0
+            assert stats.total == stats.preparation + stats.feedback
+            fed_back = solver.last_qp_data
+            for name in fed_back.__dataclass_fields__:
+                assert np.array_equal(getattr(fed_back, name), getattr(one_shot, name)), name
+            assert not np.array_equal(prepared.data.x0, fed_back.x0)  # the prepared QP had dx_0 = 0
+            expected = reference.solve(lin, it.xs, it.us, x_meas - it.xs[0])
+            assert np.abs(u - (it.us[0] + expected.dus[0])).max() < 1e-5 * max(1.0, np.abs(expected.dus).max())
+            assert np.array_equal(solver.solution.xs[0], x_meas)
+            checked += 1
+            x = x_meas
+        else:
+            u, stats = solver.step(x, t)
+    assert checked == 11
+
+
+class _MeasurementEmbedded:
+    """The one-phase RTI as before the two phases: node 0 linearized at the measurement itself."""
+
+    name = "rti"
+
+    def __init__(self, solver):
+        self.solver = solver
+
+    @property
+    def solution(self):
+        return self.solver.solution
+
+    def prepare(self, t):
+        pass
+
+    def feedback(self, x_hat, t):
+        if self.solver.iterate is not None:
+            self.solver.iterate.xs[0] = x_hat
+        return self.solver.step(x_hat, t)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", paper_scenarios(), ids=lambda p: p.stem)
+def test_the_two_phase_loop_passes_like_the_one_phase_loop(params, path):
+    """Every paper scenario: reached, collision-free, with clearances within 5 mm of the one-phase RTI's."""
+    scenario = load_scenario(path)
+    two_phase = summarize(run_mpc(params, scenario, solver_object=RtiSolver(params, scenario)), params, scenario)
+    one_phase = summarize(run_mpc(params, scenario, solver_object=_MeasurementEmbedded(RtiSolver(params, scenario))),
+                          params, scenario)
+    for summary in (two_phase, one_phase):
+        assert summary["reached"] and summary["collision_free"] and summary["faults"] == 0, summary["status"]
+    assert abs(two_phase["min_clearance_m"] - one_phase["min_clearance_m"]) < 0.005
