@@ -22,16 +22,11 @@ from pulley_verify.verify import verify_run
 from pulley_verify.verify.tunnels import tunnel_passages
 
 TESTS = Path(__file__).resolve().parent / "scenarios"
-#: Cable tension (N) the closed loop keeps at every 1 ms sample ([cost] min_tension = 2 N is a soft target).
+#: Cable tension (N) the closed loop keeps at every 1 ms sample ([constraints] min_tension = 2 N is a soft row).
 MIN_TENSION = 0.5
-#: Flights the round-1 planner fails by `verify` and `through_tunnels` (the sampled judges called them passed);
-#: strict: when the planner passes one, the mark must go.
-KNOWN_FAILURES = {
-    "offset_tunnel": "flies around the tunnel: the load passes beside it at y = -0.40 m (tunnel y in [-0.1, 0.9]), "
-                     "below the lower plate's height",
-    "two_tunnels": "goes over the first tunnel's upper plate (load at z = 1.76-1.83 m above the 1.7 m plate) and "
-                   "the load touches it in Drake (-1.1 mm at t = 1.71 s)",
-}
+#: Flights the planner fails by `verify` and `through_tunnels`; strict: when the planner passes one, the mark must go.
+#: (Round 1's offset_tunnel and two_tunnels failures are gone with the obstacle rows: docs/obstacles.md.)
+KNOWN_FAILURES: dict[str, str] = {}
 CASES = [pytest.param(path, id=path.stem, marks=[pytest.mark.xfail(strict=True, reason=KNOWN_FAILURES[path.stem])]
                       if path.stem in KNOWN_FAILURES else [])
          for path in [*paper_scenarios(), TESTS / "offset_tunnel.toml", TESTS / "two_tunnels.toml",
