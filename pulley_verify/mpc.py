@@ -53,7 +53,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
-    consecutive, stuck, status, messages = 0, 0, "completed", []
+    consecutive, stuck, worst, status, messages = 0, 0, -1, "completed", []
     if prepared is not None and (prepared.fault or not prepared.converged):
         messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
                         f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
@@ -71,12 +71,17 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
-            stuck = stuck + 1 if stats.max_geometry_slack > scenario.constraints.stuck_slack else 0
+            # large slacks in a row at a tunnel, or a QP that fails right after them: the rows cannot be met
+            slack_limit = scenario.constraints.stuck_slack
+            high = stats.max_geometry_slack > slack_limit
+            if high:
+                worst = stats.worst_tunnel
+            stuck = stuck + 1 if high or (stuck and stats.fault) else 0
             if stuck >= scenario.constraints.stuck_steps:  # the rows cannot be met: stop in front instead
-                why = (f"constraints not met (geometry slack {stats.max_geometry_slack * 100:.1f} cm for "
-                       f"{stuck} steps)")
-                mpc.ocp.block(stats.worst_tunnel, x[S.X_L], t, why)
-                messages.append(f"step {k} (t = {t:.2f} s): tunnel {stats.worst_tunnel} blocked: {why}")
+                why = f"constraints not met (geometry slack above {slack_limit * 100:.1f} cm for {stuck} steps)"
+                mpc.ocp.block(worst, x[S.X_L], t, why)
+                mpc.replan(x, t + h.dt)  # the next step starts from a plan converged for the new goal
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} blocked: {why}")
                 stuck = 0
             if stats.fault:
                 consecutive += 1

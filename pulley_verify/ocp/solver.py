@@ -260,6 +260,11 @@ class GaussNewtonSqp:
             it = trial
         return it
 
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        """Drop the plan (and any preparation) and solve the OCP to convergence at ``x`` for time ``t`` (s): after the
+        problem changed under the loop (a tunnel blocked during the run)."""
+        return self._converged_start(x, t)
+
     def start_plan(self, x0: np.ndarray) -> StepStats | None:
         """The plan a run starts from at the (known) start state ``x0``: in "extended" mode the OCP solved to
         convergence (`prepare`), before the clock starts; "strict" is the paper's method as it was first reproduced,
@@ -289,6 +294,10 @@ class RtiSolver(GaussNewtonSqp):
     def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
         super().__init__(params, scenario, transcription)
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        self.prepared = None  # prepared for the old problem
+        return super().replan(x, t)
 
     def prepare(self, t: float) -> None:
         """Preparation phase of the step at time ``t`` (s): linearize and assemble at the shifted plan (node 0 at the
