@@ -47,7 +47,8 @@ def test_a_gap_below_the_systems_extent_is_blocked_a_safe_stop(params, tmp_path)
     result = subprocess.run([sys.executable, "-m", "pulley_verify", "plan", str(path), "--out", str(out), "--quiet"],
                             capture_output=True, text=True, timeout=600, check=False)
     assert result.returncode == 1, result.stderr  # the goal was not reached, though nothing collided
-    expected = f"blocked: tunnel 0 gap 0.25 m below the system's {extent:.3g} m extent plus 2 x 0.01 m margin"
+    margin = scenario.constraints.margin
+    expected = f"blocked: tunnel 0 gap 0.25 m below the system's {extent:.3g} m extent plus 2 x {margin:.3g} m margin"
     assert expected in result.stdout
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == expected and not summary["reached"] and summary["taut"]

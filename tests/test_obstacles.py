@@ -163,7 +163,7 @@ def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
         assert passage.normal == normal
         if blocked:
             assert passage.reason == (f"tunnel 0 gap {tunnel.gap:.3g} m below the system's {extent:.3g} m extent "
-                                      "plus 2 x 0.01 m margin")
+                                      f"plus 2 x {base.constraints.margin:.3g} m margin")
     # the stop point: the goal moved onto the start's side, the quadrotor's radius and twice stop_distance clear
     scenario = base.replace(tunnels=(cases[0][0],))
     passages = ob.decide_passages(scenario, params)

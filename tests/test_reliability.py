@@ -175,6 +175,14 @@ def test_a_non_finite_linearization_is_a_fault_and_the_flight_goes_on(params, sh
         return lin
 
     solver.ocp.linearize = poisoned
+    start_plan = solver.start_plan
+
+    def start_then_count(x0):  # the converged start plan's linearizations are not the loop's
+        stats = start_plan(x0)
+        calls.clear()
+        return stats
+
+    solver.start_plan = start_then_count
     traj = run_mpc(params, short_fig4a, solver_object=solver)
     assert traj.status == "completed" and traj.fault.tolist()[4:6] == [True, True] and traj.fault.sum() == 2
     assert all("linearization is not finite (A)" in m for m in traj.fault_messages)
