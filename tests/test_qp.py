@@ -391,6 +391,16 @@ class _MeasurementEmbedded:
     def solution(self):
         return self.solver.solution
 
+    @property
+    def ocp(self):
+        return self.solver.ocp
+
+    def start_plan(self, x0):
+        return self.solver.start_plan(x0)
+
+    def replan(self, x, t):
+        return self.solver.replan(x, t)
+
     def prepare(self, t):
         pass
 
