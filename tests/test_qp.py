@@ -419,5 +419,5 @@ def test_the_two_phase_loop_passes_like_the_one_phase_loop(params, path):
     one_phase = summarize(run_mpc(params, scenario, solver_object=_MeasurementEmbedded(RtiSolver(params, scenario))),
                           params, scenario)
     for summary in (two_phase, one_phase):
-        assert summary["reached"] and summary["collision_free"] and summary["faults"] == 0, summary["status"]
-    assert abs(two_phase["min_clearance_m"] - one_phase["min_clearance_m"]) < 0.005
+        assert summary.reached and summary.collision_free and summary.faults == 0, summary.status
+    assert abs(two_phase.min_clearance_m - one_phase.min_clearance_m) < 0.005
