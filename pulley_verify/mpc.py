@@ -173,7 +173,7 @@ def _largest(values: np.ndarray | None) -> float:
 def _tension_summary(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
     """``min_tension_N`` at every fine (1 ms) sample and ``taut``: the same function and criterion as `verify`."""
     if not len(traj.u):
-        return {"min_tension_N": None, "taut": True}
+        return {"min_tension_N": None, "taut": True}  # no interval: nothing could go slack
     substeps = (len(traj.t_fine) - 1) // len(traj.u)
     report = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, substeps, params,
                            locked_pulley=scenario.plant.lock_pulley)

@@ -178,10 +178,12 @@ class RunSummary(JsonRecord):
     solve_time_ms: SolveTimes
     faults: int
     qp_fallbacks: int = 0
-    min_tension_N: float | None = None  #: at every fine (1 ms) sample (`pulley_verify.tension.tension_along`)
-    taut: bool = True  #: T > 0 at every fine sample (verify's criterion)
-    max_slack: float = 0.0  #: largest soft-row slack of any step (m or N)
-    max_geometry_slack_m: float = 0.0  #: largest geometry-row slack of any step
+    #: at every fine (1 ms) sample (`pulley_verify.tension.tension_along`); the four fields below are None (absent)
+    #: in summaries written before they existed
+    min_tension_N: float | None = field(default=None, metadata=OMIT_IF_NONE)
+    taut: bool | None = field(default=None, metadata=OMIT_IF_NONE)  #: T > 0 at every fine sample (verify's criterion)
+    max_slack: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest soft-row slack of any step (m, N)
+    max_geometry_slack_m: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest geometry-row slack
     sqp_unconverged_steps: int | None = field(default=None, metadata=OMIT_IF_NONE)  #: full SQP only
     sqp_line_search_failures: int | None = field(default=None, metadata=OMIT_IF_NONE)
     max_kkt_residual: float | None = field(default=None, metadata=OMIT_IF_NONE)
