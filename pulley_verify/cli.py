@@ -77,6 +77,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
           f"(final error {summary.final_error_m:.3f} m); "
           + ("no obstacle" if clearance is None else
              f"min clearance {clearance * 100:.1f} cm ({'collision-free' if clearance > 0 else 'COLLISION'})")
+          + ("" if summary.min_tension_N is None else
+             f"; min tension {summary.min_tension_N:.2f} N ({'taut' if summary.taut else 'SLACK CABLE'})")
           + f"; L in [{low:.2f}, {high:.2f}] m; "
           f"solve time mean {summary.solve_time_ms.mean:.1f} ms, max {summary.solve_time_ms.max:.1f} ms; "
           f"wrote {args.out}")
@@ -87,16 +89,15 @@ def _cmd_plan(args: argparse.Namespace) -> int:
               f"max |L difference| {d.max_cable_length_m:.3g} m")
     if summary.status == "interrupted":
         return 130
-    ok = summary.reached and summary.collision_free and summary.status == "completed"
-    return 0 if ok else 1
+    ok = summary.reached and summary.collision_free and summary.taut and summary.status == "completed"
+    return 0 if ok else 1  # a blocked run (status "blocked: ...") did not reach its goal: 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pulley_verify.bench import bench, format_table
     from pulley_verify.io import write_json
-    from pulley_verify.names import QP_BACKENDS
     from pulley_verify.params import load_params
-    from pulley_verify.scenario import load_scenario
+    from pulley_verify.scenario import QP_BACKENDS, load_scenario
 
     scenario = load_scenario(args.scenario)
     if args.N is not None and args.N < 2:

@@ -19,6 +19,7 @@ from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Tra
 from pulley_verify.scenario import Scenario
 from pulley_verify.estimator import StateEstimator
 from pulley_verify.sensor import Sensor
+from pulley_verify.tension import tension_along
 
 
 def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
@@ -53,10 +54,14 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
     latency, latency_steps = scenario.measurement.input_latency, estimator.latency_steps
     disturbances = []
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    prepared = mpc.start_plan(x)  # before the clock starts (docs/obstacles.md)
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
     stats_list: list[StepStats] = []
     predicted = []
-    consecutive, status, messages = 0, "completed", []
+    consecutive, stuck, worst, status, messages = 0, 0, -1, "completed", []
+    if prepared is not None and (prepared.fault or not prepared.converged):
+        messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
+                        f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
     sensor = Sensor(scenario.measurement)
     bar = tqdm(total=steps, desc=f"{scenario.name} ({mpc.name})", unit="step", disable=not progress, leave=False)
     with DeferredInterrupt() as interrupt:
@@ -76,6 +81,18 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
             stats_list.append(stats)
             sol = mpc.solution
             predicted.append(sol.xs.copy() if sol is not None else np.full((h.N + 1, S.NX), np.nan))
+            # large slacks in a row at a tunnel, or a QP that fails right after them: the rows cannot be met
+            slack_limit = scenario.constraints.stuck_slack
+            high = stats.max_geometry_slack > slack_limit
+            if high:
+                worst = stats.worst_tunnel
+            stuck = stuck + 1 if high or (stuck and stats.fault) else 0
+            if stuck >= scenario.constraints.stuck_steps:  # the rows cannot be met: stop in front instead
+                why = f"constraints not met (geometry slack above {slack_limit * 100:.1f} cm for {stuck} steps)"
+                mpc.ocp.block(worst, x[S.X_L], t, why)
+                mpc.replan(x, t + h.dt)  # the next step starts from a plan converged for the new goal
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} blocked: {why}")
+                stuck = 0
             if stats.fault:
                 consecutive += 1
                 messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")
@@ -98,6 +115,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 break
     bar.close()
     n = len(us)
+    if mpc.ocp.blocked and status == "completed":
+        status = "blocked: " + "; ".join(p.reason for p in mpc.ocp.blocked)
 
     def col(name):
         return np.array([getattr(s, name) for s in stats_list[:n]], dtype=float)
@@ -107,7 +126,10 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         t_fine=np.concatenate(fine_t[:n + 1]), x_fine=np.concatenate(fine_x[:n + 1]),
         solve_time=col("total"), linearize_time=col("linearize"), assemble_time=col("assemble"), qp_time=col("qp"),
         qp_iterations=col("qp_iterations").astype(int), sqp_iterations=col("sqp_iterations").astype(int),
-        qp_fallbacks=col("qp_fallbacks").astype(int), preparation_time=col("preparation"),
+        qp_fallbacks=col("qp_fallbacks").astype(int), max_slack=col("max_slack"),
+        max_geometry_slack=col("max_geometry_slack"), kkt_residual=col("kkt_residual"),
+        converged=col("converged").astype(bool), line_search_failed=col("line_search_failed").astype(bool),
+        preparation_time=col("preparation"),
         feedback_time=col("feedback"),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
@@ -146,10 +168,37 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> R
                                  max=float(solve_ms.max()) if len(solve_ms) else None),
         faults=int(traj.fault.sum()),
         qp_fallbacks=int(traj.qp_fallbacks.sum()),
+        **_tension_summary(traj, params, scenario),
+        max_slack=_largest(traj.max_slack),
+        max_geometry_slack_m=_largest(traj.max_geometry_slack),
+        **_convergence_summary(traj),
         fault_messages=tuple(traj.fault_messages[:20]),
         steps=len(u),
         horizon=HorizonSummary(N=scenario.horizon.N, dt=scenario.horizon.dt),
     )
+
+
+def _largest(values: np.ndarray | None) -> float:
+    return float(values.max()) if values is not None and values.size else 0.0
+
+
+def _tension_summary(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
+    """``min_tension_N`` at every fine (1 ms) sample and ``taut``: the same function and criterion as `verify`."""
+    if not len(traj.u):
+        return {"min_tension_N": None, "taut": True}  # no interval: nothing could go slack
+    substeps = (len(traj.t_fine) - 1) // len(traj.u)
+    report = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, substeps, params,
+                           locked_pulley=scenario.plant.lock_pulley)
+    return {"min_tension_N": report.min_tension, "taut": report.taut}
+
+
+def _convergence_summary(traj: Trajectory) -> dict:
+    """Full SQP: steps that did not converge (KKT residual over tolerance) or whose line search failed."""
+    if traj.kkt_residual is None or not np.any(np.isfinite(traj.kkt_residual)):
+        return {}
+    return {"sqp_unconverged_steps": int(np.sum(~traj.converged)),
+            "sqp_line_search_failures": int(np.sum(traj.line_search_failed)),
+            "max_kkt_residual": float(np.nanmax(traj.kkt_residual))}
 
 
 def _inputs_within_bounds(u: np.ndarray, scenario: Scenario, tol: float = 1e-6) -> bool:

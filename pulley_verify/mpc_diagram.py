@@ -100,6 +100,7 @@ def build_closed_loop_diagram(params: PhysicalParams, scenario: Scenario, *,
     if scenario.measurement.input_latency or not scenario.measurement.exact:
         raise ValueError("the closed-loop diagram measures the plant's state exactly, without delay or input latency")
     mpc = SOLVERS[solver](params, scenario)
+    mpc.start_plan(S.hanging_state(scenario.start_load_position, scenario.start_cable_length))  # as run_mpc does
     controller = builder.AddSystem(MpcController(mpc, model, scenario.horizon.dt, np.zeros(S.NU),
                                                  StateEstimator(params, scenario, mpc.ocp.u_des())))
     builder.Connect(plant.get_state_output_port(), controller.state_port)

@@ -165,7 +165,7 @@ class RunSummary(JsonRecord):
     solver and, on a plant other than the model's, its divergence from the closed-form run."""
 
     scenario: str
-    status: str  #: "completed", "interrupted", "diverged: ...", "stopped: ..."
+    status: str  #: "completed", "interrupted", "diverged: ...", "stopped: ...", "blocked: ..." (docs/obstacles.md)
     reached: bool  #: load within solver.goal_tolerance at the end of a completed run
     final_error_m: float
     collision_free: bool
@@ -178,6 +178,15 @@ class RunSummary(JsonRecord):
     solve_time_ms: SolveTimes
     faults: int
     qp_fallbacks: int = 0
+    #: at every fine (1 ms) sample (`pulley_verify.tension.tension_along`); the four fields below are None (absent)
+    #: in summaries written before they existed
+    min_tension_N: float | None = field(default=None, metadata=OMIT_IF_NONE)
+    taut: bool | None = field(default=None, metadata=OMIT_IF_NONE)  #: T > 0 at every fine sample (verify's criterion)
+    max_slack: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest soft-row slack of any step (m, N)
+    max_geometry_slack_m: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest geometry-row slack
+    sqp_unconverged_steps: int | None = field(default=None, metadata=OMIT_IF_NONE)  #: full SQP only
+    sqp_line_search_failures: int | None = field(default=None, metadata=OMIT_IF_NONE)
+    max_kkt_residual: float | None = field(default=None, metadata=OMIT_IF_NONE)
     fault_messages: tuple[str, ...] = ()  #: the first 20
     steps: int
     horizon: HorizonSummary
@@ -241,7 +250,7 @@ class ReplaySummary(JsonRecord):
 
 @dataclass(frozen=True, kw_only=True)
 class TensionSummary(JsonRecord):
-    """Cable tension of (6) at every fine sample (`pulley_verify.verify.tension`)."""
+    """Cable tension of (6) at every fine sample (`pulley_verify.tension`)."""
 
     min_tension_N: float
     min_tension_t_s: float
@@ -334,6 +343,13 @@ class Trajectory:
     fault_messages: tuple[str, ...] = ()
     #: (T - 1,) QPs per step solved by the fallback QP backend after the primary failed
     qp_fallbacks: np.ndarray | None = None
+    #: (T - 1,) largest slack of the soft rows per step (m for geometry rows, N for tension rows; 0: all met)
+    max_slack: np.ndarray | None = None
+    max_geometry_slack: np.ndarray | None = None  #: (T - 1,) m
+    #: (T - 1,) full SQP: KKT residual at the step's returned iterate (NaN for RTI), converged, failed line search
+    kkt_residual: np.ndarray | None = None
+    converged: np.ndarray | None = None
+    line_search_failed: np.ndarray | None = None
     #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from the
     #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
     preparation_time: np.ndarray | None = None

@@ -12,7 +12,7 @@ import numpy as np
 from pulley_verify.codegen import CODEGEN_MODES
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
-from pulley_verify.names import QP_BACKENDS
+from pulley_verify.names import QP_BACKENDS  # noqa: F401 (re-exported: the QP solvers a scenario can name)
 from pulley_verify.resources import data_dir
 
 DEFAULTS_FILE = "defaults.toml"
@@ -51,17 +51,24 @@ class Horizon:
 
 @dataclass(frozen=True)
 class CostSettings:
-    mode: str  #: "extended" or "strict"
-    huber_delta: float
-    window_softness: float
-    window_lead: float
-    window_lead_per_length: float
-    window_lag: float
-    window_lateral_margin: float
-    clearance_margin: float
-    potential_at_margin: float
-    min_tension: float  #: N: below this cable tension the tension penalty rises ("extended")
-    tension_softness: float  #: N: width of the penalty's softplus
+    mode: str  #: "extended" (tracking cost, obstacles and tension as constraints) or "strict" (the paper's (12))
+    huber_delta: float  #: m: the pseudo-Huber position cost grows linearly beyond this distance ("extended")
+
+
+@dataclass(frozen=True)
+class ConstraintSettings:
+    """Soft inequality rows of the "extended" mode (`pulley_verify.obstacles`, docs/obstacles.md)."""
+
+    margin: float  #: m: clearance the rows keep from each plate
+    footprint_edge: float  #: m: logistic edge width of a tunnel's widened-footprint weight
+    min_tension: float  #: N: T of (6) >= this at every node and interval midpoint
+    geometry_l1: float  #: 1/m: linear price of a geometry row's slack
+    geometry_l2: float  #: 1/m^2: quadratic price of a geometry row's slack
+    tension_l1: float  #: 1/N
+    tension_l2: float  #: 1/N^2
+    stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its footprint
+    stuck_slack: float  #: m: a geometry slack above this ...
+    stuck_steps: int  #: ... for this many MPC steps in a row blocks that tunnel during the run
 
 
 @dataclass(frozen=True)
@@ -78,10 +85,7 @@ class Weights:
     moment: float
     pulley_torque: float
     terminal_factor: float
-    obstacle: float
-    tunnel_mid_height: float
-    plate_crossing: float
-    tension: float
+    obstacle: float  #: Q2 of (12) on the potential (15) ("strict" only)
 
 
 @dataclass(frozen=True)
@@ -189,6 +193,7 @@ class SolverSettings:
     qp_backend: str  #: "hpipm" (default) or "clarabel"
     qp_fallback: str  #: backend tried when the first fails on a QP: "clarabel" (default), "hpipm" or "none"
     codegen: str  #: "auto", "never" or "always": CasADi functions compiled to C
+    kkt_tolerance: float = 1e-6  #: full SQP: a step is converged when its KKT residual is below this
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,6 +211,7 @@ class Scenario:
     cost: CostSettings
     weights: Weights
     potential: Potential
+    constraints: ConstraintSettings
     bounds: Bounds
     plant: PlantSettings
     solver: SolverSettings
@@ -267,8 +273,8 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         sections = {}
-        for name in ("horizon", "cost", "weights", "potential", "bounds", "plant", "solver", "measurement", "model",
-                     "estimator"):
+        for name in ("horizon", "cost", "weights", "potential", "constraints", "bounds", "plant", "solver",
+                     "measurement", "model", "estimator"):
             sections[name] = dataclasses.asdict(getattr(self, name))
         return {
             "duration": self.duration,
@@ -358,7 +364,8 @@ def _build(root: Table, path: Path) -> Scenario:
     goal_length = goal.number("cable_length", required=True, positive=True)
     tunnels = _read_tunnels(root, path)
     horizon = _read_horizon(root.table("horizon"))
-    cost = _read_cost(root.table("cost"), path)
+    cost = _read_cost(root.table("cost"))
+    constraints = _read_constraints(root.table("constraints"))
     weights = _section(root, "weights", Weights, lambda table, name: table.number(name, nonnegative=True))
     potential = _read_potential(root.table("potential"))
     bounds = _read_bounds(root.table("bounds"), path)
@@ -379,9 +386,9 @@ def _build(root: Table, path: Path) -> Scenario:
     check_input_latency(measurement.input_latency, horizon.dt, plant.step, path)
     return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
                     start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
-                    tunnels=tunnels, horizon=horizon, cost=cost, weights=weights, potential=potential, bounds=bounds,
-                    plant=plant, solver=solver, measurement=measurement, model=model, estimator=estimator,
-                    source=str(path))
+                    tunnels=tunnels, horizon=horizon, cost=cost, weights=weights, potential=potential,
+                    constraints=constraints, bounds=bounds, plant=plant, solver=solver, measurement=measurement,
+                    model=model, estimator=estimator, source=str(path))
 
 
 def _read_tunnels(root: Table, path: Path) -> tuple[Tunnel, ...]:
@@ -403,16 +410,20 @@ def _read_horizon(horizon: Table) -> Horizon:
     return values
 
 
-def _read_cost(cost: Table, path: Path) -> CostSettings:
+def _read_cost(cost: Table) -> CostSettings:
     values = CostSettings(mode=cost.string("mode", choices=("extended", "strict")),
-                          **{f.name: cost.number(f.name, nonnegative=True)
-                             for f in dataclasses.fields(CostSettings) if f.name != "mode"})
+                          huber_delta=cost.number("huber_delta", positive=True))
     cost.finish()
-    if values.tension_softness <= 0:
-        raise ConfigError("must be > 0", file=path, key="cost.tension_softness", value=values.tension_softness)
-    if values.huber_delta <= 0 or values.window_softness <= 0:
-        raise ConfigError("must be > 0", file=path, key="cost.huber_delta / cost.window_softness",
-                          value=(values.huber_delta, values.window_softness))
+    return values
+
+
+def _read_constraints(constraints: Table) -> ConstraintSettings:
+    positive = ("footprint_edge", "geometry_l2", "tension_l2")
+    values = ConstraintSettings(
+        **{f.name: constraints.number(f.name, positive=f.name in positive, nonnegative=f.name not in positive)
+           for f in dataclasses.fields(ConstraintSettings) if f.name != "stuck_steps"},
+        stuck_steps=constraints.integer("stuck_steps", minimum=1))
+    constraints.finish()
     return values
 
 
@@ -456,7 +467,8 @@ def _read_solver(solver: Table) -> SolverSettings:
                             goal_tolerance=solver.number("goal_tolerance", positive=True),
                             qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
                             qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
-                            codegen=solver.string("codegen", choices=CODEGEN_MODES))
+                            codegen=solver.string("codegen", choices=CODEGEN_MODES),
+                            kkt_tolerance=solver.number("kkt_tolerance", positive=True))
     solver.finish()
     return values
 

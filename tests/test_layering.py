@@ -12,7 +12,8 @@ The layers, lowest first (a module may import its own layer and any lower one):
    scenario validates and the CLI offers).
 1. models: the physics and the geometry. ``dynamics`` (1)-(6), ``obstacles`` (13)-(15), ``geometry`` (exact
    clearances), ``robot_description`` (the URDF), ``multibody`` (Drake and Pinocchio models, Drake plants and scene),
-   ``consistency`` (the three model implementations compared).
+   ``consistency`` (the three model implementations compared), ``tension`` (the cable tension of a recorded run,
+   shared by plan's summary and verify).
 2. ocp: ``ocp`` (transcription, linearization, QP and its backends, RTI and full SQP).
 3. closed loop: ``mpc`` (the loop and its summary), ``plant`` (the plants it flies), ``sensor`` (what it measures),
    ``estimator`` (the offset-free MPC's EKF and delay compensation), ``mpc_diagram`` (the same loop as one Drake Diagram), and the package's own ``__init__``: its face, which hands on
@@ -38,7 +39,7 @@ LAYERS = {
     "pulley_verify.state": 0, "pulley_verify.config": 0, "pulley_verify.params": 0, "pulley_verify.scenario": 0,
     "pulley_verify.errors": 0, "pulley_verify.io": 0, "pulley_verify.resources": 0, "pulley_verify.interrupt": 0,
     "pulley_verify.run_record": 0, "pulley_verify.codegen": 0, "pulley_verify.names": 0,
-    "pulley_verify.dynamics": 1, "pulley_verify.obstacles": 1, "pulley_verify.geometry": 1,
+    "pulley_verify.dynamics": 1, "pulley_verify.obstacles": 1, "pulley_verify.geometry": 1, "pulley_verify.tension": 1,
     "pulley_verify.robot_description": 1, "pulley_verify.multibody": 1, "pulley_verify.consistency": 1,
     "pulley_verify.ocp": 2,
     "pulley_verify.mpc": 3, "pulley_verify.plant": 3, "pulley_verify.sensor": 3, "pulley_verify.mpc_diagram": 3,

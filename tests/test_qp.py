@@ -34,7 +34,10 @@ QP_TOLERANCE = {"hpipm": 1e-11, "clarabel": 1e-12}  # HPIPM stalls at 1e-12; Cla
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    base = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=20, dt=0.12).replace(duration=5.0)
+    # strict mode: no rows of its own (the tests add random ones) and the hover start, whose first steps reach the
+    # bounds; the extended mode's rows are tested by their twins (test_obstacles.py) and closed loops
+    return base.replace(cost=dataclasses.replace(base.cost, mode="strict"))
 
 
 @pytest.fixture(scope="module")
@@ -391,6 +394,12 @@ class _MeasurementEmbedded:
     @property
     def ocp(self):
         return self.solver.ocp
+
+    def start_plan(self, x0):
+        return self.solver.start_plan(x0)
+
+    def replan(self, x, t):
+        return self.solver.replan(x, t)
 
     def prepare(self, t):
         pass

@@ -66,9 +66,9 @@ SCENARIO_CASES = [
      "goal.cable_length = 0.1: outside the cable-length bounds"),
     ("start in a plate", _edit(FIG4A, "load_position = [0.0, 0.0, 1.0]", "load_position = [3.0, 0.0, 1.0]"),
      "start.load_position = [3.0, 0.0, 1.0]: the system hanging there"),
-    ("zero tension softness",
-     _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[cost]\ntension_softness = 0.0"),
-     "cost.tension_softness = 0.0: must be > 0"),
+    ("zero footprint edge",
+     _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[constraints]\nfootprint_edge = 0.0"),
+     "constraints.footprint_edge = 0.0: must be > 0"),
     ("negative noise", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[measurement]\nangle_noise = -0.01"),
      "measurement.angle_noise = -0.01"),
     ("goal in a plate", _edit(FIG4A, "load_position = [6.0, 0.0, 1.0]", "load_position = [3.0, 0.2, 1.25]"),
@@ -175,6 +175,14 @@ def test_a_non_finite_linearization_is_a_fault_and_the_flight_goes_on(params, sh
         return lin
 
     solver.ocp.linearize = poisoned
+    start_plan = solver.start_plan
+
+    def start_then_count(x0):  # the converged start plan's linearizations are not the loop's
+        stats = start_plan(x0)
+        calls.clear()
+        return stats
+
+    solver.start_plan = start_then_count
     traj = run_mpc(params, short_fig4a, solver_object=solver)
     assert traj.status == "completed" and traj.fault.tolist()[4:6] == [True, True] and traj.fault.sum() == 2
     assert all("linearization is not finite (A)" in m for m in traj.fault_messages)

@@ -43,7 +43,12 @@ class StepStats:
     qp_status: str = ""
     qp_fallbacks: int = 0  #: QPs of this step solved by the fallback backend after the primary failed
     fault: str = ""  #: empty when the step produced a usable solution
-    kkt_residual: float = float("nan")
+    kkt_residual: float = float("nan")  #: full SQP: max(|H dz|_inf, |shooting gaps|_inf) at the returned iterate
+    converged: bool = True  #: full SQP: the KKT residual fell below its tolerance (RTI: always True, one QP)
+    line_search_failed: bool = False  #: full SQP: a backtracking line search found no decrease
+    max_slack: float = 0.0  #: largest slack of the soft rows in the last QP (m for geometry, N for tension rows)
+    max_geometry_slack: float = 0.0  #: m, the largest among the geometry rows
+    worst_tunnel: int = -1  #: the tunnel whose rows have that slack (-1: none)
 
 
 @dataclass
@@ -57,6 +62,9 @@ class Iterate:
     def copy(self) -> Iterate:
         return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
 
+
+#: SQP iterations allowed for the converged plan the run starts from (`GaussNewtonSqp.start_plan`).
+PREPARE_MAX_ITER = 200
 
 #: s: a preparation serves the feedback at a time this close to its own
 PREPARED_TIME_TOLERANCE = 1e-9
@@ -150,6 +158,13 @@ class GaussNewtonSqp:
         stats.qp_status = result.status
         if result.backend != self.qp.backend_name:
             stats.qp_fallbacks += 1
+        if result.solved and self.ocp.ng:
+            slack = result.slacks
+            stats.max_slack = float(np.max(slack))
+            per_tunnel = self.ocp.geometry_slack_per_tunnel(slack)
+            if per_tunnel.size:
+                stats.worst_tunnel = int(np.argmax(per_tunnel))
+                stats.max_geometry_slack = float(per_tunnel[stats.worst_tunnel])
         return result
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
@@ -195,6 +210,82 @@ class GaussNewtonSqp:
         return u0
 
 
+    def merit(self, it: Iterate, ps: np.ndarray, ws: np.ndarray, mu: float) -> float:
+        """l1 merit: the soft-constrained objective plus mu |shooting gaps|_1."""
+        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us, ps))))
+
+    def kkt_residual(self, lin: Linearization, it: Iterate, result: QpResult) -> float:
+        """max(|H dz|_inf, |gaps|_inf) of the QP at ``it``: with the QP's multipliers, H dz (the Gauss-Newton
+        Hessian times the primal step, stage by stage) is minus the gradient of the NLP's Lagrangian at the iterate
+        (the QP's stationarity H dz + grad + constraint terms = 0), and the gaps are its primal infeasibility."""
+        d, dxs, dus = self.last_qp_data, result.dxs, result.dus
+        hx = np.einsum("kij,kj->ki", d.Q, dxs)
+        hx[:-1] += np.einsum("kji,kj->ki", d.S, dus)
+        hu = np.einsum("kij,kj->ki", d.S, dxs[:-1]) + np.einsum("kij,kj->ki", d.R, dus)
+        hx[0] = 0.0  # dx_0 is fixed: no stationarity condition there
+        gaps = lin.x_next - it.xs[1:]
+        return float(max(np.max(np.abs(hx)), np.max(np.abs(hu)), np.max(np.abs(gaps))))
+
+    def solve_nlp(self, it: Iterate, t: float, stats: StepStats, *, max_iter: int) -> Iterate:
+        """Gauss-Newton SQP from ``it`` (node 0 the measured state) until the KKT residual is below
+        ``[solver] kkt_tolerance``, with a backtracking line search on the l1 merit; sets ``stats.kkt_residual``,
+        ``converged`` and ``line_search_failed``. Raises `NumericalFault` when a QP fails."""
+        ps = self.ocp.node_parameters(t)
+        tol = self.scenario.solver.kkt_tolerance
+        mu = 1.0
+        stats.converged = False
+        for _ in range(max_iter):
+            result, ws, lin = self.sqp_iteration(it, ps, stats)
+            if not result.solved:
+                raise NumericalFault(f"QP {result.status}")
+            stats.kkt_residual = self.kkt_residual(lin, it, result)
+            if stats.kkt_residual < tol:
+                stats.converged = True
+                return self.apply(it, result)
+            mu = max(mu, 1.1 * float(np.max(np.abs(result.solution.dynamics), initial=0.0)))
+            gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
+            slope = self.last_qp_data.linear_cost(result.solution, self.qp.soft) - mu * gaps
+            phi0 = self.merit(it, ps, ws, mu)
+            alpha = 1.0
+            while True:
+                trial = self.apply(it, result, alpha)
+                phi = self.merit(trial, ps, ws, mu)
+                # Armijo, with the merit's round-off (1e-12 relative) forgiven near convergence
+                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0) + 1e-12 * abs(phi0):
+                    break
+                alpha *= 0.5
+                if alpha < 1e-6:
+                    stats.line_search_failed = True
+                    return it
+            it = trial
+        return it
+
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        """Drop the plan (and any preparation) and solve the OCP to convergence at ``x`` for time ``t`` (s): after the
+        problem changed under the loop (a tunnel blocked during the run)."""
+        return self._converged_start(x, t)
+
+    def start_plan(self, x0: np.ndarray) -> StepStats | None:
+        """The plan a run starts from at the (known) start state ``x0``: in "extended" mode the OCP solved to
+        convergence (`prepare`), before the clock starts; "strict" is the paper's method as it was first reproduced,
+        from the all-hover guess (None)."""
+        return self._converged_start(x0) if self.scenario.cost.mode == "extended" else None
+
+    def _converged_start(self, x_hat: np.ndarray, t: float = 0.0) -> StepStats:
+        """Solve the OCP at ``x_hat`` to convergence (from all nodes at ``x_hat``, inputs at hover) and keep it as the
+        iterate: the run starts from a converged plan, not from an all-hover guess. Before the clock starts."""
+        stats = StepStats()
+        start = time.perf_counter()
+        self.iterate = None
+        try:
+            self.iterate = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=PREPARE_MAX_ITER)
+        except NumericalFault as exc:  # the loop then starts from hover, and says so
+            self.iterate = None
+            stats.fault = f"converged start plan failed: {exc}"
+        stats.total = time.perf_counter() - start
+        return stats
+
+
 class RtiSolver(GaussNewtonSqp):
     """Real-time iteration: one Gauss-Newton QP and a full step per MPC step."""
 
@@ -203,6 +294,10 @@ class RtiSolver(GaussNewtonSqp):
     def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
         super().__init__(params, scenario, transcription)
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        self.prepared = None  # prepared for the old problem
+        return super().replan(x, t)
 
     def prepare(self, t: float) -> None:
         """Preparation phase of the step at time ``t`` (s): linearize and assemble at the shifted plan (node 0 at the
@@ -279,43 +374,17 @@ class RtiSolver(GaussNewtonSqp):
 
 
 class FullSqpSolver(GaussNewtonSqp):
-    """The NLP solved to convergence at every MPC step (the paper's "without RTI"), with an l1-merit line search."""
+    """The NLP solved to convergence at every MPC step (the paper's "without RTI"), with an l1-merit line search.
+
+    A step whose KKT residual did not fall below ``[solver] kkt_tolerance`` within ``max_iter`` SQP iterations, or
+    whose line search found no decrease, is flagged in its `StepStats` (``converged``, ``line_search_failed``) and
+    counted in the run's summary; its iterate is still flown (it is the best the solver has)."""
 
     name = "full_sqp"
 
-    def __init__(self, params, scenario, transcription=None, *, tol: float = 1e-8, max_iter: int = 100) -> None:
+    def __init__(self, params, scenario, transcription=None, *, max_iter: int = 100) -> None:
         super().__init__(params, scenario, transcription)
-        self.tol, self.max_iter = tol, max_iter
-
-    def merit(self, it: Iterate, ps: np.ndarray, ws: np.ndarray, mu: float) -> float:
-        return self.ocp.cost(it.xs, it.us, ps, ws) + mu * float(np.sum(np.abs(self.ocp.defects(it.xs, it.us, ps))))
-
-    def solve_nlp(self, x_hat: np.ndarray, t: float, stats: StepStats) -> Iterate:
-        it = self.embed(x_hat)
-        ps = self.ocp.node_parameters(t)
-        mu = 1.0
-        for _ in range(self.max_iter):
-            result, ws, lin = self.sqp_iteration(it, ps, stats)
-            if not result.solved:
-                raise NumericalFault(f"QP {result.status}")
-            step = result.step_size
-            if step < self.tol:
-                return self.apply(it, result)
-            mu = max(mu, 1.1 * float(np.max(np.abs(result.solution.dynamics), initial=0.0)))
-            gaps = np.sum(np.abs(lin.x_next - it.xs[1:]))
-            slope = self.last_qp_data.linear_cost(result.solution, self.qp.soft) - mu * gaps
-            phi0 = self.merit(it, ps, ws, mu)
-            alpha = 1.0
-            while alpha > 1e-6:
-                trial = self.apply(it, result, alpha)
-                phi = self.merit(trial, ps, ws, mu)
-                if np.isfinite(phi) and phi <= phi0 + 1e-4 * alpha * min(slope, 0.0):
-                    break
-                alpha *= 0.5
-            it = trial
-            if alpha * step < self.tol:
-                return it
-        return it
+        self.max_iter = max_iter
 
     def step(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         stats = StepStats()
@@ -323,7 +392,7 @@ class FullSqpSolver(GaussNewtonSqp):
         if not self.check_measurement(x_hat, stats):
             return self.fallback(stats, stats.fault), stats
         try:
-            solution = self.solve_nlp(x_hat, t, stats)
+            solution = self.solve_nlp(self.embed(x_hat), t, stats, max_iter=self.max_iter)
         except NumericalFault as exc:
             stats.total = stats.feedback = time.perf_counter() - start
             return self.fallback(stats, str(exc)), stats

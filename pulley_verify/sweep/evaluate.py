@@ -60,8 +60,8 @@ def verify_check(run_dir: Path) -> dict:
 def analytic_check(summary: RunSummary, trajectory, case: Case) -> dict:
     """The case's check without Drake: the clearances of `pulley_verify.geometry.clearances` at every plant sample
     (already in ``summary``; load and cable exact, the rotor disc sampled, so it can read up to about 1 cm too large)
-    and the cable tension at every plant sample (`pulley_verify.verify.tension.tension_along`); no replay."""
-    from pulley_verify.verify.tension import tension_along
+    and the cable tension at every plant sample (`pulley_verify.tension.tension_along`); no replay."""
+    from pulley_verify.tension import tension_along
 
     finite = {b: v for b, v in summary.min_clearance_per_body_m.items() if v is not None}
     substeps = round(case.scenario.horizon.dt / case.scenario.plant.step)
