@@ -163,15 +163,27 @@ class Scene:
     def query_object(self):
         return self._query_port.Eval(self.context)
 
+    def _closest(self, max_distance: float) -> dict[str, Contact | None]:
+        best: dict[str, Contact | None] = dict.fromkeys(BODIES)
+        label = self._label
+        for pair in self.query_object().ComputeSignedDistancePairwiseClosestPoints(max_distance):
+            first, second = label[pair.id_A], label[pair.id_B]
+            body, plate = (first, second) if second[0] == "plate" else (second, first)
+            current, distance = best[body[0]], pair.distance
+            if current is None or distance < current.distance:
+                best[body[0]] = Contact(float(distance), body[0], plate[1], plate[2])
+        return best
+
     def distances(self, x: np.ndarray, t: float = 0.0, max_distance: float = np.inf) -> dict[str, Contact | None]:
         """Per body (`pulley_verify.geometry.BODIES`), its closest plate at state ``x``, time ``t``; None if no plate
-        is within ``max_distance`` (m) or there is no tunnel. Negative distances are penetration depths."""
+        is within ``max_distance`` (m) or there is no tunnel. Negative distances are penetration depths.
+
+        Drake returns only the pairs within ``max_distance`` (its broadphase culls the others), so a small one makes
+        the query cheap."""
         self.set_state(x, t)
-        best: dict[str, Contact | None] = dict.fromkeys(BODIES)
-        for pair in self.query_object().ComputeSignedDistancePairwiseClosestPoints(max_distance):
-            first, second = self._label[pair.id_A], self._label[pair.id_B]
-            body, plate = (first, second) if second[0] == "plate" else (second, first)
-            current = best[body[0]]
-            if current is None or pair.distance < current.distance:
-                best[body[0]] = Contact(float(pair.distance), body[0], plate[1], plate[2])
-        return best
+        return self._closest(max_distance)
+
+    def distances_along(self, xs: np.ndarray, ts: np.ndarray, max_distance: float = np.inf
+                        ) -> list[dict[str, Contact | None]]:
+        """`distances` at each state of xs (n, 20) and time of ts (n,): one query per pose."""
+        return [self.distances(x, float(t), max_distance) for x, t in zip(xs, ts, strict=True)]

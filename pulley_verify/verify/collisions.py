@@ -1,12 +1,21 @@
 """Collisions of a recorded run, judged by Drake geometry (`pulley_verify.multibody.scene`).
 
-The scene is posed at every recorded state and at ``subsamples`` of the plant's fine samples between consecutive
-ones (default 5: every 10 ms of a 60 ms interval); the signed distance of each body (load, cable, quadrotor) to its
-closest plate is recorded. Between two samples i, i+1 no point moves faster than v (the largest speed of any point
-of the body relative to the plates over the fine samples of that gap), so the distance there is at least
-``(d_i + d_{i+1} - v dt) / 2`` (capped by min(d_i, d_{i+1})); gaps where that bound is not positive are refined
-to every fine sample (and so are gaps where it is under half the sampled distances), and the smallest bound left is
-reported as ``clearance_lower_bound_m``.
+What is judged: every recorded state and ``subsamples`` of the plant's fine samples between consecutive ones
+(default 5: every 10 ms of a 60 ms interval); the signed distance of each body (load, cable, quadrotor) to its
+closest plate. Between two samples i, i+1 no point moves faster than v (the largest speed of any point of the body
+relative to the plates over the fine samples of that gap), so the distance there is at least
+``(d_i + d_{i+1} - v dt) / 2`` (capped by min(d_i, d_{i+1})); gaps where that bound is under half the smaller
+sampled distance (and that distance is positive) are refined to every fine sample, and the smallest bound left is
+reported as ``clearance_lower_bound_m``. `check_collisions_reference` does exactly that, with a Drake query at
+every one of those samples.
+
+`check_collisions` gives the same samples, refined gaps, per-body minima, first contact, closest pair and lower
+bound with Drake asked at a few of them (typically 40-180 of 1000-1400 on the paper's runs): numpy bounds
+certified for Drake's geometry (`pulley_verify.verify.clearance_bounds`, every sample at once) bracket each body's
+distance, and Drake is queried, one query per pose with a max_distance just large enough, only where a bracket
+cannot settle a decision: a gap whose refinement it leaves open, a sample whose lower bound is not above the
+smallest distance found (lowest bound first), the samples up to the first contact where some body can touch, and
+the gaps that can hold the smallest gap bound. Every distance it reports is Drake's.
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from pulley_verify import state as S
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.multibody.scene import PLATE_THICKNESS, QUADROTOR_TOLERANCE, Scene
 from pulley_verify.params import PhysicalParams
+from pulley_verify.verify.clearance_bounds import distance_bounds
 from pulley_verify.scenario import Scenario, Tunnel
 
 #: Default sub-samples between consecutive recorded states.
@@ -32,9 +42,10 @@ MAX_DISTANCE = 0.5
 class CollisionReport:
     """Signed distances (m) of each body to its closest plate along a run, and what they add up to."""
 
-    times: np.ndarray  #: (n,) s, the posed samples
+    times: np.ndarray  #: (n,) s, the samples judged
     distances: dict[str, np.ndarray]  #: per body (n,) m; +inf where no plate is within `max_distance` (a body never
-    #: that close has its distance computed at the sample where the analytic reference has its minimum)
+    #: that close has its distance computed at the sample where the analytic reference has its minimum); NaN where
+    #: Drake was not asked because the certified bounds show the sample decides nothing (`check_collisions`)
     pairs: dict[str, list]  #: per body, per sample, (tunnel index, plate) of the closest plate or None
     lower_bound: float | None  #: m, smallest distance any body can have between samples (None: no tunnel)
     analytic: dict[str, float | None]  #: per body, the minimum of `pulley_verify.geometry.clearances`, same plates
@@ -42,9 +53,14 @@ class CollisionReport:
     quadrotor_tolerance: float
     max_distance: float
     refined_gaps: int
+    queries: int = 0  #: Drake distance queries made (one per posed sample)
 
     def min_per_body(self) -> dict[str, float | None]:
-        return {b: (float(d.min()) if len(d) and np.isfinite(d.min()) else None) for b, d in self.distances.items()}
+        out = {}
+        for b, d in self.distances.items():
+            known = d[~np.isnan(d)]
+            out[b] = float(known.min()) if len(known) and np.isfinite(known.min()) else None
+        return out
 
     @property
     def min_clearance(self) -> float | None:
@@ -63,16 +79,16 @@ class CollisionReport:
 
     def first_contact(self) -> dict | None:
         """The first sample where some body touches or penetrates a plate: time, body, tunnel, plate, distance."""
-        for i in range(len(self.times)):
+        touching = np.logical_or.reduce([self.distances[b] <= 0.0 for b in BODIES]) if len(self.times) else []
+        for i in np.flatnonzero(touching):
             hits = [(self.distances[b][i], b) for b in BODIES if self.distances[b][i] <= 0.0]
-            if hits:
-                return self._event(i, min(hits)[1])
+            return self._event(int(i), min(hits)[1])
         return None
 
     def closest(self) -> dict | None:
         """The sample and pair of the smallest distance of the run."""
-        best = min(((float(d.min()), int(d.argmin()), b) for b, d in self.distances.items() if len(d)),
-                   default=None)
+        best = min(((float(np.nanmin(d)), int(np.nanargmin(d)), b) for b, d in self.distances.items()
+                    if len(d) and not np.isnan(d).all()), default=None)
         if best is None or not np.isfinite(best[0]):
             return None
         return self._event(best[1], best[2])
@@ -90,6 +106,7 @@ class CollisionReport:
             "min_clearance_analytic_per_body_m": self.analytic,
             "samples": len(self.times),
             "refined_gaps": self.refined_gaps,
+            "drake_queries": self.queries,
             "plate_thickness_m": self.plate_thickness,
             "quadrotor_tolerance_m": self.quadrotor_tolerance,
             "max_distance_m": self.max_distance,
@@ -125,11 +142,13 @@ def _gap_bounds(d: np.ndarray, idx: np.ndarray, speed: np.ndarray, fine_dt: floa
     return np.minimum(np.minimum(d[:-1], d[1:]), 0.5 * (d[:-1] + d[1:] - v * span))
 
 
-def check_collisions(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray, scenario: Scenario,
+def check_collisions_reference(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray, scenario: Scenario,
                      params: PhysicalParams, *, plate_thickness: float = PLATE_THICKNESS,
                      quadrotor_tolerance: float = QUADROTOR_TOLERANCE, max_distance: float = MAX_DISTANCE,
                      progress: bool = False) -> CollisionReport:
-    """Drake signed distances at the fine samples ``indices`` of (t_fine, x_fine), refined where needed."""
+    """`check_collisions` the slow, readable way: Drake at every sample of ``indices`` and of every refined gap.
+
+    The reference the fast `check_collisions` is tested against (same samples, distances, events and bound)."""
     tunnels = scenario.tunnels
     scene = Scene.for_cable_lengths(tunnels, params.geometry, x_fine[:, S.L], plate_thickness=plate_thickness,
                                     quadrotor_tolerance=quadrotor_tolerance)
@@ -178,11 +197,7 @@ def check_collisions(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray
         dist = {b: np.full(len(idx), np.inf) for b in BODIES}
         pairs = {b: [None] * len(idx) for b in BODIES}
         lower = None
-    # the analytic reference, with the same plates (gap faces at the scenario's heights, thickness behind them)
-    half = 0.5 * plate_thickness
-    shifted = [Tunnel(x=t.x, y=t.y, z=(t.z[0] - half, t.z[1] + half), velocity=t.velocity) for t in tunnels]
-    ref = clearances(x_fine[idx], shifted, params, t_fine[idx], thickness=plate_thickness)
-    analytic = {b: (float(ref[b].min()) if np.isfinite(ref[b].min()) else None) for b in BODIES}
+    analytic, ref = _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness)
     for b in BODIES:  # a body never within max_distance: its Drake distance where the reference has its minimum
         if tunnels and not np.isfinite(dist[b]).any():
             k = int(np.argmin(ref[b]))
@@ -191,7 +206,213 @@ def check_collisions(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray
             pairs[b][k] = (contact.tunnel, contact.plate)
     return CollisionReport(times=t_fine[idx], distances=dist, pairs=pairs, lower_bound=lower, analytic=analytic,
                            plate_thickness=plate_thickness, quadrotor_tolerance=quadrotor_tolerance,
-                           max_distance=max_distance, refined_gaps=refined)
+                           max_distance=max_distance, refined_gaps=refined, queries=len(cache))
+
+
+class _PosedDistances:
+    """Drake distances at fine samples, queried on demand with one query per pose, next to certified bounds.
+
+    After `pose(indices, tau)` a body's distance at a sample is exact where it is <= tau, and known to be > tau
+    otherwise (Drake returns the pairs within tau); `interval` combines that with the numpy bounds.
+    """
+
+    def __init__(self, scene: Scene, t_fine: np.ndarray, x_fine: np.ndarray, max_distance: float, progress: bool):
+        self.scene, self.t_fine, self.x_fine, self.max_distance = scene, t_fine, x_fine, max_distance
+        self.tau = np.full(len(t_fine), -np.inf)  # largest max_distance each sample was queried with
+        self.value = {b: np.full(len(t_fine), np.nan) for b in BODIES}  # Drake distance where <= tau
+        self.pair: dict[int, dict] = {}
+        self.lower = {b: np.full(len(t_fine), -np.inf) for b in BODIES}
+        self.upper = {b: np.full(len(t_fine), np.inf) for b in BODIES}
+        self._bounded = np.zeros(len(t_fine), dtype=bool)
+        self.queries = 0
+        self._bar = tqdm(desc="collisions", unit="pose", disable=not progress, leave=False)
+
+    def bound(self, indices: np.ndarray) -> None:
+        """Compute the numpy bounds at ``indices`` (once per sample)."""
+        new = indices[~self._bounded[indices]]
+        if len(new):
+            lower, upper = distance_bounds(self.x_fine[new], self.t_fine[new], self.scene)
+            for b in BODIES:
+                self.lower[b][new], self.upper[b][new] = lower[b], upper[b]
+            self._bounded[new] = True
+
+    def pose(self, indices: np.ndarray, tau: float) -> None:
+        """Query Drake at ``indices`` (fine samples) not yet queried with at least ``tau`` (m, capped)."""
+        tau = float(min(max(tau, 0.0), self.max_distance))
+        indices = np.unique(indices[self.tau[indices] < tau])
+        if not len(indices):
+            return
+        results = self.scene.distances_along(self.x_fine[indices], self.t_fine[indices], tau)
+        for i, contacts in zip(indices, results, strict=True):
+            self.tau[i] = tau
+            self.pair[int(i)] = contacts
+            for b in BODIES:
+                self.value[b][i] = np.nan if contacts[b] is None else contacts[b].distance
+        self.queries += len(indices)
+        self._bar.update(len(indices))
+
+    def exact(self, body: str, indices: np.ndarray) -> np.ndarray:
+        """Whether Drake's distance (capped at max_distance) is known at ``indices``."""
+        return ~np.isnan(self.value[body][indices]) | (self.tau[indices] >= self.max_distance)
+
+    def interval(self, body: str, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) m of the distance at ``indices``; equal (the Drake value, +inf beyond max_distance) where known."""
+        value, tau = self.value[body][indices], self.tau[indices]
+        known = ~np.isnan(value)
+        lo = np.where(known, value, np.maximum(self.lower[body][indices], tau))
+        hi = np.where(known, value, self.upper[body][indices])
+        far = ~known & (tau >= self.max_distance)  # Drake: nothing within max_distance
+        return np.where(far, np.inf, lo), np.where(far, np.inf, np.maximum(hi, lo))
+
+    def close(self) -> None:
+        self._bar.close()
+
+
+def _refine_gaps(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt: float) -> np.ndarray:
+    """The gaps of ``idx`` the reference refines (a gap whose bound is under half its smaller sampled distance, for
+    some body), decided from the bounds and Drake only at the ends of the gaps the bounds leave open."""
+    cap = posed.max_distance
+    span = np.diff(idx) * fine_dt
+    reach = {b: np.maximum(np.maximum.reduceat(speeds[b], idx[:-1]), speeds[b][idx[1:]]) * span for b in BODIES}
+    for _ in range(2):  # the second pass has every open gap's ends exact (or beyond all thresholds)
+        bad, open_ = np.zeros(len(idx) - 1, dtype=bool), np.zeros(len(idx) - 1, dtype=bool)
+        for b in BODIES:
+            lo, hi = (np.minimum(v, cap) for v in posed.interval(b, idx))
+            vt = reach[b]
+            known = posed.exact(b, idx)
+            both = known[:-1] & known[1:]
+            literal = np.zeros(len(idx) - 1, dtype=bool)
+            if both.any():  # the reference's test, on Drake's values
+                low = np.minimum(lo[:-1], lo[1:])
+                literal = (low > 0.0) & (_gap_bounds(lo, idx, speeds[b], fine_dt) <= 0.5 * low)
+            margin = 1e-9
+            yes = (lo[:-1] > 0.0) & (lo[1:] > 0.0) & (hi[:-1] < vt - margin) & (hi[1:] < vt - margin)
+            no = (hi[:-1] <= 0.0) | (hi[1:] <= 0.0) | (lo[:-1] > vt + margin) | (lo[1:] > vt + margin)
+            yes, no = np.where(both, literal, yes), np.where(both, ~literal, no)
+            bad |= yes
+            open_ |= ~(yes | no)
+        bad &= np.diff(idx) > 1
+        open_ &= ~bad & (np.diff(idx) > 1)
+        if not open_.any():
+            return bad
+        ends = np.union1d(idx[:-1][open_], idx[1:][open_])
+        posed.pose(ends, float(max(reach[b][open_].max() for b in BODIES)) + 1e-6)
+    raise RuntimeError("gap refinement did not settle")  # unreachable: every open gap's ends are now exact
+
+
+def _minimum(posed: _PosedDistances, idx: np.ndarray, body: str) -> None:
+    """Query Drake, lowest lower bound first, until no unqueried sample of ``idx`` can be below (or tie) the smallest
+    distance found: every sample that can hold the body's minimum then has its Drake distance."""
+    lower = posed.lower[body][idx]
+    order = np.argsort(lower, kind="stable")
+    batch = 4
+    while True:
+        lo, hi = posed.interval(body, idx)
+        found = np.minimum(np.min(hi), posed.max_distance)  # the minimum is at most this
+        value = posed.value[body][idx]
+        open_ = np.isnan(value) & (lower <= found) & (posed.tau[idx] < found)
+        todo = order[open_[order]][:batch]
+        if not len(todo):
+            return
+        posed.pose(idx[todo], found)
+        batch *= 2
+
+
+def _first_contact(posed: _PosedDistances, idx: np.ndarray) -> None:
+    """Query Drake, in time order, at the samples where some body can touch a plate, up to the first that does."""
+    candidates = np.logical_or.reduce([posed.lower[b][idx] <= 0.0 for b in BODIES])
+    for i in idx[candidates]:
+        if posed.tau[i] < 0.0:
+            posed.pose(np.array([i]), 0.0)
+        if any(posed.value[b][i] <= 0.0 for b in BODIES):
+            return
+
+
+def _lower_bound(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt: float) -> float:
+    """The reference's ``clearance_lower_bound_m``, the smallest gap bound over the bodies and gaps of ``idx``.
+
+    A gap's bound is monotone in its two distances, so the bounds' intervals bracket it; Drake is asked at the ends
+    of every gap whose bracket reaches below the smallest upper end and is not yet a single value. A distance known
+    to exceed ``smallest + v dt`` then either lifts the gap's bound above ``smallest`` or leaves it at its other
+    end's distance, so the queries need no more than that max_distance."""
+    cap = posed.max_distance
+    span = np.diff(idx) * fine_dt
+    while True:
+        brackets = {}
+        for b in BODIES:
+            lo, hi = (np.minimum(v, cap) for v in posed.interval(b, idx))
+            brackets[b] = (_gap_bounds(lo, idx, speeds[b], fine_dt), _gap_bounds(hi, idx, speeds[b], fine_dt))
+        smallest = min(float(high.min()) for _, high in brackets.values())
+        ends, reach = [], 0.0
+        for b, (low, high) in brackets.items():
+            open_ = (low <= smallest) & (low < high)
+            if open_.any():
+                vt = np.maximum(np.maximum.reduceat(speeds[b], idx[:-1]), speeds[b][idx[1:]]) * span
+                reach = max(reach, float(vt[open_].max()))
+                ends += [idx[:-1][open_], idx[1:][open_]]
+        if not ends:
+            return min(float(low.min()) for low, _ in brackets.values())
+        posed.pose(np.concatenate(ends), smallest + reach + 1e-6)
+
+
+def check_collisions(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray, scenario: Scenario,
+                     params: PhysicalParams, *, plate_thickness: float = PLATE_THICKNESS,
+                     quadrotor_tolerance: float = QUADROTOR_TOLERANCE, max_distance: float = MAX_DISTANCE,
+                     progress: bool = False) -> CollisionReport:
+    """Drake signed distances at the fine samples ``indices`` of (t_fine, x_fine), refined where needed.
+
+    The same samples, refined gaps, minimum distances, first contact, closest pair and lower bound as
+    `check_collisions_reference`, with Drake asked only where the certified bounds of
+    `pulley_verify.verify.clearance_bounds` cannot decide one of them (see the module docstring).
+    """
+    tunnels = scenario.tunnels
+    idx = np.asarray(indices)
+    if not tunnels:
+        return check_collisions_reference(t_fine, x_fine, idx, scenario, params, plate_thickness=plate_thickness,
+                                          quadrotor_tolerance=quadrotor_tolerance, max_distance=max_distance)
+    scene = Scene.for_cable_lengths(tunnels, params.geometry, x_fine[:, S.L], plate_thickness=plate_thickness,
+                                    quadrotor_tolerance=quadrotor_tolerance)
+    posed = _PosedDistances(scene, t_fine, x_fine, max_distance, progress)
+    extent = max(max(np.linalg.norm(c.p_a), np.linalg.norm(c.p_b)) + c.radius for c in scene.quadrotor_capsules)
+    speeds = point_speeds(x_fine, tunnels, extent)
+    fine_dt = float(np.median(np.diff(t_fine)))
+    posed.bound(idx)
+    bad = _refine_gaps(posed, idx, speeds, fine_dt)
+    refined = int(bad.sum())
+    if refined:
+        idx = np.union1d(idx, np.concatenate([np.arange(idx[k] + 1, idx[k + 1]) for k in np.flatnonzero(bad)]))
+        posed.bound(idx)
+    for b in BODIES:
+        _minimum(posed, idx, b)
+    _first_contact(posed, idx)
+    lower = _lower_bound(posed, idx, speeds, fine_dt) if len(idx) > 1 else min(
+        float(np.minimum(posed.interval(b, idx)[0], max_distance).min()) for b in BODIES)
+    posed.close()
+    dist = {}
+    for b in BODIES:
+        value, known = posed.value[b][idx], posed.exact(b, idx)
+        dist[b] = np.where(known, np.where(np.isnan(value), np.inf, value), np.nan)
+    pairs = {b: [None if int(i) not in posed.pair or posed.pair[int(i)][b] is None
+                 else (posed.pair[int(i)][b].tunnel, posed.pair[int(i)][b].plate) for i in idx] for b in BODIES}
+    analytic, ref = _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness)
+    for b in BODIES:  # a body never within max_distance: its Drake distance where the reference has its minimum
+        if not np.isfinite(dist[b]).any():
+            k = int(np.argmin(ref[b]))
+            contact = scene.distances(x_fine[idx[k]], float(t_fine[idx[k]]))[b]
+            dist[b][k] = contact.distance
+            pairs[b][k] = (contact.tunnel, contact.plate)
+    return CollisionReport(times=t_fine[idx], distances=dist, pairs=pairs, lower_bound=lower, analytic=analytic,
+                           plate_thickness=plate_thickness, quadrotor_tolerance=quadrotor_tolerance,
+                           max_distance=max_distance, refined_gaps=refined, queries=posed.queries)
+
+
+def _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness):
+    """Per body the minimum of the analytic reference at the samples (same plates: gap faces at the scenario's
+    heights, thickness behind them), and the reference's clearances (n,)."""
+    half = 0.5 * plate_thickness
+    shifted = [Tunnel(x=t.x, y=t.y, z=(t.z[0] - half, t.z[1] + half), velocity=t.velocity) for t in tunnels]
+    ref = clearances(x_fine[idx], shifted, params, t_fine[idx], thickness=plate_thickness)
+    return {b: (float(ref[b].min()) if np.isfinite(ref[b].min()) else None) for b in BODIES}, ref
 
 
 def _distance(contact) -> float:
