@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/sweep_throughput.py [--spec smoke] [--checks verify,analytic] [--workers 1,2]
                                                      [--repeats 1] [--json benchmarks/results/sweep_throughput.json]
+                                                     [--before EARLIER.json]
 
 Each measurement is a fresh sweep of the spec's cases into an empty folder (`pulley_verify.sweep.runner.run_sweep`,
 in this process): ``runs_per_minute`` counts from the first submission to the last row written; ``wall_s``
@@ -15,9 +16,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -51,6 +54,22 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
+def _repository_path(path) -> str:
+    """``path`` relative to the repository if it is inside it, else its file name (no machine paths)."""
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else path.name
+
+
+def _commit() -> str:
+    """Short commit of the package measured (the tree PYTHONPATH points at, else this repository)."""
+    import pulley_verify
+
+    tree = Path(pulley_verify.__file__).resolve().parent.parent
+    result = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True, check=False)
+    return result.stdout.strip() or "unknown"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--spec", default="smoke", help="sweep file or packaged name (default smoke)")
@@ -58,6 +77,8 @@ def main() -> int:
     parser.add_argument("--workers", default="1,2", help="local worker counts (default 1,2)")
     parser.add_argument("--repeats", type=int, default=1, help="measurements per setting (median reported)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "sweep_throughput.json")
+    parser.add_argument("--before", type=Path, help="an earlier result of this script (e.g. with PYTHONPATH on the "
+                        "commit before a change): its rates are kept in the report with the gain over them")
     args = parser.parse_args()
     from pulley_verify.io import write_json
     from pulley_verify.sweep.runner import run_sweep
@@ -90,9 +111,20 @@ def main() -> int:
     for row in results:
         by_check.setdefault(row["check"], {})[row["workers"]] = row["runs_per_minute"]
     speedup = {check: (rates[2] / rates[1] if 1 in rates and 2 in rates else None) for check, rates in by_check.items()}
-    report = {"spec": str(base.source), "results": results, "speedup_2_over_1": speedup,
+    report = {"spec": _repository_path(base.source), "commit": _commit(), "results": results,
+              "speedup_2_over_1": speedup,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform(),
                           "processor": platform.processor() or platform.machine()}}
+    if args.before is not None:
+        before = json.loads(args.before.read_text(encoding="utf-8"))
+        rates = {(r["check"], r["workers"]): r["runs_per_minute"] for r in before["results"]}
+        report["before"] = {"commit": before.get("commit"), "runs_per_minute": {
+            f"{check}/{workers}": rate for (check, workers), rate in rates.items()}}
+        report["gain_over_before"] = {f"{r['check']}/{r['workers']}": r["runs_per_minute"] / rates[r["check"],
+                                                                                                    r["workers"]]
+                                      for r in results if (r["check"], r["workers"]) in rates}
+        print("runs per minute over before: " + ", ".join(f"{k} {v:.2f}x"
+                                                          for k, v in report["gain_over_before"].items()))
     write_json(args.json, report)
     print("2 workers / 1 worker: " + ", ".join(f"{c} {s:.2f}x" for c, s in speedup.items() if s) + f"; wrote "
           f"{args.json}")

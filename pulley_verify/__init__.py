@@ -2,15 +2,33 @@
 
 Implements Oh, Byun and Lee, "Real-Time Trajectory Generation of a Quadrotor UAV with Load Suspended from a Pulley":
 the closed-form model (1)-(6), cross-checked by Drake and Pinocchio, and the tunnel-passing MPC (RTI-SQP, Clarabel).
+
+The names below are imported on first use (PEP 562), so a command that needs only part of the package (``verify``
+needs no OCP) does not pay for importing the rest.
 """
 
-from pulley_verify.dynamics import ClosedFormModel, build_dynamics, hover_input, xdot
-from pulley_verify.errors import ConfigError
-from pulley_verify.mpc import Trajectory, plan, run_mpc
-from pulley_verify.params import PhysicalParams, load_params
-from pulley_verify.scenario import Scenario, load_scenario
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["ClosedFormModel", "ConfigError", "PhysicalParams", "Scenario", "Trajectory", "build_dynamics",
-           "hover_input", "load_params", "load_scenario", "plan", "run_mpc", "xdot"]
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "ClosedFormModel": "pulley_verify.dynamics", "build_dynamics": "pulley_verify.dynamics",
+    "hover_input": "pulley_verify.dynamics", "xdot": "pulley_verify.dynamics",
+    "ConfigError": "pulley_verify.errors",
+    "Trajectory": "pulley_verify.mpc", "plan": "pulley_verify.mpc", "run_mpc": "pulley_verify.mpc",
+    "PhysicalParams": "pulley_verify.params", "load_params": "pulley_verify.params",
+    "Scenario": "pulley_verify.scenario", "load_scenario": "pulley_verify.scenario",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'pulley_verify' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -5,6 +5,12 @@ returns the states at every ``step`` (s) of it; one `Simulator` and one context 
 state, the time (reset to 0) and the fixed input value change per interval. So the MPC is a discrete controller with
 period dt around a Drake plant.
 
+The input u reaches the plant through Drake's own (C++) systems when the model's wrench is linear in u and fixed in
+the quadrotor's body (both models here; checked at a random attitude and input when the plant is built): a
+`MatrixGain` to six `Propeller` commands (a force and a moment along each body axis) and a `MatrixGain` to the
+actuation, so no Python runs inside the integrator (measured about 2x faster replays than `PaperInputAdapter`,
+which remains the fallback).
+
 - `DrakePlant` ("drake"): the continuous `MultibodyPlant` of `DrakeModel` (the paper's model, built independently)
   under an error-controlled RK5 (`runge_kutta5`, target accuracy ``accuracy``);
 - `HifiPlant` ("drake-hifi"): the discrete plant of `HifiModel` (rotating pulley, coupler constraint, SAP), its
@@ -14,8 +20,11 @@ period dt around a Drake plant.
 from __future__ import annotations
 
 import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.plant import Propeller, PropellerInfo
 from pydrake.systems.analysis import ResetIntegratorFromFlags, Simulator
 from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import MatrixGain
 
 from pulley_verify import state as S
 from pulley_verify.errors import ConfigError
@@ -35,6 +44,28 @@ def _substeps(dt: float, step: float) -> int:
     return substeps
 
 
+def body_fixed_input_gains(model: DrakeModel, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """(6 x 5, n_a x 5) matrices taking u to the quadrotor's body-frame force and moment (one row per body axis) and
+    to the plant's actuation, if ``model.wrench_from_rotation`` and ``model.generalized_actuation`` are linear in u
+    and the wrench turns with the body (checked at a random attitude and input); None otherwise."""
+    columns = [model.wrench_from_rotation(np.eye(3), e) for e in np.eye(S.NU)]
+    wrench = np.array([np.concatenate([c.F_Bq_W.translational(), c.F_Bq_W.rotational()]) for c in columns]).T
+    if any(np.any(c.p_BoBq_B != 0.0) for c in columns):
+        return None
+    actuation = np.array([model.generalized_actuation(e) for e in np.eye(S.NU)]).T
+    rng = np.random.default_rng(seed)
+    rotation = RotationMatrix(RollPitchYaw(rng.uniform(-np.pi, np.pi, 3))).matrix()
+    u = rng.normal(size=S.NU)
+    check = model.wrench_from_rotation(rotation, u).F_Bq_W
+    body = wrench @ u
+    scale = 1.0 + np.abs(body).max()
+    if (np.abs(check.translational() - rotation @ body[:3]).max() > 1e-12 * scale
+            or np.abs(check.rotational() - rotation @ body[3:]).max() > 1e-12 * scale
+            or np.abs(model.generalized_actuation(u) - actuation @ u).max() > 1e-12 * scale):
+        return None
+    return wrench, actuation
+
+
 class _SimulatedPlant:
     """A `DrakeModel` (or subclass) in a diagram with a `PaperInputAdapter`; u is the diagram's input port 0."""
 
@@ -45,11 +76,28 @@ class _SimulatedPlant:
         self.substeps = _substeps(dt, step)
         builder = DiagramBuilder()
         plant = builder.AddSystem(model.plant)
-        adapter = builder.AddSystem(PaperInputAdapter(model))
-        builder.ExportInput(adapter.u_port, "u")
-        builder.Connect(plant.get_body_poses_output_port(), adapter.poses_port)
-        builder.Connect(adapter.GetOutputPort("spatial_forces"), plant.get_applied_spatial_force_input_port())
-        builder.Connect(adapter.GetOutputPort("actuation"), plant.get_actuation_input_port())
+        gains = body_fixed_input_gains(model)
+        if gains is None:
+            adapter = builder.AddSystem(PaperInputAdapter(model))
+            builder.ExportInput(adapter.u_port, "u")
+            builder.Connect(plant.get_body_poses_output_port(), adapter.poses_port)
+            builder.Connect(adapter.GetOutputPort("spatial_forces"), plant.get_applied_spatial_force_input_port())
+            builder.Connect(adapter.GetOutputPort("actuation"), plant.get_actuation_input_port())
+        else:
+            wrench_gain, actuation_gain = gains
+            body = model.quadrotor.index()
+            axes = [RotationMatrix(np.roll(np.eye(3), k, axis=1)) for k in (2, 1, 0)]  # body z -> x, y, z
+            infos = ([PropellerInfo(body, RigidTransform(axis), 1.0, 0.0) for axis in axes]
+                     + [PropellerInfo(body, RigidTransform(axis), 0.0, 1.0) for axis in axes])
+            propellers = builder.AddSystem(Propeller(infos))
+            to_commands = builder.AddSystem(MatrixGain(wrench_gain))
+            to_actuation = builder.AddSystem(MatrixGain(actuation_gain))
+            builder.ExportInput(to_commands.get_input_port(), "u")
+            builder.ConnectInput("u", to_actuation.get_input_port())
+            builder.Connect(to_commands.get_output_port(), propellers.get_command_input_port())
+            builder.Connect(plant.get_body_poses_output_port(), propellers.get_body_poses_input_port())
+            builder.Connect(propellers.get_spatial_forces_output_port(), plant.get_applied_spatial_force_input_port())
+            builder.Connect(to_actuation.get_output_port(), plant.get_actuation_input_port())
         self.diagram = builder.Build()
         self.simulator = Simulator(self.diagram)
         self.context = self.simulator.get_mutable_context()

@@ -1,8 +1,12 @@
-"""Certified bounds (numpy, vectorized over samples) of the Drake signed distances of `pulley_verify.multibody.scene`.
+"""Bounds (numpy, vectorized over samples) of the Drake signed distances of `pulley_verify.multibody.scene`.
 
-For every sample and body, ``lower <= d <= upper`` holds for the distance d that Drake reports for that body's
-geometry and its closest plate, so `pulley_verify.verify.collisions` poses Drake only where a bound cannot decide.
-Each bound is a theorem about the scene's geometry, widened by `DRAKE_DISTANCE_TOLERANCE` for Drake's own error:
+``lower`` is certified: at every sample and for every body, Drake's distance of that body's geometry to its closest
+plate is at least ``lower``, so `pulley_verify.verify.collisions` may skip a sample on it. ``upper`` is an upper
+bound of the exact distance of that geometry; it only orders the work (which samples to ask Drake first, how large a
+max_distance to query with) and never settles a decision, because Drake's capsule-box distance (GJK) can come out
+above the exact one (measured up to 1.2 mm at a capsule's end; GJK's estimate approaches the distance from above,
+so it does not come out below it by more than its tolerance). Each bound is a theorem about the scene's geometry,
+widened by `DRAKE_DISTANCE_TOLERANCE`:
 
 - load (sphere): the exact signed distance of its centre to the box, minus its radius (lower and upper);
 - cable (its capsule chain, which covers the segment x_Q -> x_L, overhanging a short cable by up to (s - L) / 2):
@@ -10,7 +14,8 @@ Each bound is a theorem about the scene's geometry, widened by `DRAKE_DISTANCE_T
   upper: the same minus the radius (a ball about any point of the segment lies in one capsule);
 - quadrotor (the capsule cover of the rotor disc, within ``quadrotor_tolerance`` of it and containing it): lower:
   the larger of the distance between the disc's exact axis-aligned bounding box and the plate and the distance of
-  the disc's bounding sphere, minus the tolerance; upper: the smallest signed distance of three points of the disc facing each plate.
+  the disc's bounding sphere, minus the tolerance; upper: the smallest signed distance of three points of the disc
+  facing each plate.
 
 A lower bound that would need the depth of a penetration is -inf (Drake is then always asked). The signed distance
 of a convex set to a box never decreases when the set shrinks, which makes each step above safe.
@@ -23,8 +28,8 @@ import numpy as np
 from pulley_verify import state as S
 from pulley_verify.geometry import BODIES
 
-#: m, largest error of Drake's sphere-box and capsule-box signed distances against exact references (measured about
-#: 2e-4 for capsule-box on this machine, see DESIGN "Known pitfalls"; sphere-box is exact).
+#: m, margin for Drake's sphere-box and capsule-box signed distances coming out below the exact ones (sphere-box is
+#: exact; capsule-box within about 2e-4, see DESIGN "Known pitfalls", and from above when GJK stops early).
 DRAKE_DISTANCE_TOLERANCE = 2e-4
 
 

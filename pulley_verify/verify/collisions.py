@@ -277,7 +277,7 @@ def _refine_gaps(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt:
     for _ in range(2):  # the second pass has every open gap's ends exact (or beyond all thresholds)
         bad, open_ = np.zeros(len(idx) - 1, dtype=bool), np.zeros(len(idx) - 1, dtype=bool)
         for b in BODIES:
-            lo, hi = (np.minimum(v, cap) for v in posed.interval(b, idx))
+            lo = np.minimum(posed.interval(b, idx)[0], cap)
             vt = reach[b]
             known = posed.exact(b, idx)
             both = known[:-1] & known[1:]
@@ -285,10 +285,10 @@ def _refine_gaps(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt:
             if both.any():  # the reference's test, on Drake's values
                 low = np.minimum(lo[:-1], lo[1:])
                 literal = (low > 0.0) & (_gap_bounds(lo, idx, speeds[b], fine_dt) <= 0.5 * low)
-            margin = 1e-9
-            yes = (lo[:-1] > 0.0) & (lo[1:] > 0.0) & (hi[:-1] < vt - margin) & (hi[1:] < vt - margin)
-            no = (hi[:-1] <= 0.0) | (hi[1:] <= 0.0) | (lo[:-1] > vt + margin) | (lo[1:] > vt + margin)
-            yes, no = np.where(both, literal, yes), np.where(both, ~literal, no)
+            # a bound above v dt at an end settles "no" (the test is max(d_i, d_i+1) <= v dt with both positive);
+            # "yes" only on Drake's values (an upper bound from numpy never decides)
+            no = (lo[:-1] > vt + 1e-9) | (lo[1:] > vt + 1e-9)
+            yes, no = both & literal, np.where(both, ~literal, no)
             bad |= yes
             open_ |= ~(yes | no)
         bad &= np.diff(idx) > 1
