@@ -7,7 +7,7 @@ The names below are imported on first use (PEP 562), so a command that needs onl
 needs no OCP) does not pay for importing the rest.
 """
 
-import importlib
+from pulley_verify.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -24,11 +24,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'pulley_verify' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

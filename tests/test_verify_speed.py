@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_scene import random_states  # poses around the tunnel, symmetric ones included
 
 from pulley_verify import state as S
 from pulley_verify.geometry import BODIES, _segment_rectangle_distance, clearances
@@ -58,24 +59,12 @@ def test_fast_collisions_equal_the_reference_on_perturbed_runs(fig4a, tmp_path):
     assert np.median(queries) < 0.5
 
 
-def random_states(rng, count):
-    """Poses around a tunnel, many touching or piercing a plate: load near it, cable and body tilted up to 0.6 rad."""
-    states = []
-    for _ in range(count):
-        x = S.hanging_state([rng.uniform(1.5, 4.5), rng.uniform(-0.8, 0.8), rng.uniform(0.9, 2.0)],
-                            rng.uniform(0.15, 1.2))
-        a, b = rng.uniform(-0.6, 0.6, 2)
-        x[S.P] = [np.sin(b), -np.sin(a) * np.cos(b), -np.cos(a) * np.cos(b)]
-        x[S.PHI] = [*rng.uniform(-0.6, 0.6, 2), rng.uniform(-np.pi, np.pi)]
-        states.append(x)
-    return np.array(states)
-
-
 def test_numpy_bounds_bracket_drakes_distances(params):
     tunnels = [Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.2, 1.8)),
                Tunnel(x=(3.5, 5.0), y=(0.2, 1.0), z=(1.0, 1.6), velocity=(0.3, -0.1, 0.05))]
     rng = np.random.default_rng(11)
-    states, times = random_states(rng, 200), rng.uniform(0.0, 2.0, 200)
+    states = random_states(rng, 200)
+    times = rng.uniform(0.0, 2.0, len(states))
     scene = Scene.for_cable_lengths(tunnels, params.geometry, states[:, S.L])
     lower, upper = distance_bounds(states, times, scene)
     drake = scene.distances_along(states, times)

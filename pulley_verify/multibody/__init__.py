@@ -6,7 +6,7 @@ independently. The names below are imported on first use (PEP 562): Drake's geom
 Pinocchio or Drake's multibody parser.
 """
 
-import importlib
+from pulley_verify.lazy import lazy_exports
 
 _EXPORTS = {
     "DrakeModel": "pulley_verify.multibody.drake_model",
@@ -18,11 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'pulley_verify.multibody' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -64,8 +64,8 @@ def segment_box_distance(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.nd
     with np.errstate(divide="ignore", invalid="ignore"):
         crossings = np.concatenate([(lo[:, :, None] - a) / d, (hi[:, :, None] - a) / d], axis=-1)[:, :, 0]
     crossings = np.where(np.isfinite(crossings), np.clip(crossings, 0.0, 1.0), 0.0)
-    knots = np.sort(np.concatenate([np.zeros(crossings.shape[:-1] + (1,)), crossings,
-                                    np.ones(crossings.shape[:-1] + (1,))], axis=-1), axis=-1)  # (n, P, 8)
+    knots = np.sort(np.concatenate([np.zeros((*crossings.shape[:-1], 1)), crossings,
+                                    np.ones((*crossings.shape[:-1], 1))], axis=-1), axis=-1)  # (n, P, 8)
     left, right = knots[..., :-1], knots[..., 1:]
     mid = 0.5 * (left + right)[..., None]  # (n, P, 7, 1)
     lo4, hi4 = lo[:, :, None, :], hi[:, :, None, :]

@@ -29,8 +29,8 @@ from pulley_verify import state as S
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.multibody.scene import PLATE_THICKNESS, QUADROTOR_TOLERANCE, Scene
 from pulley_verify.params import PhysicalParams
-from pulley_verify.verify.clearance_bounds import distance_bounds
 from pulley_verify.scenario import Scenario, Tunnel
+from pulley_verify.verify.clearance_bounds import distance_bounds
 
 #: Default sub-samples between consecutive recorded states.
 SUBSAMPLES = 5
@@ -197,13 +197,7 @@ def check_collisions_reference(t_fine: np.ndarray, x_fine: np.ndarray, indices: 
         dist = {b: np.full(len(idx), np.inf) for b in BODIES}
         pairs = {b: [None] * len(idx) for b in BODIES}
         lower = None
-    analytic, ref = _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness)
-    for b in BODIES:  # a body never within max_distance: its Drake distance where the reference has its minimum
-        if tunnels and not np.isfinite(dist[b]).any():
-            k = int(np.argmin(ref[b]))
-            contact = scene.distances(x_fine[idx[k]], float(t_fine[idx[k]]))[b]
-            dist[b][k] = contact.distance
-            pairs[b][k] = (contact.tunnel, contact.plate)
+    analytic = _analytic(scene, t_fine, x_fine, idx, params, dist, pairs)
     return CollisionReport(times=t_fine[idx], distances=dist, pairs=pairs, lower_bound=lower, analytic=analytic,
                            plate_thickness=plate_thickness, quadrotor_tolerance=quadrotor_tolerance,
                            max_distance=max_distance, refined_gaps=refined, queries=len(cache))
@@ -256,13 +250,14 @@ class _PosedDistances:
         return ~np.isnan(self.value[body][indices]) | (self.tau[indices] >= self.max_distance)
 
     def interval(self, body: str, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) m of the distance at ``indices``; equal (the Drake value, +inf beyond max_distance) where known."""
+        """(lo, hi) m of Drake's distance at ``indices``: equal (Drake's value, +inf beyond max_distance) where known,
+        else the certified lower bound (or the max_distance queried, if larger) and +inf (numpy's upper bounds are
+        of the exact distance, which Drake's can exceed: they never settle a decision)."""
         value, tau = self.value[body][indices], self.tau[indices]
         known = ~np.isnan(value)
-        lo = np.where(known, value, np.maximum(self.lower[body][indices], tau))
-        hi = np.where(known, value, self.upper[body][indices])
         far = ~known & (tau >= self.max_distance)  # Drake: nothing within max_distance
-        return np.where(far, np.inf, lo), np.where(far, np.inf, np.maximum(hi, lo))
+        lo = np.where(known, value, np.where(far, np.inf, np.maximum(self.lower[body][indices], tau)))
+        return lo, np.where(known, value, np.inf)
 
     def close(self) -> None:
         self._bar.close()
@@ -277,7 +272,7 @@ def _refine_gaps(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt:
     for _ in range(2):  # the second pass has every open gap's ends exact (or beyond all thresholds)
         bad, open_ = np.zeros(len(idx) - 1, dtype=bool), np.zeros(len(idx) - 1, dtype=bool)
         for b in BODIES:
-            lo = np.minimum(posed.interval(b, idx)[0], cap)
+            lo = np.minimum(posed.interval(b, idx)[0], cap)  # exact where known (capped), else a lower bound
             vt = reach[b]
             known = posed.exact(b, idx)
             both = known[:-1] & known[1:]
@@ -301,20 +296,20 @@ def _refine_gaps(posed: _PosedDistances, idx: np.ndarray, speeds: dict, fine_dt:
 
 
 def _minimum(posed: _PosedDistances, idx: np.ndarray, body: str) -> None:
-    """Query Drake, lowest lower bound first, until no unqueried sample of ``idx`` can be below (or tie) the smallest
-    distance found: every sample that can hold the body's minimum then has its Drake distance."""
+    """Query Drake, lowest lower bound first, until no sample of ``idx`` can be below (or tie) the smallest distance
+    Drake gave: every sample that can hold the body's minimum then has its Drake distance. (The numpy upper bound
+    only sizes a query's max_distance; a sample beyond it is asked again if it still can hold the minimum.)"""
     lower = posed.lower[body][idx]
     order = np.argsort(lower, kind="stable")
     batch = 4
     while True:
-        lo, hi = posed.interval(body, idx)
-        found = np.minimum(np.min(hi), posed.max_distance)  # the minimum is at most this
-        value = posed.value[body][idx]
-        open_ = np.isnan(value) & (lower <= found) & (posed.tau[idx] < found)
+        found = min(float(np.min(posed.interval(body, idx)[1])), posed.max_distance)  # a Drake value, or the cap
+        open_ = np.isnan(posed.value[body][idx]) & (lower <= found) & (posed.tau[idx] < found)
         todo = order[open_[order]][:batch]
         if not len(todo):
             return
-        posed.pose(idx[todo], found)
+        guess = float(np.max(posed.upper[body][idx[todo]])) + 2e-3  # enough unless Drake's GJK is far above exact
+        posed.pose(idx[todo], min(found, guess) if np.all(posed.tau[idx[todo]] < guess) else found)
         batch *= 2
 
 
@@ -394,25 +389,26 @@ def check_collisions(t_fine: np.ndarray, x_fine: np.ndarray, indices: np.ndarray
         dist[b] = np.where(known, np.where(np.isnan(value), np.inf, value), np.nan)
     pairs = {b: [None if int(i) not in posed.pair or posed.pair[int(i)][b] is None
                  else (posed.pair[int(i)][b].tunnel, posed.pair[int(i)][b].plate) for i in idx] for b in BODIES}
-    analytic, ref = _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness)
-    for b in BODIES:  # a body never within max_distance: its Drake distance where the reference has its minimum
-        if not np.isfinite(dist[b]).any():
-            k = int(np.argmin(ref[b]))
-            contact = scene.distances(x_fine[idx[k]], float(t_fine[idx[k]]))[b]
-            dist[b][k] = contact.distance
-            pairs[b][k] = (contact.tunnel, contact.plate)
+    analytic = _analytic(scene, t_fine, x_fine, idx, params, dist, pairs)
     return CollisionReport(times=t_fine[idx], distances=dist, pairs=pairs, lower_bound=lower, analytic=analytic,
                            plate_thickness=plate_thickness, quadrotor_tolerance=quadrotor_tolerance,
                            max_distance=max_distance, refined_gaps=refined, queries=posed.queries)
 
 
-def _analytic(t_fine, x_fine, idx, tunnels, params, plate_thickness):
-    """Per body the minimum of the analytic reference at the samples (same plates: gap faces at the scenario's
-    heights, thickness behind them), and the reference's clearances (n,)."""
-    half = 0.5 * plate_thickness
-    shifted = [Tunnel(x=t.x, y=t.y, z=(t.z[0] - half, t.z[1] + half), velocity=t.velocity) for t in tunnels]
-    ref = clearances(x_fine[idx], shifted, params, t_fine[idx], thickness=plate_thickness)
-    return {b: (float(ref[b].min()) if np.isfinite(ref[b].min()) else None) for b in BODIES}, ref
+def _analytic(scene: Scene, t_fine, x_fine, idx, params, dist: dict, pairs: dict) -> dict[str, float | None]:
+    """Per body the minimum of the analytic reference at the samples ``idx`` (same plates: gap faces at the
+    scenario's heights, thickness behind them). A body never within max_distance in ``dist`` gets its Drake distance
+    (and pair) at the sample where the reference has its minimum."""
+    half = 0.5 * scene.plate_thickness
+    shifted = [Tunnel(x=t.x, y=t.y, z=(t.z[0] - half, t.z[1] + half), velocity=t.velocity) for t in scene.tunnels]
+    ref = clearances(x_fine[idx], shifted, params, t_fine[idx], thickness=scene.plate_thickness)
+    for b in BODIES:
+        if scene.tunnels and not np.isfinite(dist[b]).any():
+            k = int(np.argmin(ref[b]))
+            contact = scene.distances(x_fine[idx[k]], float(t_fine[idx[k]]))[b]
+            dist[b][k] = contact.distance
+            pairs[b][k] = (contact.tunnel, contact.plate)
+    return {b: (float(ref[b].min()) if np.isfinite(ref[b].min()) else None) for b in BODIES}
 
 
 def _distance(contact) -> float:
