@@ -1,7 +1,7 @@
 """`verify` speed and equivalence: this tree against an older one (the commit before the fast judge), interleaved.
 
     PYTHONPATH=. .venv/bin/python benchmarks/verify_speed.py --base OLD_TREE [--runs DIR] [--repeats 3]
-        [--perturbed 100] [--json benchmarks/results/verify_speed.json]
+        [--cli-repeats 2] [--perturbed 100] [--window 50] [--json benchmarks/results/verify_speed.json]
 
 ``--runs`` is a folder of run directories written by `plan` (each with trajectory.npz; copied to a temporary folder
 first); without it the seven paper scenarios are planned into one. ``--base`` is a source tree of the old package
@@ -11,8 +11,10 @@ first); without it the seven paper scenarios are planned into one. ``--base`` is
   counted), the trees' order alternating between repeats; medians over repeats per run and their ratio old / new;
 - whole-process: ``python -m pulley_verify verify RUN --quiet`` per run, the two trees in turn, medians and ratio;
 - equivalence: the reports of both trees on every run and on ``--perturbed`` seeded perturbed copies
-  (`pulley_verify.verify.perturb`, about half of them touching a plate): identical passed / collision_free, and the
-  per-body minimum clearance, first contact and closest pair within 1e-4 m.
+  (`pulley_verify.verify.perturb`, about half of them touching a plate; each a window of ``--window`` intervals,
+  50 = 3 s, around the tunnel passage, 0 for the whole run): identical passed / collision_free, samples and refined
+  gaps, the first contact's and closest pair's body, tunnel and plate, and the per-body minimum clearance, first
+  contact, closest and lower bound within 1e-4 m.
 The JSON names runs and trees by name and commit only (no machine paths).
 """
 
@@ -123,7 +125,7 @@ def prepare_runs(source: Path | None, folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.is_dir())
 
 
-def perturbed_copies(runs: list[Path], count: int, folder: Path, seed: int = 14) -> list[Path]:
+def perturbed_copies(runs: list[Path], count: int, folder: Path, window: int, seed: int = 14) -> list[Path]:
     from pulley_verify.verify import load_run
     from pulley_verify.verify.perturb import perturbed_run, random_perturbation
 
@@ -135,7 +137,14 @@ def perturbed_copies(runs: list[Path], count: int, folder: Path, seed: int = 14)
         tunnels = run.scenario.tunnels
         pivot = ((np.mean(tunnels[0].x), np.mean(tunnels[0].y), np.mean(tunnels[0].z)) if tunnels
                  else run.trajectory.x[:, :3].mean(axis=0))
-        out.append(perturbed_run(run, random_perturbation(rng, pivot), folder / f"perturbed_{k:03d}"))
+        intervals = None
+        if window and tunnels and len(run.trajectory.u) > window:
+            load_x = run.trajectory.x[:, 0]
+            inside = np.flatnonzero((load_x > tunnels[0].x[0]) & (load_x < tunnels[0].x[1]))
+            middle = int(inside.mean()) if len(inside) else len(run.trajectory.u) // 2
+            first = int(np.clip(middle - window // 2, 0, len(run.trajectory.u) - window))
+            intervals = (first, first + window)
+        out.append(perturbed_run(run, random_perturbation(rng, pivot), folder / f"perturbed_{k:03d}", intervals))
     return out
 
 
@@ -144,7 +153,9 @@ def main() -> int:
     parser.add_argument("--base", type=Path, help="source tree of the old package (required)")
     parser.add_argument("--runs", type=Path, help="folder of run directories (default: plan the paper's seven)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--cli-repeats", type=int, default=2)
     parser.add_argument("--perturbed", type=int, default=100)
+    parser.add_argument("--window", type=int, default=50, help="intervals of each perturbed copy (0: whole run)")
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "verify_speed.json")
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args, rest = parser.parse_known_args()
@@ -165,13 +176,13 @@ def main() -> int:
                     in_process[key][name].append(seconds)
             print(f"in-process repeat {rep + 1}/{args.repeats} done", flush=True)
         whole = {key: {name: [] for name in names} for key in trees}
-        for rep in range(args.repeats):
+        for rep in range(args.cli_repeats):
             for run in runs:
                 for key in (("new", "old") if rep % 2 == 0 else ("old", "new")):
                     whole[key][run.name].append(whole_process(trees[key], run, tmp / f"{key}-cli.json"))
-            print(f"whole-process repeat {rep + 1}/{args.repeats} done", flush=True)
+            print(f"whole-process repeat {rep + 1}/{args.cli_repeats} done", flush=True)
         committed = equivalence(tmp / "reports" / "old", tmp / "reports" / "new", names)
-        perturbed = perturbed_copies(runs, args.perturbed, tmp / "perturbed")
+        perturbed = perturbed_copies(runs, args.perturbed, tmp / "perturbed", args.window)
         for key in trees:
             run_worker(trees[key], perturbed, tmp / "perturbed-reports" / key)
         perturbed_eq = equivalence(tmp / "perturbed-reports" / "old", tmp / "perturbed-reports" / "new",
@@ -193,7 +204,8 @@ def main() -> int:
     for value in summary.values():
         value["ratio_of_totals"] = value["old_s"] / value["new_s"]
     result = {"command": "benchmarks/verify_speed.py", "old_commit": commit_of(trees["old"]),
-              "new_commit": commit_of(ROOT), "repeats": args.repeats, "runs": rows, "summary": summary,
+              "new_commit": commit_of(ROOT), "repeats": args.repeats, "cli_repeats": args.cli_repeats,
+              "perturbed_window_intervals": args.window, "runs": rows, "summary": summary,
               "equivalence_runs": committed, "equivalence_perturbed": perturbed_eq,
               "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                           "platform": platform.platform(), "load_average": os.getloadavg()[0]}}
