@@ -54,12 +54,6 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def _repository_path(path) -> str:
-    """``path`` relative to the repository if it is inside it, else its file name (no machine paths)."""
-    path = Path(path).resolve()
-    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else path.name
-
-
 def _commit() -> str:
     """Short commit of the package measured (the tree PYTHONPATH points at, else this repository)."""
     import pulley_verify
@@ -81,6 +75,7 @@ def main() -> int:
                         "commit before a change): its rates are kept in the report with the gain over them")
     args = parser.parse_args()
     from pulley_verify.io import write_json
+    from pulley_verify.resources import portable_path
     from pulley_verify.sweep.runner import run_sweep
     from pulley_verify.sweep.spec import load_sweep, resolve_spec_path
 
@@ -111,7 +106,7 @@ def main() -> int:
     for row in results:
         by_check.setdefault(row["check"], {})[row["workers"]] = row["runs_per_minute"]
     speedup = {check: (rates[2] / rates[1] if 1 in rates and 2 in rates else None) for check, rates in by_check.items()}
-    report = {"spec": _repository_path(base.source), "commit": _commit(), "results": results,
+    report = {"spec": portable_path(base.source), "commit": _commit(), "results": results,
               "speedup_2_over_1": speedup,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0], "platform": platform.platform(),
                           "processor": platform.processor() or platform.machine()}}

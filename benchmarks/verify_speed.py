@@ -50,6 +50,7 @@ def worker(directories: list[str], out: Path) -> None:
         start = time.perf_counter()
         report = verify_run(directory)
         times[Path(directory).name] = time.perf_counter() - start
+        report = report.to_json() if hasattr(report, "to_json") else report  # typed since the run record
         (out / f"{Path(directory).name}.json").write_text(json.dumps(report), encoding="utf-8")
     print(json.dumps(times))
 
@@ -126,7 +127,7 @@ def prepare_runs(source: Path | None, folder: Path) -> list[Path]:
 
 
 def perturbed_copies(runs: list[Path], count: int, folder: Path, window: int, seed: int = 14) -> list[Path]:
-    from pulley_verify.verify import load_run
+    from pulley_verify.run_record import load_run
     from pulley_verify.verify.perturb import perturbed_run, random_perturbation
 
     rng = np.random.default_rng(seed)
@@ -188,7 +189,7 @@ def main() -> int:
         perturbed_eq = equivalence(tmp / "perturbed-reports" / "old", tmp / "perturbed-reports" / "new",
                                    [p.name for p in perturbed])
         queries = {name: json.loads((tmp / "reports" / "new" / f"{name}.json").read_text()).get("drake_queries")
-                   for name in names}
+                   for name in names}  # None where verify.json does not record it
     rows = {}
     for name in names:
         row = {f"{kind}_{key}_s": float(np.median(data[key][name])) for kind, data in

@@ -16,8 +16,8 @@ from pulley_verify.multibody import drake_plant
 from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
 from pulley_verify.multibody.scene import Scene
 from pulley_verify.resources import data_dir
+from pulley_verify.run_record import load_run
 from pulley_verify.scenario import Tunnel, load_scenario
-from pulley_verify.verify import load_run
 from pulley_verify.verify.clearance_bounds import distance_bounds, segment_box_distance
 from pulley_verify.verify.collisions import check_collisions, check_collisions_reference, sample_indices
 from pulley_verify.verify.perturb import perturbed_run, random_perturbation
@@ -49,11 +49,10 @@ def test_fast_collisions_equal_the_reference_on_perturbed_runs(fig4a, tmp_path):
         idx = sample_indices(len(traj.t) - 1, run.substeps, 5)
         fast = check_collisions(traj.t_fine, traj.x_fine, idx, run.scenario, run.params)
         slow = check_collisions_reference(traj.t_fine, traj.x_fine, idx, run.scenario, run.params)
-        a, b = fast.to_dict(), slow.to_dict()
-        assert a.pop("drake_queries") < b.pop("drake_queries")
-        assert a == b, k
+        assert fast.summary() == slow.summary(), k
+        assert fast.queries < slow.queries
         np.testing.assert_array_equal(fast.times, slow.times)
-        colliding += not a["collision_free"]
+        colliding += not fast.collision_free
         queries.append(fast.queries / slow.queries)
     assert WINDOWS // 4 <= colliding <= 3 * WINDOWS // 4  # the cases are what they claim: both outcomes, often
     assert np.median(queries) < 0.5

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from pulley_verify import state as S
-from pulley_verify.verify.run_dir import Recorded, Run, save_run
+from pulley_verify.run_record import Run, Trajectory, save_run
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,10 +59,7 @@ def perturbed_run(run: Run, perturbation: Perturbation, directory: str | Path,
     traj, substeps = run.trajectory, run.substeps
     first, end = intervals if intervals is not None else (0, len(traj.u))
     fine = slice(first * substeps, end * substeps + 1)
-    recorded = Recorded(t=traj.t[first:end + 1], x=perturb_states(traj.x[first:end + 1], perturbation),
-                        u=traj.u[first:end], t_fine=traj.t_fine[fine],
-                        x_fine=perturb_states(traj.x_fine[fine], perturbation), status=traj.status)
-    summary = {"perturbation": dataclasses.asdict(perturbation), "perturbed_from": str(run.directory)}
-    if "plant" in run.summary:
-        summary["plant"] = run.summary["plant"]
-    return save_run(directory, recorded, run.scenario, run.params, summary)
+    trajectory = Trajectory(t=traj.t[first:end + 1], x=perturb_states(traj.x[first:end + 1], perturbation),
+                            u=traj.u[first:end], t_fine=traj.t_fine[fine],
+                            x_fine=perturb_states(traj.x_fine[fine], perturbation), status=traj.status)
+    return save_run(directory, trajectory, run.scenario, run.params)
