@@ -8,7 +8,7 @@ The layers, lowest first (a module may import its own layer and any lower one):
    ``params``, ``scenario`` (validated inputs), ``errors``, ``io`` (atomic writes), ``resources`` (data folders,
    portable paths), ``interrupt`` (deferred Ctrl-C), ``run_record`` (the run directory: the contract between plan,
    verify, report and sweep, so it sits below all of them), ``codegen`` (CasADi functions compiled to C; it imports
-   nothing of the package, and the scenario names its modes).
+   nothing of the package, and the scenario names its modes), ``lazy`` (a package's names imported on first use).
 1. models: the physics and the geometry. ``dynamics`` (1)-(6), ``obstacles`` (13)-(15), ``geometry`` (exact
    clearances), ``robot_description`` (the URDF), ``multibody`` (Drake and Pinocchio models, Drake plants and scene),
    ``consistency`` (the three model implementations compared).
@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 LAYERS = {
     "pulley_verify.state": 0, "pulley_verify.config": 0, "pulley_verify.params": 0, "pulley_verify.scenario": 0,
     "pulley_verify.errors": 0, "pulley_verify.io": 0, "pulley_verify.resources": 0, "pulley_verify.interrupt": 0,
-    "pulley_verify.run_record": 0, "pulley_verify.codegen": 0,
+    "pulley_verify.run_record": 0, "pulley_verify.codegen": 0, "pulley_verify.lazy": 0,
     "pulley_verify.dynamics": 1, "pulley_verify.obstacles": 1, "pulley_verify.geometry": 1,
     "pulley_verify.robot_description": 1, "pulley_verify.multibody": 1, "pulley_verify.consistency": 1,
     "pulley_verify.ocp": 2,
