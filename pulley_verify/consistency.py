@@ -178,7 +178,8 @@ def check_model(params: PhysicalParams, n: int = DEFAULT_STATES, seed: int = 0,
     ds = random_disturbances(n, seed)
     results, timing = evaluate_all(params, xs, us, implementations(params, dynamics), ds)
     return ModelConsistencyReport(n=n, seed=seed, errors=compare(results), seconds_per_eval=timing,
-                                  rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]), dynamics=dynamics)
+                                  rotor_terms=dropped_rotor_terms(params, xs, results["closed_form"]),
+                                  dynamics=dynamics)
 
 
 def dropped_rotor_terms(params: PhysicalParams, xs: np.ndarray, xdots: np.ndarray) -> dict[str, dict[str, float]]:

@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from pulley_verify import state as S
 from pulley_verify.errors import ConfigError
+from pulley_verify.estimator import StateEstimator
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.interrupt import DeferredInterrupt
 from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
@@ -17,7 +18,6 @@ from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, make_plant
 from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
 from pulley_verify.scenario import Scenario
-from pulley_verify.estimator import StateEstimator
 from pulley_verify.sensor import Sensor
 from pulley_verify.tension import tension_along
 

@@ -20,10 +20,10 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
 from pulley_verify import state as S
+from pulley_verify.estimator import StateEstimator
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_plant import DRAKE_ACCURACY
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
-from pulley_verify.estimator import StateEstimator
 from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams
 from pulley_verify.plant import plant_params

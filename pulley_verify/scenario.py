@@ -12,7 +12,7 @@ import numpy as np
 from pulley_verify.codegen import CODEGEN_MODES
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
-from pulley_verify.names import QP_BACKENDS  # noqa: F401 (re-exported: the QP solvers a scenario can name)
+from pulley_verify.names import QP_BACKENDS
 from pulley_verify.resources import data_dir
 
 DEFAULTS_FILE = "defaults.toml"

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from pulley_verify import state as S
-from pulley_verify.consistency import (check_model, compare, evaluate_all, hifi_agreement, random_disturbances,
-                                       random_states)
+from pulley_verify.consistency import (
+    check_model,
+    compare,
+    evaluate_all,
+    hifi_agreement,
+    random_disturbances,
+    random_states,
+)
 from pulley_verify.dynamics import ClosedFormModel, hover_input
 from pulley_verify.multibody.rotor_model import RotorDrakeModel, RotorPinocchioModel
 

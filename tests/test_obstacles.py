@@ -74,7 +74,8 @@ def test_disc_vertical_half_extent_is_the_highest_point_of_the_tilted_cylinder(p
     for _ in range(20):
         attitude = rng.uniform(-0.6, 0.6, 3)
         rotation = S.rotation_zyx(attitude)
-        rim = (g.quadrotor_radius * (np.cos(angles)[:, None] * rotation[:, 0] + np.sin(angles)[:, None] * rotation[:, 1])
+        rim = (g.quadrotor_radius * (np.cos(angles)[:, None] * rotation[:, 0]
+                                     + np.sin(angles)[:, None] * rotation[:, 1])
                + 0.5 * g.quadrotor_height * rotation[:, 2])
         sampled = rim[:, 2].max()  # the top face's rim is the highest part for a tilt below 90 deg
         assert float(half(attitude)) == pytest.approx(sampled, abs=2e-6)
@@ -124,7 +125,7 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
                                  c.footprint_edge)
         assert ws[0, k] == pytest.approx(wk, rel=1e-10, abs=1e-14)
     for k in range(ocp.N):
-        x_mid = np.asarray(ocp.F_half(xs[k], us[k])).ravel()
+        x_mid = np.asarray(ocp.F_half(xs[k], us[k], np.zeros(S.ND))).ravel()
         w_mid = max(ws[0, k], ws[0, k + 1])
         expected = np.concatenate([ws[0, k] * np_slab_rows(xs[k], tunnel, g, c.margin) - (1 - ws[0, k]) * inactive,
                                    w_mid * np_slab_rows(x_mid, tunnel, g, c.margin) - (1 - w_mid) * inactive,

@@ -2,10 +2,10 @@
 inequality rows, bounds.
 
 Every function is built once per (parameters, scenario structure) and evaluated for all shooting intervals at once
-(`casadi.Function.map`). Goal, hover input and tunnel geometry are per-node *parameters*, so a changed goal or a
-moving tunnel needs no rebuild; so is the estimated disturbance d (the last `S.ND` entries, `Transcription.d_slice`),
-so a new estimate needs no rebuild either. The dynamics are the ``[model] dynamics`` model's, ``f(x, u, d)``. The cost's terms are the named functions of `pulley_verify.ocp.cost`, the rows
-those of `pulley_verify.obstacles`; this module only assembles them.
+(`casadi.Function.map`). Goal, hover input, tunnel geometry and the estimated disturbance d (the last `S.ND`
+entries, `Transcription.d_slice`) are per-node *parameters*, so a changed goal, a moving tunnel or a new estimate
+needs no rebuild. The dynamics are the ``[model] dynamics`` model's, ``f(x, u, d)``. The cost's terms are the named
+functions of `pulley_verify.ocp.cost`, the rows those of `pulley_verify.obstacles`; this module only assembles them.
 
 Stage residual r_k: load position (3), the rest of the state (17), input (5) and, in "strict" mode with tunnels, the
 potential (11); the terminal residual has the 20 state entries. J = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2.
@@ -27,8 +27,13 @@ import numpy as np
 from pulley_verify import obstacles as ob
 from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
-from pulley_verify.dynamics import (build_model_dynamics, build_tension, hover_input, paper_hover_input,
-                                    rk4_step_function)
+from pulley_verify.dynamics import (
+    build_model_dynamics,
+    build_tension,
+    hover_input,
+    paper_hover_input,
+    rk4_step_function,
+)
 from pulley_verify.ocp import cost as C
 from pulley_verify.ocp.linearization import Linearization, SoftRowWeights
 from pulley_verify.params import PhysicalParams

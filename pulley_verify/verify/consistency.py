@@ -20,8 +20,8 @@ from tqdm import tqdm
 
 from pulley_verify import state as S
 from pulley_verify.params import PhysicalParams
-from pulley_verify.state import state_difference
 from pulley_verify.run_record import ReplaySummary, WorstStep
+from pulley_verify.state import state_difference
 from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE
 
 __all__ = ["STEP_DEFECT_TOLERANCE", "StepConsistencyReport", "replay_defects", "state_difference"]

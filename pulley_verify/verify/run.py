@@ -16,13 +16,19 @@ from pathlib import Path
 from pulley_verify.params import PhysicalParams
 from pulley_verify.plant import plant_params
 from pulley_verify.resources import portable_path
-from pulley_verify.run_record import (JudgedOn, ModelMismatch, ReplaySummary, VerificationReport, VerificationTiming,
-                                      load_run)
+from pulley_verify.run_record import (
+    JudgedOn,
+    ModelMismatch,
+    ReplaySummary,
+    VerificationReport,
+    VerificationTiming,
+    load_run,
+)
 from pulley_verify.scenario import Scenario, check_input_latency
+from pulley_verify.tension import tension_along
 from pulley_verify.verify.collisions import check_collisions, sample_indices
 from pulley_verify.verify.consistency import replay_defects
 from pulley_verify.verify.settings import MAX_DISTANCE, STEP_DEFECT_TOLERANCE, SUBSAMPLES
-from pulley_verify.tension import tension_along
 
 #: Why a run with a locked pulley has no step replay.
 REPLAY_SKIPPED_LOCKED = "locked pulley: the Drake plant has no brake on the cable length"
