@@ -30,7 +30,8 @@ from pulley_verify.scenario import Potential, Weights
 
 def pseudo_huber_scale(error, delta: float):
     """Extension of the paper's J1: the factor s(e) = sqrt(2 / (1 + sqrt(1 + |e|^2 / delta^2))) with which |s e|^2
-    equals the pseudo-Huber 2 delta^2 (sqrt(1 + |e|^2 / delta^2) - 1): quadratic near the goal, linear beyond ``delta`` (m)."""
+    equals the pseudo-Huber 2 delta^2 (sqrt(1 + |e|^2 / delta^2) - 1): quadratic near the goal, linear beyond
+    ``delta`` (m)."""
     rho = ca.dot(error, error)
     return ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + rho / delta**2)))
 
