@@ -28,7 +28,8 @@ from pulley_verify.run_record import (
 from pulley_verify.scenario import load_scenario
 from pulley_verify.verify.run import verify_run
 
-REPORTS = Path(__file__).resolve().parent.parent / "reports" / "runs"
+#: run directories as `plan` and `verify` wrote them before the schema (version 1): the report's runs of round 1
+REPORTS = Path(__file__).resolve().parent / "data" / "schema1"
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def short_run(tmp_path_factory, params):
 
 @pytest.mark.parametrize("name", ["fig4a", "fig4c_drake-hifi"])
 def test_files_written_before_the_schema_read_as_records_with_the_same_keys(name):
-    """reports/runs/ was written by `plan` and `verify` before the schema (version 1): every key reads into the
+    """tests/data/schema1/ was written by `plan` and `verify` before the schema (version 1): every key reads into the
     typed records, and writing them back gives the same JSON."""
     summary = json.loads((REPORTS / name / SUMMARY_FILE).read_text())
     verification = json.loads((REPORTS / name / VERIFY_FILE).read_text())
