@@ -322,15 +322,18 @@ def test_a_worker_killed_mid_case_loses_and_doubles_no_row(tmp_path, cluster):
     pids = _worker_pids(address)
     process = _start(spec, out, "--scheduler", address)
     _wait_for_rows(process, out, 1)
-    # both workers started a case together; one has just written the first row, the other is still in its case
-    done = {int(r["worker"].rsplit(":", 1)[1]) for r in _rows(out)}
-    busy = sorted(set(pids.values()) - done) or sorted(pids.values())
-    victim = busy[0]
+    # The worker that wrote the first row has just begun its next case (four are not started yet), which lasts a
+    # whole case; the other worker may finish its first case at any moment, so killing it would race.
+    first = _rows(out)
+    victim = int(first[0]["worker"].rsplit(":", 1)[1])
+    assert victim in pids.values(), (victim, pids)
+    done_by_victim = {r["case_id"] for r in first if r["worker"].endswith(f":{victim}")}
     os.kill(victim, signal.SIGKILL)  # the process running the case, not its nanny (which starts a new one)
     stdout, stderr = process.communicate(timeout=300)
     assert process.returncode == 0, stderr
     rows = _check_complete(out, spec)
-    assert not any(r["worker"].endswith(f":{victim}") for r in rows)  # it finished nothing after the first row
+    # it finished nothing after it was killed
+    assert {r["case_id"] for r in rows if r["worker"].endswith(f":{victim}")} == done_by_victim
     # the killed case was run again by another worker (or, after repeated deaths, recorded failed by name)
     rerun = [r for r in rows if r["outcome"] == "failed"]
     assert all("KilledWorker" in r["reason"] for r in rerun), rerun
