@@ -7,9 +7,10 @@ vector of `TUNNEL_PARAMS` numbers per tunnel and shooting node, so a moved tunne
 that cannot be passed and the outward normal of its footprint face on the vehicle's side).
 
 Constraint rows (docs/obstacles.md). The free space between a tunnel's plates is a convex slab; if the load and the
-quadrotor both lie in it, so does the cable between them. So four rows per tunnel at a state keep the system in the
-slab: the load sphere's bottom above the lower plate and its top below the upper, the tilted rotor disc's top below
-the upper plate and its bottom above the lower (each with a margin). They are weighted by a smooth "load, cable
+quadrotor both lie in it, so does the cable between them. So `ROWS_PER_TUNNEL` rows per tunnel at a state keep the
+system in the slab: the load sphere's bottom above the lower plate and its top below the upper, and the tilted rotor
+disc's top below the upper plate and its bottom above the lower, each bounded by four smooth rows (the square around
+the disc's circle of tilt directions, `disc_rim_heights_sym`), all with a margin. They are weighted by a smooth "load, cable
 midpoint or quadrotor inside the widened footprint" factor, frozen at the linearization point: no travel direction,
 any number of tunnels, approach from any side. A blocked tunnel's rows are instead a keep-out half-space on the
 vehicle's side (`decide_passages`).
@@ -32,12 +33,13 @@ TUNNEL_PARAMS = 11
 X1, X2, Y1, Y2, Z1, Z2, ACTIVE, GAMMA, BLOCKED, NORMAL_X, NORMAL_Y = range(TUNNEL_PARAMS)
 #: Number of points along the cable where the potential is evaluated: x_sys^i = x_L - (i/10) L p, i = 0..10.
 CABLE_POINTS = 11
-#: Rows per tunnel at one state: load bottom, load top, disc top, disc bottom (or four keep-out rows if blocked).
-ROWS_PER_TUNNEL = 4
+#: Signs (s_a, s_b) of the four supporting lines s_a a + s_b b of |a| + |b| >= sqrt(a^2 + b^2) (`disc_rim_heights_sym`).
+_SQUARE_SIGNS = ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0))
+#: Rows per tunnel at one state: load bottom, load top, four disc-top and four disc-bottom rows (or the keep-out rows
+#: if blocked, padded with met constants).
+ROWS_PER_TUNNEL = 2 + 2 * len(_SQUARE_SIGNS)
 #: The argument of the exponent in (13) is capped here: exp(-50) is 2e-22, and a diverged iterate cannot overflow.
 _EXPONENT_CAP = 50.0
-#: m: smoothing of the tilted disc's vertical half-extent sqrt(R31^2 + R32^2 + eps^2) (level: +R eps, conservative)
-_DISC_SMOOTHING = 1e-3
 #: Edge widths of the footprint weight inside the widening: the weight is >= 0.98 per edge at the plates' edge.
 _EDGE_WIDTHS = 4.0
 #: m: a slab row away from a tunnel reads -INACTIVE_ROW (strictly met, so its multiplier is zero and unique):
@@ -124,23 +126,29 @@ def footprint_weight_sym(x, tunnel, widening, edge: float):
     return tunnel[ACTIVE] * (1.0 - outside)
 
 
-def disc_vertical_half_extent_sym(phi_theta_psi, radius: float, height: float):
-    """Half the vertical extent (m) of the rotor disc (a cylinder of ``radius`` and ``height``) tilted by R:
-    R sqrt(R31^2 + R32^2) + (h/2) R33, the rim's highest point plus the half height along the body axis."""
+def disc_rim_heights_sym(phi_theta_psi, radius: float, height: float):
+    """Four heights (m, above the disc's centre) whose largest bounds the tilted disc's top from above:
+    R (s_a R31 + s_b R32) + (h/2) R33 for the signs of `_SQUARE_SIGNS` (R the body-to-world rotation, row 3). The
+    disc's true half extent is R sqrt(R31^2 + R32^2) + (h/2) R33 (the rim's highest point plus half the height along
+    the body axis); the maximum of the four is R (|R31| + |R32|) + (h/2) R33, the square around that circle: never
+    below it, exact for a tilt about one body axis alone, at most sqrt(2) x the tilt term otherwise. Each is smooth
+    (linear in R's entries), so its linearization is accurate at a level iterate. The Euclidean norm, however
+    smoothed, is flat there (curvature R / eps): a QP linearized at a level plan tilts the disc without seeing it,
+    and a plan then "meets" its rows while missing them by centimetres (docs/obstacles.md)."""
     row = rotation_zyx_sym(phi_theta_psi)[2, :]
-    return radius * ca.sqrt(row[0] ** 2 + row[1] ** 2 + _DISC_SMOOTHING ** 2) + 0.5 * height * row[2]
+    return ca.vertcat(*[radius * (sa * row[0] + sb * row[1]) + 0.5 * height * row[2] for sa, sb in _SQUARE_SIGNS])
 
 
 def slab_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, quadrotor_height: float,
                   margin: float):
-    """The four slab rows (m, <= 0 when met) at state ``x``: z1 + m - (z_L - r_L), (z_L + r_L) - (z2 - m),
-    disc top - (z2 - m), z1 + m - disc bottom."""
+    """The slab rows (m, <= 0 when met) at state ``x``: z1 + m - (z_L - r_L), (z_L + r_L) - (z2 - m), then four
+    disc-top rows z_Q + rim_i - (z2 - m) and four disc-bottom rows z1 + m - (z_Q - rim_i) (`disc_rim_heights_sym`)."""
     z_load = x[S.X_L][2]
     z_quad = quadrotor_position_sym(x)[2]
-    half = disc_vertical_half_extent_sym(x[S.PHI], quadrotor_radius, quadrotor_height)
+    rims = disc_rim_heights_sym(x[S.PHI], quadrotor_radius, quadrotor_height)
     low, high = tunnel[Z1] + margin, tunnel[Z2] - margin
     return ca.vertcat(low - (z_load - load_radius), (z_load + load_radius) - high,
-                      (z_quad + half) - high, low - (z_quad - half))
+                      (z_quad + rims) - high, low - (z_quad - rims))
 
 
 def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, stop_distance: float):
@@ -153,7 +161,7 @@ def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, st
     offset = support + stop_distance
     rows = [offset + radius - ca.dot(normal, point[:2]) for point, radius in (
         (x[S.X_L], load_radius), (0.5 * (x[S.X_L] + quad), 0.0), (quad, quadrotor_radius))]
-    return ca.vertcat(*rows, -stop_distance)
+    return ca.vertcat(*rows, -stop_distance * ca.DM.ones(ROWS_PER_TUNNEL - len(rows)))
 
 
 def tunnel_rows_sym(x, tunnel, weight, params: PhysicalParams, margin: float, stop_distance: float):

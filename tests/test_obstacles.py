@@ -45,16 +45,18 @@ def np_footprint_weight(x, tunnel: Tunnel, widening, edge):
     return 1.0 - outside
 
 
-def np_disc_half_extent(x, radius, height):
+def np_disc_rim_heights(x, radius, height):
     row = S.rotation_zyx(x[S.PHI])[2]
-    return radius * np.sqrt(row[0] ** 2 + row[1] ** 2 + 1e-6) + 0.5 * height * row[2]
+    return np.array([radius * (sa * row[0] + sb * row[1]) + 0.5 * height * row[2]
+                     for sa, sb in ((1, 1), (1, -1), (-1, 1), (-1, -1))])
 
 
 def np_slab_rows(x, tunnel: Tunnel, g, margin):
     z_l, z_q = x[2], S.quadrotor_position(x)[2]
-    half = np_disc_half_extent(x, g.quadrotor_radius, g.quadrotor_height)
+    rims = np_disc_rim_heights(x, g.quadrotor_radius, g.quadrotor_height)
     low, high = tunnel.z[0] + margin, tunnel.z[1] - margin
-    return np.array([low - (z_l - g.load_radius), z_l + g.load_radius - high, z_q + half - high, low - (z_q - half)])
+    return np.concatenate([[low - (z_l - g.load_radius), z_l + g.load_radius - high], z_q + rims - high,
+                           low - (z_q - rims)])
 
 
 def np_keep_out_rows(x, tunnel: Tunnel, normal, g, stop):
@@ -62,24 +64,35 @@ def np_keep_out_rows(x, tunnel: Tunnel, normal, g, stop):
     support = max(n[0] * tunnel.x[0], n[0] * tunnel.x[1]) + max(n[1] * tunnel.y[0], n[1] * tunnel.y[1])
     quad = S.quadrotor_position(x)
     points = ((x[S.X_L], g.load_radius), (0.5 * (x[S.X_L] + quad), 0.0), (quad, g.quadrotor_radius))
-    return np.array([support + stop + r - n @ q[:2] for q, r in points] + [-stop])
+    return np.array([support + stop + r - n @ q[:2] for q, r in points] + [-stop] * (ob.ROWS_PER_TUNNEL - 3))
 
 
-def test_disc_vertical_half_extent_is_the_highest_point_of_the_tilted_cylinder(params):
+def test_the_disc_rows_bound_the_tilted_cylinders_top_from_above(params):
+    """The largest of the four disc heights is never below the tilted cylinder's highest point (3600 rim points),
+    equals it for a tilt about one body axis alone and exceeds it by at most (sqrt(2) - 1) x the tilt term."""
     g = params.geometry
     rng = np.random.default_rng(RNG_SEED)
     phi = ca.SX.sym("phi", 3)
-    half = ca.Function("h", [phi], [ob.disc_vertical_half_extent_sym(phi, g.quadrotor_radius, g.quadrotor_height)])
+    rims = ca.Function("h", [phi], [ob.disc_rim_heights_sym(phi, g.quadrotor_radius, g.quadrotor_height)])
     angles = np.linspace(0, 2 * np.pi, 3600, endpoint=False)
-    for _ in range(20):
-        attitude = rng.uniform(-0.6, 0.6, 3)
+    attitudes = [rng.uniform(-0.6, 0.6, 3) for _ in range(20)]
+    attitudes += [np.array([a, 0.0, rng.uniform(-3, 3)]) for a in rng.uniform(-0.6, 0.6, 5)]  # roll alone
+    attitudes += [np.array([0.0, a, rng.uniform(-3, 3)]) for a in rng.uniform(-0.6, 0.6, 5)]  # pitch alone
+    for attitude in attitudes:
         rotation = S.rotation_zyx(attitude)
         rim = (g.quadrotor_radius * (np.cos(angles)[:, None] * rotation[:, 0]
                                      + np.sin(angles)[:, None] * rotation[:, 1])
                + 0.5 * g.quadrotor_height * rotation[:, 2])
         sampled = rim[:, 2].max()  # the top face's rim is the highest part for a tilt below 90 deg
-        assert float(half(attitude)) == pytest.approx(sampled, abs=2e-6)
-        assert float(half(attitude)) >= sampled - 1e-9  # never below the true extent (smoothing adds R eps)
+        bound = float(np.max(rims(attitude)))
+        np.testing.assert_allclose(np.asarray(rims(attitude)).ravel(),
+                                   np_disc_rim_heights(np.concatenate([np.zeros(6), attitude, np.zeros(11)]),
+                                                       g.quadrotor_radius, g.quadrotor_height), rtol=1e-12)
+        assert bound >= sampled - 1e-9
+        tilt_term = sampled - 0.5 * g.quadrotor_height * rotation[2, 2]
+        assert bound - sampled <= (np.sqrt(2) - 1) * tilt_term + 1e-6
+        if attitude[0] == 0.0 or attitude[1] == 0.0:
+            assert bound == pytest.approx(sampled, abs=2e-6)
 
 
 def test_row_functions_equal_their_numpy_restatements(params, random_state):
@@ -133,7 +146,7 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
                                     c.min_tension - model.tension(x_mid, us[k])]])
         np.testing.assert_allclose(lin.g[k], expected, rtol=1e-9, atol=1e-10)
     last = ws[0, -1] * np_slab_rows(xs[-1], tunnel, g, c.margin) - (1 - ws[0, -1]) * inactive
-    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([last, -np.ones(6)]), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([last, -np.ones(ob.ROWS_PER_TUNNEL + 2)]), rtol=1e-9, atol=1e-10)
     assert not lin.Gu[ocp.N].any()
     # the rows' Jacobians against central differences at one node
     k, h = 3, 1e-6

@@ -260,6 +260,10 @@ class GaussNewtonSqp:
             it = trial
         return it
 
+    def restore_plan(self, plan: Iterate | None) -> None:
+        """Fly on ``plan`` (a copy of an earlier `iterate`) again, after a `replan` that was not taken."""
+        self.iterate = plan
+
     def replan(self, x: np.ndarray, t: float) -> StepStats:
         """Drop the plan (and any preparation) and solve the OCP to convergence at ``x`` for time ``t`` (s): after the
         problem changed under the loop (a tunnel blocked during the run)."""
