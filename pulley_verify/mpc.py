@@ -88,8 +88,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 worst = stats.worst_tunnel
             stuck = stuck + 1 if high or (stuck and stats.fault) else 0
             if stuck >= scenario.constraints.stuck_steps:  # the rows cannot be met: stop in front if that is safe
-                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} " + _block_if_stop_is_clear(
-                    mpc, scenario, worst, x, t, stuck))
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} " + block_if_stop_is_clear(
+                    mpc, scenario, params, worst, x, t, stuck))
                 stuck = 0
             if stats.fault:
                 consecutive += 1
@@ -136,26 +136,30 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND), u_before=estimator.sent_inputs[0].copy())
 
 
-def _block_if_stop_is_clear(mpc, scenario: Scenario, index: int, x: np.ndarray, t: float, steps: int) -> str:
+def block_if_stop_is_clear(mpc, scenario: Scenario, params: PhysicalParams, index: int, x: np.ndarray, t: float,
+                           steps: int) -> str:
     """Block tunnel ``index`` during the run (its rows' slacks persisted for ``steps`` steps) only when the stop in
     front of it is itself clear: the plan converged for the stop point (`Transcription.block`, then the solver's
-    ``replan`` from ``x`` at ``t`` s) meets every geometry row, the keep-out half-space included, within
-    ``stuck_slack``. Otherwise (the system is inside the footprint, or too fast to stop short of it) blocking would
-    drive it into the plates: the block is undone, the previous plan kept, and the tunnel's rows stay those of a
-    passage. Returns what was done, for the run's messages."""
+    ``replan`` from ``x`` at ``t`` s) keeps every body at least the rows' margin from every plate at its nodes
+    (`geometry.clearances`). Otherwise (the system is inside the footprint, or too fast to stop short of it)
+    blocking would drive it into the plates: the block is undone, the previous plan flies on, and the tunnel's rows
+    stay those of a passage. Returns what was done, for the run's messages."""
     c, dt = scenario.constraints, scenario.horizon.dt
     why = f"constraints not met (geometry slack above {c.stuck_slack * 100:.1f} cm for {steps} steps)"
     passages, plan = mpc.ocp.passages, None if mpc.iterate is None else mpc.iterate.copy()
     mpc.ocp.block(index, x[S.X_L], t, why)
     stats = mpc.replan(x, t + dt)  # the next step starts from a plan converged for the stop point
-    stop = mpc.iterate
-    violation = np.inf if stop is None or stats.fault else mpc.ocp.geometry_violation(stop.xs, stop.us, t + dt)
-    if violation <= c.stuck_slack:
+    clearance = -np.inf
+    if mpc.iterate is not None and not stats.fault:
+        times = t + dt * np.arange(len(mpc.iterate.xs))
+        clear = clearances(mpc.iterate.xs, list(scenario.tunnels), params, times)
+        clearance = float(min(np.min(clear[name]) for name in BODIES))
+    if clearance >= c.margin:
         return f"blocked: {why}"
     mpc.ocp.set_passages(passages)
     mpc.restore_plan(plan)
-    return (f"kept as a passage: {why}, but the stop in front of it would miss its rows by "
-            f"{violation * 100:.1f} cm (inside it, or too fast to stop short)")
+    return (f"kept as a passage: {why}, but the plan to stop in front of it comes {clearance * 100:.1f} cm from a "
+            f"plate (inside it, or too fast to stop short)")
 
 
 def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> RunSummary:

@@ -10,10 +10,10 @@ Constraint rows (docs/obstacles.md). The free space between a tunnel's plates is
 quadrotor both lie in it, so does the cable between them. So `ROWS_PER_TUNNEL` rows per tunnel at a state keep the
 system in the slab: the load sphere's bottom above the lower plate and its top below the upper, and the tilted rotor
 disc's top below the upper plate and its bottom above the lower, each bounded by four smooth rows (the square around
-the disc's circle of tilt directions, `disc_rim_heights_sym`), all with a margin. They are weighted by a smooth "load, cable
-midpoint or quadrotor inside the widened footprint" factor, frozen at the linearization point: no travel direction,
-any number of tunnels, approach from any side. A blocked tunnel's rows are instead a keep-out half-space on the
-vehicle's side (`decide_passages`).
+the disc's circle of tilt directions, `disc_rim_heights_sym`), all with a margin. They are weighted by a smooth
+"load, cable midpoint or quadrotor inside the widened footprint" factor, frozen at the linearization point: no
+travel direction, any number of tunnels, approach from any side. A blocked tunnel's rows are instead a keep-out
+half-space on the vehicle's side (`decide_passages`).
 """
 
 from __future__ import annotations

@@ -17,7 +17,9 @@ import pytest
 
 from pulley_verify import state as S
 from pulley_verify.geometry import smallest_vertical_extent
-from pulley_verify.mpc import plan
+from pulley_verify.mpc import block_if_stop_is_clear, plan
+from pulley_verify.ocp.solver import RtiSolver
+from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario
 from pulley_verify.verify import verify_run
 from pulley_verify.verify.tunnels import tunnel_passages
@@ -75,6 +77,28 @@ def test_rows_that_cannot_be_met_block_the_tunnel_during_the_run(params, tmp_pat
     report = verify_run(tmp_path, params=params)
     assert report.passed and report.collisions.min_clearance_m > 0.05, report.failures
     assert np.all(traj.x_fine[:, 0] < scenario.tunnels[0].x[0])  # the load never went under a plate
+
+
+@pytest.mark.slow
+def test_a_tunnel_is_blocked_during_the_run_only_when_the_stop_in_front_is_clear(params):
+    """Inside a tunnel (or too fast to stop short of it) the keep-out half-space cannot be met: the stop plan misses
+    its rows, so the block is undone and the tunnel stays a passage. At rest in front of it the stop is clear, and
+    the tunnel is blocked."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")
+    tunnel = scenario.tunnels[0]
+    mpc = RtiSolver(params, scenario)
+    inside = S.hanging_state(np.array([0.5 * sum(tunnel.x), 0.0, tunnel.z[0] + 0.15]), 0.17)
+    inside[S.V_L] = (2.0, 0.0, 0.0)
+    mpc.replan(inside, 1.0)
+    plan_before = mpc.iterate.xs.copy()
+    said = block_if_stop_is_clear(mpc, scenario, params, 0, inside, 1.0, scenario.constraints.stuck_steps)
+    assert said.startswith("kept as a passage") and not mpc.ocp.passages[0].blocked, said
+    assert not mpc.ocp.blocked
+    np.testing.assert_array_equal(mpc.iterate.xs, plan_before)  # the previous plan flies on
+    in_front = S.hanging_state(np.array([tunnel.x[0] - 1.5, 0.0, 1.0]), 1.0)
+    mpc.replan(in_front, 1.0)
+    said = block_if_stop_is_clear(mpc, scenario, params, 0, in_front, 1.0, scenario.constraints.stuck_steps)
+    assert said.startswith("blocked: constraints not met") and mpc.ocp.passages[0].blocked, said
 
 
 @pytest.mark.slow

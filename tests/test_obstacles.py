@@ -146,7 +146,8 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
                                     c.min_tension - model.tension(x_mid, us[k])]])
         np.testing.assert_allclose(lin.g[k], expected, rtol=1e-9, atol=1e-10)
     last = ws[0, -1] * np_slab_rows(xs[-1], tunnel, g, c.margin) - (1 - ws[0, -1]) * inactive
-    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([last, -np.ones(ob.ROWS_PER_TUNNEL + 2)]), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(lin.g[ocp.N], np.concatenate([last, -np.ones(ob.ROWS_PER_TUNNEL + 2)]), rtol=1e-9,
+                               atol=1e-10)
     assert not lin.Gu[ocp.N].any()
     # the rows' Jacobians against central differences at one node
     k, h = 3, 1e-6

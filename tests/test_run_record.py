@@ -102,3 +102,13 @@ def test_a_missing_required_key_is_named(short_run, tmp_path):
     with pytest.raises(ConfigError, match=r"cable_length_range_m = \[0.4, 0.9, 1.0\]: must be a list of 2 entries"):
         RunSummary.from_json(data, out / SUMMARY_FILE)
     assert (out / TRAJECTORY_FILE).is_file()
+
+
+def test_the_fine_sample_at_each_recorded_time_is_the_recorded_state(short_run):
+    """The plant goes on from the renormalized state x_{k+1} (p back on the unit sphere), so that is the fine sample
+    at t_{k+1}, bit for bit, and `verify` reads every run `plan` writes. (Round 2's campaign case 171, a violent run
+    ended by solver faults, drifted 3.6e-7 in omega between the two and `verify` refused it.)"""
+    out, traj, _ = short_run
+    substeps = (len(traj.t_fine) - 1) // len(traj.u)
+    np.testing.assert_array_equal(traj.x_fine[::substeps], traj.x)
+    assert load_run(out).substeps == substeps

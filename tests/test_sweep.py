@@ -436,7 +436,8 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
             gap = case.values["tunnels[0].gap"]
             detour = gap == 0.4 and case.values["course.direction"] == "-y"
             table.append({"case_id": case.case_id, "case": case.index, **case.values, "outcome": outcomes[gap],
-                          "through_tunnels": not detour, "min_clearance_m": 0.01})
+                          "through_tunnels": not detour, "through_tunnels_in_the_way": True,  # beside a tunnel
+                          "min_clearance_m": 0.01})  # off the start-goal line: as required
     summary = write_report(tmp_path / "out", spec, cases)
     classes = summary["geometric_classes"]
     feasible, infeasible = classes["feasible"], classes["infeasible"]
@@ -444,7 +445,9 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
     assert feasible["outcomes"]["passed"] == 4 and feasible["outcomes"]["slack"] == 2
     assert infeasible["outcomes"]["blocked"] == 2 and infeasible["outcomes"]["collided"] == 2
     assert feasible["passed_through"] == 3 and feasible["pass_through_rate"] == pytest.approx(0.5)
+    assert feasible["passed_through_in_the_way"] == 4
+    assert feasible["pass_through_in_the_way_rate"] == pytest.approx(2 / 3)
     assert (tmp_path / "out" / "feasible_classes.png").read_bytes().startswith(b"\x89PNG")
     assert "feasible_classes.png" in summary["figures"]
     text = (tmp_path / "out" / "summary.md").read_text(encoding="utf-8")
-    assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% |" in text
+    assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% | 4 | 66.7% |" in text

@@ -8,7 +8,7 @@ import pytest
 
 from pulley_verify import state as S
 from pulley_verify.scenario import Tunnel
-from pulley_verify.verify.tunnels import through_tunnels, tunnel_passages
+from pulley_verify.verify.tunnels import in_the_way, through_tunnels, through_tunnels_in_the_way, tunnel_passages
 
 #: The fig4a tunnel: x in [2, 4], y in [-0.5, 0.5], plates at 1.2 and 1.8 m.
 TUNNEL = Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.2, 1.8))
@@ -108,3 +108,19 @@ def test_two_tunnels_each_judged_and_none_without_tunnels():
     assert [p.through for p in tunnel_passages(t, x, [TUNNEL, second])] == [True, False]
     assert through_tunnels(t, x, [TUNNEL, second]) is False
     assert through_tunnels(t, x, []) is None
+
+
+def test_only_tunnels_the_start_goal_line_crosses_must_be_passed_through():
+    """A tunnel beside the straight start-goal line (lateral offset beyond half its width) is not in the way: going
+    beside it is as required; a tunnel the line crosses must be passed through; a moving one is always in the way."""
+    beside = Tunnel(x=(2.0, 4.0), y=(0.6, 1.4), z=(1.2, 1.8))  # offset 1.0 m, half width 0.4 m
+    start, goal = np.array([0.0, 0.0, 1.3]), np.array([6.0, 0.0, 1.3])
+    assert in_the_way(TUNNEL, start, goal) and not in_the_way(beside, start, goal)
+    assert in_the_way(beside, start, np.array([6.0, 2.0, 1.3]))  # a diagonal line crosses it
+    assert in_the_way(Tunnel(x=beside.x, y=beside.y, z=beside.z, velocity=(0.0, -0.1, 0.0)), start, goal)
+    t, x = _flight([(0.0, 0.0, 1.3), (6.0, 0.0, 1.3)], 0.3)  # through TUNNEL, beside the other
+    assert through_tunnels(t, x, [TUNNEL, beside]) is False
+    assert through_tunnels_in_the_way(t, x, [TUNNEL, beside], start, goal) is True
+    t, x = _flight([(0.0, 0.0, 1.3), (6.0, 0.0, 1.3)], 0.6)  # the cable through TUNNEL's upper plate
+    assert through_tunnels_in_the_way(t, x, [TUNNEL, beside], start, goal) is False
+    assert through_tunnels_in_the_way(t, x, [], start, goal) is None

@@ -127,15 +127,6 @@ class Transcription:
         self.goal_position = ob.stop_point(self.scenario, self.params, self.passages)
         self._set_parameters()
 
-    def geometry_violation(self, xs: np.ndarray, us: np.ndarray, t: float) -> float:
-        """m: the largest violation of the geometry rows (nodes and midpoints, footprint weights at ``xs``) by the
-        plan (xs, us) of a horizon starting at ``t`` (s); 0 when every row is met (`row_values`)."""
-        if not self.n_tunnels or not self.ng:
-            return 0.0
-        ps = self.node_parameters(t)
-        g = self.row_values(xs, us, ps, self.windows(xs, ps))
-        return float(max(np.max(g[:, :2 * ob.ROWS_PER_TUNNEL * self.n_tunnels]), 0.0))
-
     def x_des(self) -> np.ndarray:
         """The desired hanging state: at the goal, or at the stop point in front of a blocked tunnel."""
         return S.hanging_state(self.goal_position, self.scenario.goal_cable_length)

@@ -16,7 +16,7 @@ from pulley_verify.errors import ConfigError
 from pulley_verify.run_record import RunSummary
 from pulley_verify.sweep.outcomes import one_line, outcome_of, plant_is_model
 from pulley_verify.sweep.spec import Case
-from pulley_verify.verify.tunnels import through_tunnels
+from pulley_verify.verify.tunnels import through_tunnels, through_tunnels_in_the_way
 
 
 @dataclass
@@ -110,6 +110,9 @@ def run_case(case: Case, keep_runs: str = "none") -> CaseResult:
             outcome, reason = outcome_of({**_outcome_fields(summary, case), **check}, check.get("contact", ""))
             row = {**base, "outcome": outcome, "reason": reason, "reached": summary.reached, **check,
                    "through_tunnels": through_tunnels(trajectory.t_fine, trajectory.x_fine, case.scenario.tunnels),
+                   "through_tunnels_in_the_way": through_tunnels_in_the_way(
+                       trajectory.t_fine, trajectory.x_fine, case.scenario.tunnels,
+                       case.scenario.start_load_position, case.scenario.goal_load_position),
                    "final_error_m": summary.final_error_m,
                    "status": one_line(summary.status, 80), "steps": summary.steps, "faults": summary.faults,
                    "qp_fallbacks": summary.qp_fallbacks,

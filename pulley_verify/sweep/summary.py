@@ -102,7 +102,9 @@ def gap_margin(case: Case) -> float | None:
 def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
     """The cases with tunnels split into geometrically feasible (every gap >= the smallest vertical extent +
     `FEASIBLE_MARGIN`) and infeasible; per class: cases, rows, the count of each outcome, how many passed through
-    every tunnel (`through_tunnels`) and that rate over the rows. None without tunnel cases."""
+    every tunnel (`through_tunnels`) and that rate over the rows, and how many passed through every tunnel in the
+    way of the start-goal line (`through_tunnels_in_the_way`: beside the others allowed) and that rate. None without
+    tunnel cases."""
     tunnel_cases = [c for c in cases if c.scenario.tunnels]
     if not tunnel_cases:
         return None
@@ -113,8 +115,12 @@ def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
         seen = [by_id[c.case_id] for c in members if c.case_id in by_id]
         counts = Counter(row["outcome"] for row in seen)
         through = sum(row["outcome"] == "passed" and row.get("through_tunnels") is True for row in seen)
+        in_the_way = sum(row["outcome"] == "passed" and row.get("through_tunnels_in_the_way",
+                                                                 row.get("through_tunnels")) is True for row in seen)
         out[name] = {"cases": len(members), "rows": len(seen), "outcomes": {o: counts[o] for o in OUTCOMES},
-                     "passed_through": through, "pass_through_rate": through / len(seen) if seen else None}
+                     "passed_through": through, "pass_through_rate": through / len(seen) if seen else None,
+                     "passed_through_in_the_way": in_the_way,
+                     "pass_through_in_the_way_rate": in_the_way / len(seen) if seen else None}
     return {"margin_m": FEASIBLE_MARGIN, **out}
 
 
@@ -218,15 +224,19 @@ def markdown(summary: dict) -> str:
         lines += ["", "## Geometrically feasible and infeasible cases", "",
                   f"Feasible: every tunnel's gap at least the system's smallest vertical extent (load radius + "
                   f"shortest cable + half the rotor disc) plus {classes['margin_m'] * 100:.0f} cm. Passed through: "
-                  f"passed, and between the plates of every tunnel (`through_tunnels`).", "",
+                  f"passed, and between the plates of every tunnel (`through_tunnels`). In the way: passed, and "
+                  f"through every tunnel the straight start-goal line crosses, beside the others allowed "
+                  f"(`through_tunnels_in_the_way`).", "",
                   "| class | cases | rows | " + " | ".join(o.replace("_", " ") for o in OUTCOMES)
-                  + " | passed through | pass-through rate |", "|---" * (len(OUTCOMES) + 5) + "|"]
+                  + " | passed through | pass-through rate | through those in the way | rate |",
+                  "|---" * (len(OUTCOMES) + 7) + "|"]
         for name in ("feasible", "infeasible"):
             c = classes[name]
-            rate = "" if c["pass_through_rate"] is None else f"{c['pass_through_rate']:.1%}"
+            rates = ["" if c[key] is None else f"{c[key]:.1%}"
+                     for key in ("pass_through_rate", "pass_through_in_the_way_rate")]
             lines.append(f"| {name} | {c['cases']} | {c['rows']} | " + " | ".join(str(c["outcomes"][o])
                                                                                 for o in OUTCOMES)
-                         + f" | {c['passed_through']} | {rate} |")
+                         + f" | {c['passed_through']} | {rates[0]} | {c['passed_through_in_the_way']} | {rates[1]} |")
     fmap = summary["feasibility"]
     if fmap:
         lines += ["", "## Feasibility map (first tunnel)", "",

@@ -24,7 +24,8 @@ TABLE_FILE = "results.csv"
 LOCK_FILE = ".sweep.lock"
 #: Columns after the case's own parameters.
 RESULT_COLUMNS = ("outcome", "reason", "reached", "collision_free", "min_clearance_m", "min_clearance_analytic_m",
-                  "closest_body", "through_tunnels", "final_error_m", "status", "steps", "faults", "qp_fallbacks",
+                  "closest_body", "through_tunnels", "through_tunnels_in_the_way", "final_error_m", "status", "steps",
+                  "faults", "qp_fallbacks",
                   "cable_length_min_m", "max_tilt_rad", "solve_ms_mean", "solve_ms_median", "solve_ms_p95",
                   "solve_ms_max", "over_budget_steps", "check", "verify_passed", "verify_failures", "max_step_defect",
                   "step_consistent", "min_tension_N", "taut", "run_s", "worker", "finished_utc")

@@ -18,6 +18,10 @@ the footprint above z1), going around the side fails (b) (the load is never in t
 of the entrance, or stopping inside, fails (b). The bodies' extents (load radius, rotor disc) are not part of this
 test: whether they touch a plate is `verify`'s collision verdict. Directions are not assumed: a tunnel may be
 traversed along +-x or +-y.
+
+A tunnel is *in the way* (`in_the_way`) when the straight horizontal line from the load's start to its goal crosses
+its footprint: only such a tunnel must be passed through; one beside that line (a lateral offset beyond half its
+width) may be passed through or beside (`through_tunnels_in_the_way`), as long as nothing touches a plate.
 """
 
 from __future__ import annotations
@@ -110,3 +114,25 @@ def through_tunnels(t: np.ndarray, x: np.ndarray, tunnels) -> bool | None:
     if not len(tunnels):
         return None
     return all(p.through for p in tunnel_passages(t, x, tunnels))
+
+
+def in_the_way(tunnel: Tunnel, start: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether the straight horizontal line from ``start`` to ``goal`` (the load's positions, m) crosses the tunnel's
+    footprint; a moving tunnel is always in the way (it may cross the line at any time)."""
+    if any(v != 0.0 for v in tunnel.velocity):
+        return True
+    a, b = np.asarray(start, dtype=float)[None, :3], np.asarray(goal, dtype=float)[None, :3]
+    hit, _, _ = _clip_to_footprint(a, b, tunnel.x, tunnel.y)
+    return bool(hit[0])
+
+
+def through_tunnels_in_the_way(t: np.ndarray, x: np.ndarray, tunnels, start: np.ndarray,
+                               goal: np.ndarray) -> bool | None:
+    """True when the flight went through every tunnel in the way of the start-goal line (`in_the_way`; a tunnel beside
+    it may be passed through or beside), False when not, None without tunnels. ``t`` (F,) s and ``x`` (F, 20) are
+    the plant's fine samples, ``start`` and ``goal`` the load's positions (m)."""
+    if not len(tunnels):
+        return None
+    t, x = np.asarray(t, dtype=float), np.atleast_2d(np.asarray(x, dtype=float))
+    return all(tunnel_passage(t, x, tunnel, i).through for i, tunnel in enumerate(tunnels)
+               if in_the_way(tunnel, start, goal))
