@@ -10,9 +10,9 @@ functions of `pulley_verify.ocp.cost`, the rows those of `pulley_verify.obstacle
 Stage residual r_k: load position (3), the rest of the state (17), input (5) and, in "strict" mode with tunnels, the
 potential (11); the terminal residual has the 20 state entries. J = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2.
 
-Inequality rows ("extended" mode; `Linearization`): at each node k = 0..N-1, for every tunnel the four rows of
+Inequality rows ("extended" mode; `Linearization`): at each node k = 0..N-1, for every tunnel the rows of
 `obstacles.tunnel_rows_sym` at x_k and at the interval's midpoint x_{k+1/2} (an RK4 half step from x_k with u_k),
-then the tension rows T_min - T(x_k, u_k) and T_min - T(x_{k+1/2}, u_k) (N). At node N the four rows at x_N
+then the tension rows T_min - T(x_k, u_k) and T_min - T(x_{k+1/2}, u_k) (N). At node N the geometry rows at x_N
 (no input: the midpoint and tension slots are constant -1, always met). Geometry rows are in m, tension rows in N.
 """
 
@@ -48,7 +48,8 @@ def stage_residual_size(n_tunnels: int, mode: str) -> int:
 
 
 def row_count(n_tunnels: int, mode: str) -> int:
-    """Inequality rows per node: 2 x 4 per tunnel (node and midpoint) and 2 tension rows ("extended"), else 0."""
+    """Inequality rows per node: 2 x `ob.ROWS_PER_TUNNEL` (10) per tunnel (node and midpoint) and 2 tension rows
+    ("extended"), else 0."""
     return 2 * ob.ROWS_PER_TUNNEL * n_tunnels + 2 if mode == "extended" else 0
 
 
