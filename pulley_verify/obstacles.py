@@ -131,7 +131,7 @@ def disc_rim_heights_sym(phi_theta_psi, radius: float, height: float):
     R (s_a R31 + s_b R32) + (h/2) R33 for the signs of `_SQUARE_SIGNS` (R the body-to-world rotation, row 3). The
     disc's true half extent is R sqrt(R31^2 + R32^2) + (h/2) R33 (the rim's highest point plus half the height along
     the body axis); the maximum of the four is R (|R31| + |R32|) + (h/2) R33, the square around that circle: never
-    below it, exact for a tilt about one body axis alone, at most sqrt(2) x the tilt term otherwise. Each is smooth
+    below it, exact for a tilt about one body axis alone, at most 1.414 x the tilt term otherwise. Each is smooth
     (linear in R's entries), so its linearization is accurate at a level iterate. The Euclidean norm, however
     smoothed, is flat there (curvature R / eps): a QP linearized at a level plan tilts the disc without seeing it,
     and a plan then "meets" its rows while missing them by centimetres (docs/obstacles.md)."""
