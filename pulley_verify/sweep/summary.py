@@ -103,8 +103,11 @@ def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
     """The cases with tunnels split into geometrically feasible (every gap >= the smallest vertical extent +
     `FEASIBLE_MARGIN`) and infeasible; per class: cases, rows, the count of each outcome, how many passed through
     every tunnel (`through_tunnels`) and that rate over the rows, and how many passed through every tunnel in the
-    way of the start-goal line (`through_tunnels_in_the_way`: beside the others allowed) and that rate. None without
-    tunnel cases."""
+    way of the start-goal line (`through_tunnels_in_the_way`: beside the others allowed) and that rate, and how many
+    the planner's own passage rule blocks before the run (`obstacles.decide_passages`: a gap below the extent plus
+    twice the rows' margin, which can be above `FEASIBLE_MARGIN`). None without tunnel cases."""
+    from pulley_verify.obstacles import decide_passages
+
     tunnel_cases = [c for c in cases if c.scenario.tunnels]
     if not tunnel_cases:
         return None
@@ -117,7 +120,9 @@ def geometric_classes(cases: list[Case], rows: list[dict]) -> dict | None:
         through = sum(row["outcome"] == "passed" and row.get("through_tunnels") is True for row in seen)
         in_the_way = sum(row["outcome"] == "passed" and row.get("through_tunnels_in_the_way",
                                                                  row.get("through_tunnels")) is True for row in seen)
+        by_rule = sum(any(p.blocked for p in decide_passages(c.scenario, c.params)) for c in members)
         out[name] = {"cases": len(members), "rows": len(seen), "outcomes": {o: counts[o] for o in OUTCOMES},
+                     "blocked_by_passage_rule": by_rule,
                      "passed_through": through, "pass_through_rate": through / len(seen) if seen else None,
                      "passed_through_in_the_way": in_the_way,
                      "pass_through_in_the_way_rate": in_the_way / len(seen) if seen else None}
@@ -237,6 +242,11 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {name} | {c['cases']} | {c['rows']} | " + " | ".join(str(c["outcomes"][o])
                                                                                 for o in OUTCOMES)
                          + f" | {c['passed_through']} | {rates[0]} | {c['passed_through_in_the_way']} | {rates[1]} |")
+        by_rule = classes["feasible"]["blocked_by_passage_rule"]
+        if by_rule:
+            lines += ["", f"{by_rule} feasible case(s) have a gap below the planner's own blocked threshold (the "
+                          f"extent plus twice the rows' `[constraints] margin`, `obstacles.decide_passages`): the "
+                          f"planner blocks them before the run, by design."]
     fmap = summary["feasibility"]
     if fmap:
         lines += ["", "## Feasibility map (first tunnel)", "",
