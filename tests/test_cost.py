@@ -137,4 +137,5 @@ def test_the_transcription_assembles_exactly_these_terms(params, mode, random_st
                                                             np_state(xs[N], x_des, w)])
     np.testing.assert_allclose(lin.r_N, terminal, rtol=1e-10, atol=1e-12)
     assert ocp.tracking_cost(xs, us, ps) == pytest.approx(0.5 * (np.sum(lin.r**2) + terminal @ terminal), rel=1e-12)
-    assert ocp.ng == (0 if mode == "strict" else 10)
+    # one tunnel: 10 geometry rows at the node and at the midpoint, then 2 tension rows
+    assert ocp.ng == (0 if mode == "strict" else 22)
