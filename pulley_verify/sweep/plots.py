@@ -26,6 +26,7 @@ from pulley_verify.sweep.table import TABLE_FILE, read_rows
 
 MISSING_COLOR = "#ffffff"
 DETOUR_COLOR = "#82c99b"  #: passed, but around or over the tunnel rather than between its plates
+BESIDE_COLOR = "#b8e0c4"  #: passed through every tunnel in the way, beside one off the start-goal line
 #: Bars per panel at most (binned axes have `MAX_LEVELS`).
 MAX_BARS = MAX_LEVELS
 #: Panels side by side in a success figure; more keys wrap onto further rows.
@@ -97,9 +98,10 @@ def feasibility_figure(fmap: dict, path: Path, title: str) -> Path:
 
 
 def classes_figure(classes: dict, cases: list[Case], rows: list[dict], path: Path, title: str) -> Path:
-    """Left: outcome fractions of the geometrically feasible and infeasible cases (passed split into through the
-    tunnels and by a detour), with the pass-through rate; right: each case's outcome against its smallest gap minus
-    the system's smallest vertical extent."""
+    """Left: outcome fractions of the geometrically feasible and infeasible cases (passed split into through every
+    tunnel, beside a tunnel off the start-goal line, and by a detour around or over a tunnel in the way), with the
+    two pass-through rates; right: each case's outcome against its smallest gap minus the system's smallest vertical
+    extent."""
     from matplotlib.patches import Patch
 
     plt, fig, (left, right) = _figure(1, 2, figsize=(11.0, 3.8), gridspec_kw={"width_ratios": [1, 2.2]})
@@ -109,16 +111,20 @@ def classes_figure(classes: dict, cases: list[Case], rows: list[dict], path: Pat
         c = classes[name]
         n = max(c["rows"], 1)
         bottom = 0.0
+        in_the_way = c.get("passed_through_in_the_way", c["passed_through"])
         shares = [("through", c["passed_through"], COLORS["passed"]),
-                  ("detour", c["outcomes"]["passed"] - c["passed_through"], DETOUR_COLOR)]
+                  ("beside", in_the_way - c["passed_through"], BESIDE_COLOR),
+                  ("detour", c["outcomes"]["passed"] - in_the_way, DETOUR_COLOR)]
         shares += [(o, c["outcomes"][o], COLORS[o]) for o in OUTCOMES[1:]]
         for _, count, color in shares:
             left.bar(i, count / n, bottom=bottom, color=color, width=0.7)
             bottom += count / n
-        rate = "" if c["pass_through_rate"] is None else f"\nthrough {c['pass_through_rate']:.0%}"
+        rate = "" if c["pass_through_rate"] is None else f"\nthrough {c['pass_through_rate']:.1%}"
+        if c.get("pass_through_in_the_way_rate") is not None:
+            rate += f"\nthose in the way {c['pass_through_in_the_way_rate']:.1%}"
         left.text(i, 1.02, f"n={c['rows']}{rate}", ha="center", va="bottom", fontsize=8)
     left.set_xticks(range(2), names)
-    left.set_ylim(0.0, 1.25)
+    left.set_ylim(0.0, 1.32)
     left.set_ylabel("fraction of cases")
     xs, ys, colors = [], [], []
     rng = np.random.default_rng(0)  # jitter only
@@ -127,18 +133,21 @@ def classes_figure(classes: dict, cases: list[Case], rows: list[dict], path: Pat
         if row is None or margin is None:
             continue
         outcome = row["outcome"]
-        detour = outcome == "passed" and row.get("through_tunnels") is not True
+        passed = outcome == "passed"
+        beside = passed and row.get("through_tunnels") is not True and row.get("through_tunnels_in_the_way") is True
+        detour = passed and row.get("through_tunnels") is not True and not beside
         xs.append(margin * 100)
-        ys.append(OUTCOMES.index(outcome) + (0.3 if detour else 0.0) + rng.uniform(-0.12, 0.12))
-        colors.append(DETOUR_COLOR if detour else COLORS[outcome])
+        ys.append(OUTCOMES.index(outcome) + (0.3 if detour or beside else 0.0) + rng.uniform(-0.12, 0.12))
+        colors.append(DETOUR_COLOR if detour else BESIDE_COLOR if beside else COLORS[outcome])
     right.scatter(xs, ys, c=colors, s=14, edgecolors="black", linewidths=0.3)
     right.axvline(FEASIBLE_MARGIN * 100, color="black", ls="--", lw=1)
     right.text(FEASIBLE_MARGIN * 100, len(OUTCOMES) - 0.4, " feasible ->", fontsize=8, va="center")
     right.set_yticks(range(len(OUTCOMES)), [o.replace("_", " ") for o in OUTCOMES], fontsize=8)
     right.set_ylim(-0.6, len(OUTCOMES) - 0.2)
     right.set_xlabel("smallest gap - smallest vertical extent of the system (cm)")
-    handles = [Patch(color=COLORS["passed"], label="passed through"), Patch(color=DETOUR_COLOR, label="passed by "
-                                                                                                   "a detour")]
+    handles = [Patch(color=COLORS["passed"], label="passed through"),
+               Patch(color=BESIDE_COLOR, label="passed beside a tunnel\noff the start-goal line"),
+               Patch(color=DETOUR_COLOR, label="passed by a detour")]
     handles += [Patch(color=COLORS[o], label=o.replace("_", " ")) for o in OUTCOMES[1:]]
     right.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
     fig.suptitle(title, fontsize=10)
