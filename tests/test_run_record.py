@@ -4,6 +4,7 @@ with one line naming it, and the CLI exits 2."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -104,7 +105,7 @@ def test_a_missing_required_key_is_named(short_run, tmp_path):
     assert (out / TRAJECTORY_FILE).is_file()
 
 
-def test_the_fine_sample_at_each_recorded_time_is_the_recorded_state(short_run):
+def test_the_fine_sample_at_each_recorded_time_is_the_recorded_state(short_run, tmp_path, params):
     """The plant goes on from the renormalized state x_{k+1} (p back on the unit sphere), so that is the fine sample
     at t_{k+1}, bit for bit, and `verify` reads every run `plan` writes. (Round 2's campaign case 171, a violent run
     ended by solver faults, drifted 3.6e-7 in omega between the two and `verify` refused it.)"""
@@ -112,3 +113,9 @@ def test_the_fine_sample_at_each_recorded_time_is_the_recorded_state(short_run):
     substeps = (len(traj.t_fine) - 1) // len(traj.u)
     np.testing.assert_array_equal(traj.x_fine[::substeps], traj.x)
     assert load_run(out).substeps == substeps
+    # a coarse plant step drifts p off the unit sphere by about 1e-7 per interval: still read, still identical
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").replace(duration=0.6)
+    coarse = scenario.replace(plant=dataclasses.replace(scenario.plant, step=0.02))
+    traj, _ = plan(coarse, tmp_path / "coarse", params)
+    np.testing.assert_array_equal(traj.x_fine[::3], traj.x)
+    assert load_run(tmp_path / "coarse").substeps == 3
