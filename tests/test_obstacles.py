@@ -147,6 +147,79 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
         np.testing.assert_allclose(lin.Gx[k][:, i], diff, rtol=1e-5, atol=1e-6)
 
 
+def test_the_rows_curvature_is_the_central_difference_of_their_jacobians(params, random_state):
+    """`Transcription.row_curvature` (compiled Hessians of y' g) against central differences of the compiled row
+    Jacobians y' [Gx Gu] at seeded random nodes, the terminal node included; and inside its declared pattern."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=6, dt=0.06)
+    ocp = Transcription(params, scenario)
+    rng = np.random.default_rng(RNG_SEED + 3)
+    xs = np.array([random_state(rng) for _ in range(ocp.N + 1)])
+    xs[:, 0] = rng.uniform(2.2, 3.8, ocp.N + 1)  # in the tunnel's footprint, where the slab rows are curved
+    us = hover_input(params) + 0.3 * rng.standard_normal((ocp.N, S.NU))
+    ys = rng.uniform(0.0, 5.0, (ocp.N + 1, ocp.ng))
+    ps = ocp.node_parameters(0.0)
+    ws = ocp.windows(xs, ps)
+    stage, terminal = ocp.row_curvature(xs, us, ps, ws, ys)
+    assert stage.shape == (ocp.N, S.NX + S.NU, S.NX + S.NU) and terminal.shape == (S.NX, S.NX)
+
+    def gradients(xs_, us_):
+        lin = ocp.linearize(xs_, us_, ps, ws)
+        gx = np.einsum("ki,kij->kj", ys, lin.Gx)
+        gu = np.einsum("ki,kij->kj", ys[:ocp.N], lin.Gu[:ocp.N])
+        return gx, gu
+
+    h = 1e-6
+    for k in (0, 3, ocp.N):
+        nz = S.NX + (S.NU if k < ocp.N else 0)
+        expected = np.zeros((nz, nz))
+        for i in range(nz):
+            plus_x, minus_x, plus_u, minus_u = xs.copy(), xs.copy(), us.copy(), us.copy()
+            if i < S.NX:
+                plus_x[k, i] += h
+                minus_x[k, i] -= h
+            else:
+                plus_u[k, i - S.NX] += h
+                minus_u[k, i - S.NX] -= h
+            (gx_p, gu_p), (gx_m, gu_m) = gradients(plus_x, plus_u), gradients(minus_x, minus_u)
+            grad_p = np.concatenate([gx_p[k], gu_p[k]]) if k < ocp.N else gx_p[k]
+            grad_m = np.concatenate([gx_m[k], gu_m[k]]) if k < ocp.N else gx_m[k]
+            expected[:, i] = (grad_p - grad_m) / (2 * h)
+        got = stage[k] if k < ocp.N else terminal
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(expected).max()))
+    patterns = ocp.row_curvature_patterns()
+    block = np.block([[patterns["Q"], patterns["S"].T], [patterns["S"], patterns["R"]]])
+    assert not np.any(np.abs(stage[:, ~block]) > 0) and not np.any(np.abs(terminal[~patterns["Q"]]) > 0)
+
+
+def test_the_added_curvature_is_its_convex_part(params):
+    """`GaussNewtonQp.add_curvature` adds the PSD projection of each block: a PSD block unchanged, an NSD block
+    nothing, and the Hessian stays PSD."""
+    from pulley_verify.ocp.qp import GaussNewtonQp
+
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=4, dt=0.06)
+    ocp = Transcription(params, scenario)
+    full = {name: np.ones_like(pattern) for name, pattern in ocp.row_curvature_patterns().items()}
+    qp = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, soft=ocp.soft_rows, backend="hpipm", curvature_patterns=full)
+    rng = np.random.default_rng(RNG_SEED + 4)
+    nz = S.NX + S.NU
+    x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    xs, us = np.tile(x, (ocp.N + 1, 1)), np.tile(hover_input(params), (ocp.N, 1))
+    ps = ocp.node_parameters(0.0)
+    data = qp.assemble(ocp.linearize(xs, us, ps, ocp.windows(xs, ps)), xs, us)
+    root = rng.standard_normal((ocp.N, nz, nz))
+    psd = root @ root.transpose(0, 2, 1)
+    added = qp.add_curvature(data, psd, np.zeros((S.NX, S.NX)))
+    np.testing.assert_allclose(added.Q[:ocp.N] - data.Q[:ocp.N], psd[:, :S.NX, :S.NX], atol=1e-9)
+    np.testing.assert_allclose(added.R - data.R, psd[:, S.NX:, S.NX:], atol=1e-9)
+    np.testing.assert_allclose(added.S - data.S, psd[:, S.NX:, :S.NX], atol=1e-9)
+    unchanged = qp.add_curvature(data, -psd, -np.eye(S.NX))
+    np.testing.assert_allclose(unchanged.Q, data.Q, atol=1e-9)
+    mixed = qp.add_curvature(data, root + root.transpose(0, 2, 1), np.zeros((S.NX, S.NX)))
+    for k in range(ocp.N):
+        hk = np.block([[mixed.Q[k], mixed.S[k].T], [mixed.S[k], mixed.R[k]]])
+        assert np.linalg.eigvalsh(hk).min() > -1e-9
+
+
 def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
     extent = smallest_vertical_extent(params, base.bounds)

@@ -124,6 +124,25 @@ def test_full_sqp_solution_is_a_fixed_point_of_rti(params, scenario):
     assert np.max(np.abs(again.xs - full.xs)) < 1e-6 and np.max(np.abs(again.us - full.us)) < 1e-6
 
 
+def test_the_converged_start_plan_converges_in_front_of_the_tightest_passable_gap(params):
+    """fig4d (the lowest gap passed) at the default horizon: the active rotor-disc rows made the Gauss-Newton steps
+    alternate between two points (KKT 2.5e-4 after 200 iterations); with the rows' curvature in the converged SQP's
+    Hessian the start plan converges (in 41 iterations), with the rows on and met."""
+    scenario = load_scenario(data_dir("ocp") / "fig4d.toml")
+    solver = RtiSolver(params, scenario)
+    x0 = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
+    stats = solver.start_plan(x0)
+    assert stats.converged and not stats.fault and not stats.line_search_failed, (stats.kkt_residual,
+                                                                                    stats.sqp_iterations)
+    assert stats.kkt_residual < scenario.solver.kkt_tolerance
+    plan = solver.iterate
+    ps = solver.ocp.node_parameters(0.0)
+    ws = solver.ocp.windows(plan.xs, ps)
+    assert ws.max() > 0.99  # the plan reaches into the tunnel's footprint: its rows are on
+    rows = solver.ocp.row_values(plan.xs, plan.us, ps, ws)
+    assert rows.max() < 1e-6  # and met by the plan
+
+
 def test_a_non_finite_measurement_falls_back_on_the_shifted_plan(params, scenario):
     solver = RtiSolver(params, scenario)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)

@@ -38,6 +38,13 @@ def hessian_patterns(jacobian_patterns: dict[str, np.ndarray]) -> dict[str, np.n
             "R": ((ju.T @ ju) > 0) | np.eye(S.NU, dtype=bool), "Q_N": ((jn.T @ jn) > 0) | np.eye(S.NX, dtype=bool)}
 
 
+def _padded(block: np.ndarray, size: int) -> np.ndarray:
+    """``block`` (n, n) in the top-left corner of a (size, size) zero matrix."""
+    out = np.zeros((size, size))
+    out[:block.shape[0], :block.shape[1]] = block
+    return out
+
+
 class GaussNewtonQp:
     """Fixed-structure QP of a horizon of N intervals, assembled from a linearization and solved by a backend.
 
@@ -45,12 +52,14 @@ class GaussNewtonQp:
     "B" (20, 5), "Jx" (nr, 20), "Ju" (nr, 5), "Jx_N" (nr_N, 20) and of the inequality rows "Gx" (ng, 20), "Gu" (ng, 5)
     (`Transcription.patterns`; without "Gx"/"Gu" there are no rows); dense patterns (all True) are always valid, only
     slower. ``soft`` prices the rows' slacks (`SoftRowWeights`, one entry per row). If the backend fails on a QP and
-    ``fallback`` names another backend, that one solves it.
+    ``fallback`` names another backend, that one solves it. ``curvature_patterns`` ("Q", "S", "R") adds structural
+    nonzeros to the Hessian blocks, for a Hessian with more than the Gauss-Newton terms (`add_curvature`).
     """
 
     def __init__(self, N: int, patterns: dict[str, np.ndarray], bounds: BoundsVectors, *,
                  soft: SoftRowWeights | None = None, backend: str = "clarabel", fallback: str = "none",
-                 tolerance: float = 1e-7, max_iter: int = 100, backend_options: dict | None = None) -> None:
+                 tolerance: float = 1e-7, max_iter: int = 100, backend_options: dict | None = None,
+                 curvature_patterns: dict[str, np.ndarray] | None = None) -> None:
         nx, nu = S.NX, S.NU
         patterns = {k: np.asarray(v, dtype=bool) for k, v in patterns.items()}
         patterns.setdefault("Gx", np.zeros((0, nx), dtype=bool))
@@ -63,9 +72,13 @@ class GaussNewtonQp:
         if soft.ng != ng:
             raise ValueError(f"{soft.ng} soft-row prices for {ng} inequality rows")
         self.N, self.ng, self.bounds, self.patterns = N, ng, bounds, patterns
+        hessian = hessian_patterns(patterns)
+        for name, extra in (curvature_patterns or {}).items():
+            for block in ((name, "Q_N") if name == "Q" else (name,)):
+                hessian[block] = hessian[block] | np.asarray(extra, dtype=bool)
         self.structure = QpStructure(
             N=N, nx=nx, nu=nu, x_bounded=np.asarray(bounds.x_index), soft=soft,
-            patterns={**hessian_patterns(patterns), **{name: patterns[name] for name in ("A", "B", "Gx", "Gu")}})
+            patterns={**hessian, **{name: patterns[name] for name in ("A", "B", "Gx", "Gu")}})
         self.tolerance, self.max_iter = tolerance, max_iter
         self.backend_name = backend
         self.backend = make_backend(backend, self.structure, tolerance=tolerance, max_iter=max_iter,
@@ -103,6 +116,18 @@ class GaussNewtonQp:
             x0=np.zeros(S.NX) if x0 is None else np.ascontiguousarray(x0, dtype=float),
             u_low=b.u_low - us, u_high=b.u_high - us, x_low=b.x_low - x_now, x_high=b.x_high - x_now,
             g=np.ascontiguousarray(lin.g), Gx=np.ascontiguousarray(lin.Gx), Gu=np.ascontiguousarray(lin.Gu[:N]))
+
+    def add_curvature(self, data: StageQp, stage: np.ndarray, terminal: np.ndarray) -> StageQp:
+        """``data`` with the convex part of extra Hessian terms added: ``stage`` (N, 25, 25) in (dx_k, du_k) and
+        ``terminal`` (20, 20) in dx_N, each block projected onto the positive semidefinite cone (its negative
+        eigenvalues set to zero), so the QP stays convex. The terms must lie in this QP's ``curvature_patterns``."""
+        nx = S.NX
+        blocks = np.concatenate([stage, _padded(terminal, stage.shape[1])[None]])
+        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
+        values, vectors = np.linalg.eigh(blocks)
+        convex = (vectors * np.maximum(values, 0.0)[:, None, :]) @ vectors.transpose(0, 2, 1)
+        Q, S_, R = data.Q + convex[:, :nx, :nx], data.S + convex[:-1, nx:, :nx], data.R + convex[:-1, nx:, nx:]
+        return dataclasses.replace(data, Q=Q, S=S_, R=R)
 
     @staticmethod
     def with_initial_state(data: StageQp, x0: np.ndarray) -> StageQp:

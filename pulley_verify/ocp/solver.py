@@ -58,13 +58,16 @@ class Iterate:
     xs: np.ndarray  #: (N + 1, 20)
     us: np.ndarray  #: (N, 5)
     y: np.ndarray = field(default_factory=lambda: np.zeros((0, S.NX)))  #: (N, 20) multipliers of the shooting gaps
+    #: (N + 1, ng) multipliers of the soft rows (empty before a QP has been solved)
+    y_rows: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def copy(self) -> Iterate:
-        return Iterate(self.xs.copy(), self.us.copy(), self.y.copy())
+        return Iterate(self.xs.copy(), self.us.copy(), self.y.copy(), self.y_rows.copy())
 
 
 #: SQP iterations allowed for the converged plan the run starts from (`GaussNewtonSqp.start_plan`).
 PREPARE_MAX_ITER = 200
+
 
 #: s: a preparation serves the feedback at a time this close to its own
 PREPARED_TIME_TOLERANCE = 1e-9
@@ -105,6 +108,7 @@ class GaussNewtonSqp:
         self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
         self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
         self.last_qp_data: StageQp | None = None  #: the last QP assembled
+        self._nlp_qp: GaussNewtonQp | None = None  #: the converged SQP's QP (`nlp_qp`), built on first use
         self.recorded: list[RecordedQp] | None = None  #: every QP assembled, once `record_qps` is called
 
     def record_qps(self) -> list[RecordedQp]:
@@ -117,17 +121,51 @@ class GaussNewtonSqp:
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
                        np.zeros((self.N, S.NX)))
 
-    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
-                                                                                     Linearization]:
+    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats,
+                      ws: np.ndarray | None = None) -> tuple[QpResult, np.ndarray, Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
-        data, ws, lin = self.linearize_and_assemble(it, ps, stats)
+        data, ws, lin = self.linearize_and_assemble(it, ps, stats, ws)
         return self.solve_qp(data, stats), ws, lin
 
-    def linearize_and_assemble(self, it: Iterate, ps: np.ndarray,
-                               stats: StepStats) -> tuple[StageQp, np.ndarray, Linearization]:
-        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises NumericalFault if not finite."""
+    @property
+    def nlp_qp(self) -> GaussNewtonQp:
+        """The QP of the converged SQP (`solve_nlp`): the Gauss-Newton Hessian plus the convex part of the rows'
+        curvature, sum y_i d2 g_i with the multipliers of the last QP. Built once, on first use; without rows it is
+        the RTI's QP.
+
+        Gauss-Newton leaves the rows' curvature out. Where a curved row is active (the tilted rotor disc's extent
+        R sqrt(R31^2 + R32^2 + eps^2) against a plate, near level), the steps then alternate between two points:
+        fig4d's converged start plan did, 2.5e-4 KKT after 200 iterations; with the curvature it converges in 41."""
+        if not self.ocp.ng:
+            return self.qp
+        if self._nlp_qp is None:
+            sv = self.scenario.solver
+            self._nlp_qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
+                                         backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
+                                         max_iter=sv.qp_max_iter,
+                                         curvature_patterns=self.ocp.row_curvature_patterns())
+        return self._nlp_qp
+
+    def nlp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats,
+                      ws: np.ndarray) -> tuple[QpResult, Linearization]:
+        """One iteration of the converged SQP at ``it`` (`nlp_qp`), with the rows' curvature at the multipliers
+        ``it.y_rows`` when it has them; the result's row multipliers are those of the next iteration."""
+        data, _, lin = self.linearize_and_assemble(it, ps, stats, ws)
+        if self.ocp.ng and it.y_rows.size:
+            t0 = time.perf_counter()
+            stage, terminal = self.ocp.row_curvature(it.xs, it.us, ps, ws, it.y_rows)
+            data = self.nlp_qp.add_curvature(data, stage, terminal)
+            self.last_qp_data = data
+            stats.assemble += time.perf_counter() - t0
+        return self._counted(lambda: self.nlp_qp.solve(data), stats), lin
+
+    def linearize_and_assemble(self, it: Iterate, ps: np.ndarray, stats: StepStats,
+                               ws: np.ndarray | None = None) -> tuple[StageQp, np.ndarray, Linearization]:
+        """The QP at ``it`` (dx_0 = 0), its windows and linearization; raises NumericalFault if not finite. The
+        footprint weights ``ws`` are those at ``it`` unless given (frozen by the caller)."""
         t0 = time.perf_counter()
-        ws = self.ocp.windows(it.xs, ps)
+        if ws is None:
+            ws = self.ocp.windows(it.xs, ps)
         lin = self.ocp.linearize(it.xs, it.us, ps, ws)
         t1 = time.perf_counter()
         stats.linearize += t1 - t0
@@ -168,14 +206,16 @@ class GaussNewtonSqp:
         return result
 
     def apply(self, it: Iterate, result: QpResult, alpha: float = 1.0) -> Iterate:
-        return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy())
+        return Iterate(it.xs + alpha * result.dxs, it.us + alpha * result.dus, result.solution.dynamics.copy(),
+                       result.solution.rows.copy())
 
     def shift(self, it: Iterate) -> Iterate:
         """Shift the primal and dual iterate by one interval (the last node repeated)."""
         xs = np.vstack([it.xs[1:], it.xs[-1:]])
         us = np.vstack([it.us[1:], it.us[-1:]])
         y = np.vstack([it.y[1:], it.y[-1:]]) if it.y.size else it.y
-        return Iterate(xs, us, y)
+        y_rows = np.vstack([it.y_rows[1:], it.y_rows[-1:]]) if it.y_rows.size else it.y_rows
+        return Iterate(xs, us, y, y_rows)
 
     def embed(self, x_hat: np.ndarray) -> Iterate:
         if self.iterate is None:
@@ -227,15 +267,20 @@ class GaussNewtonSqp:
         return float(max(np.max(np.abs(hx)), np.max(np.abs(hu)), np.max(np.abs(gaps))))
 
     def solve_nlp(self, it: Iterate, t: float, stats: StepStats, *, max_iter: int) -> Iterate:
-        """Gauss-Newton SQP from ``it`` (node 0 the measured state) until the KKT residual is below
-        ``[solver] kkt_tolerance``, with a backtracking line search on the l1 merit; sets ``stats.kkt_residual``,
-        ``converged`` and ``line_search_failed``. Raises `NumericalFault` when a QP fails."""
+        """SQP from ``it`` (node 0 the measured state) until the KKT residual is below ``[solver] kkt_tolerance``,
+        with a backtracking line search on the l1 merit, in at most ``max_iter`` QPs (`nlp_qp`: the Gauss-Newton
+        Hessian plus the rows' curvature); sets ``stats.kkt_residual``, ``converged`` and ``line_search_failed``.
+        Raises `NumericalFault` when a QP fails.
+
+        The footprint weights are evaluated at each iterate, as the RTI's are at its linearization point, so a
+        converged solution is a fixed point of the RTI too."""
         ps = self.ocp.node_parameters(t)
         tol = self.scenario.solver.kkt_tolerance
         mu = 1.0
         stats.converged = False
         for _ in range(max_iter):
-            result, ws, lin = self.sqp_iteration(it, ps, stats)
+            ws = self.ocp.windows(it.xs, ps)
+            result, lin = self.nlp_iteration(it, ps, stats, ws)
             if not result.solved:
                 raise NumericalFault(f"QP {result.status}")
             stats.kkt_residual = self.kkt_residual(lin, it, result)

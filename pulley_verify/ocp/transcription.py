@@ -19,6 +19,7 @@ then the tension rows T_min - T(x_k, u_k) and T_min - T(x_{k+1/2}, u_k) (N). At 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import casadi as ca
@@ -263,6 +264,47 @@ class Transcription:
             names += ["rows", "rows_linearization", "terminal_rows"]
         self._calls = {name: BufferedCall(getattr(self, name)) for name in names}
 
+    # --- the rows' curvature (the converged SQP) -----------------------------------------------------------------
+    def _build_row_curvature(self) -> dict:
+        """Once, on first use: the Hessians of y' g_k in (x_k, u_k) and of y' g_N in x_N, y the rows' multipliers,
+        compiled like the rest; with their structural nonzeros."""
+        nt = max(self.n_tunnels, 1)
+        x, u = ca.SX.sym("x", S.NX), ca.SX.sym("u", S.NU)
+        p, w, w_mid, y = (ca.SX.sym("p", self.n_p), ca.SX.sym("w", nt), ca.SX.sym("w_mid", nt),
+                          ca.SX.sym("y", self.ng))
+        h = ca.hessian(ca.dot(y, self._stage_rows(x, u, p, w, w_mid)), ca.vertcat(x, u))[0]
+        h_n = ca.hessian(ca.dot(y, self._terminal_rows(x, p, w)), x)[0]
+        stage = ca.Function("row_curvature", [x, u, p, w, w_mid, y], [h], ["x", "u", "p", "w", "w_mid", "y"], ["H"])
+        terminal = ca.Function("terminal_row_curvature", [x, p, w, y], [h_n], ["x", "p", "w", "y"], ["H"])
+        group = compile_functions("row_curvature", [stage, terminal], self.scenario.solver.codegen)
+        self.codegen.append(group)
+        # a PSD projection fills in each connected block of the Hessian's graph: the patterns cover those blocks
+        pattern, nx = _connected_blocks(_pattern(h) | _padded_pattern(_pattern(h_n), S.NX + S.NU)), S.NX
+        return {"stage": BufferedCall(group.functions["row_curvature"].map(self.N)),
+                "terminal": BufferedCall(group.functions["terminal_row_curvature"]),
+                "patterns": {"Q": pattern[:nx, :nx], "S": pattern[nx:, :nx], "R": pattern[nx:, nx:]}}
+
+    @functools.cached_property
+    def _row_curvature(self) -> dict:
+        return self._build_row_curvature()
+
+    def row_curvature_patterns(self) -> dict[str, np.ndarray]:
+        """Structural nonzeros "Q" (20, 20), "S" (5, 20), "R" (5, 5) of the rows' curvature (`row_curvature`)."""
+        if not self.ng:
+            return {}
+        return self._row_curvature["patterns"]
+
+    def row_curvature(self, xs: np.ndarray, us: np.ndarray, ps: np.ndarray, ws: np.ndarray,
+                      ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows' part of the Lagrangian's Hessian, sum_i y_i d2 g_i, at (xs, us) with multipliers ``ys``
+        (N + 1, ng) >= 0 (footprint weights ``ws`` frozen): (N, 25, 25) in (x_k, u_k) for k < N, and (20, 20) in
+        x_N. The Gauss-Newton Hessian leaves it out; the converged SQP adds its convex part (`GaussNewtonSqp`)."""
+        N, nz = self.N, S.NX + S.NU
+        call = self._row_curvature
+        h = call["stage"](*self._row_inputs(xs, us, ps, ws), ys[:N].T)[0]
+        h_n = call["terminal"](xs[N], ps[:, N], ws[:, N], ys[N])[0]
+        return h.reshape(nz, N, nz).transpose(1, 0, 2), h_n
+
     def geometry_slack_per_tunnel(self, slacks: np.ndarray) -> np.ndarray:
         """The largest slack (m) of each tunnel's rows (nodes and midpoints) in a QP's slacks (N + 1, ng)."""
         nt = self.n_tunnels
@@ -368,6 +410,30 @@ class Transcription:
         x_low = np.array([length_low, -b.tilt, -b.tilt])
         x_high = np.array([length_high, b.tilt, b.tilt])
         return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)
+
+
+def _padded_pattern(pattern: np.ndarray, size: int) -> np.ndarray:
+    """``pattern`` (n, n) in the top-left corner of a (size, size) False matrix."""
+    out = np.zeros((size, size), dtype=bool)
+    out[:pattern.shape[0], :pattern.shape[1]] = pattern
+    return out
+
+
+def _connected_blocks(pattern: np.ndarray) -> np.ndarray:
+    """The symmetric (n, n) ``pattern`` with every connected component of its graph made dense: the nonzeros a
+    matrix of this pattern can have after an eigendecomposition (a PSD projection)."""
+    graph = pattern | pattern.T
+    out = np.zeros_like(graph)
+    unseen = set(np.nonzero(graph.any(axis=0))[0].tolist())
+    while unseen:
+        component, frontier = set(), {unseen.pop()}
+        while frontier:
+            component |= frontier
+            frontier = set(np.nonzero(graph[sorted(frontier)].any(axis=0))[0].tolist()) - component
+        unseen -= component
+        index = np.array(sorted(component))
+        out[np.ix_(index, index)] = True
+    return out
 
 
 def _pattern(expression: ca.SX) -> np.ndarray:
