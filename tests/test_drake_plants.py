@@ -147,6 +147,32 @@ def test_mpc_as_a_leaf_system_in_one_diagram_flies_the_same_loop(params, short_s
 
 
 @pytest.mark.slow
+def test_the_diagram_flies_the_same_loop_with_a_measurement_delay_and_an_input_latency(params, short_scenario):
+    """A delay of one MPC step and a 20 ms input latency (the input computed at t_k applied from t_k + 20 ms, by
+    the controller's second periodic event): the same inputs and fine states as `run_mpc` on the Drake plant, with
+    the delay compensated (on this plant, the MPC's own model, it undoes both to round-off) and without."""
+    import dataclasses
+
+    from pulley_verify.mpc import run_mpc
+    from pulley_verify.mpc_diagram import fly_diagram
+
+    late = short_scenario.replace(measurement=dataclasses.replace(short_scenario.measurement, delay_steps=1,
+                                                                  input_latency=0.02))
+    uncompensated = late.replace(estimator=dataclasses.replace(late.estimator, compensate_delay=False))
+    undelayed, _ = fly_diagram(params, short_scenario)
+    for scenario in (late, uncompensated):
+        recorded, _ = fly_diagram(params, scenario)
+        interface = run_mpc(params, scenario, plant=DrakePlant(params, DT, STEP))
+        np.testing.assert_allclose(recorded.u, interface.u, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(recorded.x_fine, interface.x_fine, rtol=0, atol=1e-8)
+        change = np.max(np.abs(undelayed.u - recorded.u))
+        if scenario is late:
+            assert change < 1e-6, change  # compensated on the model's own plant
+        else:
+            assert change > 1e-3, change  # the delay and the latency are there
+
+
+@pytest.mark.slow
 def test_the_diagram_keeps_its_log_in_the_context(params, short_scenario):
     """Two contexts of one Diagram (a clone taken before the run) never share the controller's log."""
     from pydrake.systems.analysis import Simulator
