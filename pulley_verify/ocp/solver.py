@@ -101,10 +101,7 @@ class GaussNewtonSqp:
         self.params, self.scenario = params, scenario
         self.ocp = transcription or Transcription(params, scenario)
         self.N = self.ocp.N
-        sv = scenario.solver
-        self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
-                                backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
-                                max_iter=sv.qp_max_iter)
+        self.qp = self._new_qp()
         self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
         self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
         self.last_qp_data: StageQp | None = None  #: the last QP assembled
@@ -139,12 +136,15 @@ class GaussNewtonSqp:
         if not self.ocp.ng:
             return self.qp
         if self._nlp_qp is None:
-            sv = self.scenario.solver
-            self._nlp_qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
-                                         backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
-                                         max_iter=sv.qp_max_iter,
-                                         curvature_patterns=self.ocp.row_curvature_patterns())
+            self._nlp_qp = self._new_qp(self.ocp.row_curvature_patterns())
         return self._nlp_qp
+
+    def _new_qp(self, curvature_patterns: dict[str, np.ndarray] | None = None) -> GaussNewtonQp:
+        """A QP of this transcription's structure with the scenario's backend settings."""
+        sv = self.scenario.solver
+        return GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
+                             backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
+                             max_iter=sv.qp_max_iter, curvature_patterns=curvature_patterns)
 
     def nlp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats,
                       ws: np.ndarray) -> tuple[QpResult, Linearization]:
