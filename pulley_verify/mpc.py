@@ -140,10 +140,11 @@ def block_if_stop_is_clear(mpc, scenario: Scenario, params: PhysicalParams, inde
                            steps: int) -> str:
     """Block tunnel ``index`` during the run (its rows' slacks persisted for ``steps`` steps) only when the stop in
     front of it is itself clear: the plan converged for the stop point (`Transcription.block`, then the solver's
-    ``replan`` from ``x`` at ``t`` s) keeps every body at least the rows' margin from every plate at its nodes
-    (`geometry.clearances`). Otherwise (the system is inside the footprint, or too fast to stop short of it)
-    blocking would drive it into the plates: the block is undone, the previous plan flies on, and the tunnel's rows
-    stay those of a passage. Returns what was done, for the run's messages."""
+    ``replan`` from ``x`` at ``t`` s) keeps every body at least the rows' margin from every plate at its nodes, to
+    within ``stuck_slack``, the tolerance to which the stuck rule calls rows met (`geometry.clearances`). Otherwise
+    (the system is inside the footprint, or too fast to stop short of it) blocking would drive it into the plates:
+    the block is undone, the previous plan flies on, and the tunnel's rows stay those of a passage. Returns what was
+    done, for the run's messages."""
     c, dt = scenario.constraints, scenario.horizon.dt
     why = f"constraints not met (geometry slack above {c.stuck_slack * 100:.1f} cm for {steps} steps)"
     passages, plan = mpc.ocp.passages, None if mpc.iterate is None else mpc.iterate.copy()
@@ -154,7 +155,7 @@ def block_if_stop_is_clear(mpc, scenario: Scenario, params: PhysicalParams, inde
         times = t + dt * np.arange(len(mpc.iterate.xs))
         clear = clearances(mpc.iterate.xs, list(scenario.tunnels), params, times)
         clearance = float(min(np.min(clear[name]) for name in BODIES))
-    if clearance >= c.margin:
+    if clearance >= c.margin - c.stuck_slack:
         return f"blocked: {why}"
     mpc.ocp.set_passages(passages)
     mpc.restore_plan(plan)
