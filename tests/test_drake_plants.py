@@ -156,10 +156,12 @@ def test_the_diagram_flies_the_same_loop_with_a_measurement_delay_and_an_input_l
     from pulley_verify.mpc import run_mpc
     from pulley_verify.mpc_diagram import fly_diagram
 
-    late = short_scenario.replace(measurement=dataclasses.replace(short_scenario.measurement, delay_steps=1,
-                                                                  input_latency=0.02))
+    # 0.72 s: the uncompensated loop's QPs start to fail at 0.78 s (MinStep), after which the two loops part at
+    # round-off amplified by a failing flight, not by any difference of the loops
+    short = short_scenario.replace(duration=0.72)
+    late = short.replace(measurement=dataclasses.replace(short.measurement, delay_steps=1, input_latency=0.02))
     uncompensated = late.replace(estimator=dataclasses.replace(late.estimator, compensate_delay=False))
-    undelayed, _ = fly_diagram(params, short_scenario)
+    undelayed, _ = fly_diagram(params, short)
     for scenario in (late, uncompensated):
         recorded, _ = fly_diagram(params, scenario)
         interface = run_mpc(params, scenario, plant=DrakePlant(params, DT, STEP))
