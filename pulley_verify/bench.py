@@ -66,12 +66,12 @@ def phase_statistics(traj: Trajectory) -> dict:
     }
 
 
-def hpipm_build() -> dict:
-    """Which HPIPM build the hpipm backend loads here (no machine paths), and the notice when it is the generic one."""
-    from pulley_verify.ocp.backends.optimized import library_choice, select_library
+def hpipm_build(kind: str = "generic") -> dict:
+    """Which HPIPM build the hpipm backend loads here for ``[solver] hpipm_build = kind`` (no machine paths), and
+    the notice of what the generic one leaves on the table."""
+    from pulley_verify.ocp.backends.optimized import build_notice, select_library
 
-    folder, reason = library_choice()
-    return {**select_library().summary(), "notice": "" if folder is not None else reason}
+    return {**select_library(kind).summary(), "notice": build_notice(kind)}
 
 
 def peak_memory_mb() -> float:
@@ -134,7 +134,8 @@ def bench(params: PhysicalParams, scenario: Scenario, *, backends: tuple[str, ..
         "scenario": scenario.name, "N": scenario.horizon.N, "dt": scenario.horizon.dt,
         "duration_s": scenario.duration, "default_qp_backend": default_backend,
         "rti": rti, "rti_by_backend": runs,
-        "paper_table_3": PAPER_TABLE_3, "machine": machine(), "versions": versions(), "hpipm_build": hpipm_build(),
+        "paper_table_3": PAPER_TABLE_3, "machine": machine(), "versions": versions(),
+        "hpipm_build": hpipm_build(scenario.solver.hpipm_build),
     }
     if full_sqp:
         sqp = timed_run(params, scenario, "full_sqp", progress=progress)

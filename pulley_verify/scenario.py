@@ -12,7 +12,7 @@ import numpy as np
 from pulley_verify.codegen import CODEGEN_MODES
 from pulley_verify.config import Table, read_toml
 from pulley_verify.errors import ConfigError
-from pulley_verify.names import QP_BACKENDS
+from pulley_verify.names import HPIPM_BUILDS, QP_BACKENDS
 from pulley_verify.resources import data_dir
 
 DEFAULTS_FILE = "defaults.toml"
@@ -194,6 +194,7 @@ class SolverSettings:
     qp_fallback: str  #: backend tried when the first fails on a QP: "clarabel" (default), "hpipm" or "none"
     codegen: str  #: "auto", "never" or "always": CasADi functions compiled to C
     kkt_tolerance: float = 1e-6  #: full SQP: a step is converged when its KKT residual is below this
+    hpipm_build: str = "generic"  #: HPIPM library: "generic" (CasADi's), "optimized" (AVX2, opt-in) or "auto"
 
 
 @dataclass(frozen=True, eq=False)
@@ -468,7 +469,8 @@ def _read_solver(solver: Table) -> SolverSettings:
                             qp_backend=solver.string("qp_backend", choices=QP_BACKENDS),
                             qp_fallback=solver.string("qp_fallback", choices=(*QP_BACKENDS, "none")),
                             codegen=solver.string("codegen", choices=CODEGEN_MODES),
-                            kkt_tolerance=solver.number("kkt_tolerance", positive=True))
+                            kkt_tolerance=solver.number("kkt_tolerance", positive=True),
+                            hpipm_build=solver.string("hpipm_build", choices=HPIPM_BUILDS))
     solver.finish()
     return values
 

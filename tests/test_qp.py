@@ -172,6 +172,59 @@ def test_without_the_optimized_build_the_generic_one_is_chosen_and_the_reason_sa
         select_library("optimized")
 
 
+def test_the_optimized_build_is_opt_in(params, scenario):
+    """Installed or not, the hpipm backend loads CasADi's generic build unless ``[solver] hpipm_build`` asks for the
+    optimized one (whose older HPIPM is unreliable on soft-row QPs: the xfail above)."""
+    assert select_library().kind == "generic"
+    assert RtiSolver(params, scenario).qp.backend.lib.kind == "generic"
+    if "optimized" in library_builds():
+        chosen = scenario.replace(solver=dataclasses.replace(scenario.solver, hpipm_build="optimized"))
+        assert RtiSolver(params, chosen).qp.backend.lib.kind == "optimized"
+        assert select_library("auto").kind == "optimized"
+
+
+def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded):
+    """HPIPM's row screening (rows that cannot become active masked out, checked after the solve, re-solved with
+    the violated ones) returns the solution of the QP with every row imposed (whose HPIPM solution the test above
+    compares with the cvxpy reference): primal step, slacks and multipliers, on a sequence where the steps grow
+    (residuals, shooting gaps and dx_0 about three times larger each QP), so masked rows are found violated and the
+    re-solve path runs."""
+    solver, records = recorded
+    ocp = solver.ocp
+    rng = np.random.default_rng(5)
+    ng = 4
+    pattern_x = rng.random((ng, S.NX)) < 0.3
+    pattern_u = rng.random((ng, S.NU)) < 0.5
+    patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
+    soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0, 5.0]), l2=np.array([100.0, 20.0, 1.0, 10.0]))
+    options = {"tolerance": QP_TOLERANCE["hpipm"], "soft": soft}
+    screened = _qp(ocp, "hpipm-generic", patterns, **options)
+    full = _qp(ocp, "hpipm-generic", patterns, backend_options={"screen_rows": False}, **options)
+    assert screened.backend.screen_rows and not full.backend.screen_rows
+    lin, xs, us = records[len(records) // 2]
+    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
+    masked = 0
+    for scale in (0.01, 0.03, 0.1, 0.3, 1.0):
+        x0 = 1e-3 * scale * rng.standard_normal(S.NX)
+        scaled = dataclasses.replace(lin, r=scale * lin.r, r_N=scale * lin.r_N,
+                                     x_next=xs[1:] + scale * (lin.x_next - xs[1:]))
+        step = plain.solve(plain.assemble(scaled, xs, us, x0))
+        # rows met at the linearization point, half of them cut by this QP's step without rows
+        gx = rng.standard_normal((ocp.N + 1, ng, S.NX)) * pattern_x
+        gu = rng.standard_normal((ocp.N + 1, ng, S.NU)) * pattern_u
+        gu[ocp.N] = 0.0
+        value = np.einsum("kij,kj->ki", gx, step.dxs)
+        value[:-1] += np.einsum("kij,kj->ki", gu[:-1], step.dus)
+        rows = dataclasses.replace(scaled, g=-0.5 * np.abs(value) - 0.05 * np.abs(value).max(), Gx=gx, Gu=gu)
+        data = screened.assemble(rows, xs, us, x0)
+        ours, theirs = screened.solve(data), full.solve(data)
+        assert ours.solved and theirs.solved, (ours.status, theirs.status)
+        _compare(ours.solution, theirs.solution, f"screened rows, steps scaled by {scale:g}")
+        masked += screened.backend.masked_rows
+    assert masked > 0, "no row was screened out: the comparison did not cover the masks"
+    assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
+
+
 def test_casadis_own_hpipm_plugin_still_works_after_every_build_is_loaded():
     """The optimized build lives in its own link namespace: CasADi's HPIPM plugin (which links libhpipm.so by
     soname) keeps finding CasADi's own library."""

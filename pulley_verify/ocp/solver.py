@@ -101,7 +101,8 @@ class GaussNewtonSqp:
         sv = scenario.solver
         self.qp = GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
                                 backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
-                                max_iter=sv.qp_max_iter)
+                                max_iter=sv.qp_max_iter,
+                                backend_options={"build": sv.hpipm_build} if sv.qp_backend == "hpipm" else None)
         self.iterate: Iterate | None = None  #: the shifted plan the next step starts from
         self.solution: Iterate | None = None  #: the horizon of the last step that solved (None before one has)
         self.last_qp_data: StageQp | None = None  #: the last QP assembled

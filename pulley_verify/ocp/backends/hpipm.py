@@ -9,6 +9,15 @@ artificial boxes:
 - the soft rows as general constraints (C = Gx, D = Gu) with HPIPM's native slacks: every row is softened
   (idxs), only its upper side is a constraint (the lower side is masked out, ``lg_mask = 0``), and the slack is priced
   Zu = l2, zu = l1 (the lower side's slack gets the same prices, so it stays at zero).
+Row screening (``screen_rows``, on by default): a soft row that cannot become active in this QP is masked out of the
+interior point (HPIPM's per-constraint masks on the row's upper side and its slack's bound, with the slack's linear
+price zeroed, so the slack is exactly 0): nothing structural changes, only 0/1 masks and numbers. A row is kept when
+g + SCREEN_REACH_FACTOR |G| |dz_prev| >= 0, |dz_prev| the largest step per component of the previous QP (all rows are
+kept at the first solve). After the solve every masked row is checked at the step, g + G dz <= 0; the rows found
+violated are unmasked and the QP solved again (then all rows if that happens `SCREEN_ROUNDS` times). The answer is
+the full QP's: a step that meets every masked row strictly is, with their multipliers and slacks zero, a KKT point
+of the full QP. The lower sides of the soft rows are not constraints (``lg_mask = 0``); their slacks are unpriced and
+unbounded (``lls_mask = 0``, zl = 0), so they are exactly 0 and add no inequality to the interior point.
 Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
 solution expanded back; multipliers included.
 
@@ -43,6 +52,11 @@ from pulley_verify.ocp.backends.optimized import select_library
 #: 1e-5 (relative) even at tight tolerances; partial condensing and warm start were slower with CasADi's BLASFEO.
 DEFAULT_MODE = "speed"
 DEFAULT_BLOCKS = 0
+#: A row is screened out when it stays met after this many times the previous step's reach (see the module
+#: docstring); only speed depends on it, the solution is the full QP's either way.
+SCREEN_REACH_FACTOR = 3.0
+#: Re-solves with the violated masked rows unmasked before every row is imposed.
+SCREEN_ROUNDS = 2
 
 
 def _int_array(values) -> np.ndarray:
@@ -70,19 +84,24 @@ class _PointerTable:
 
 class HpipmBackend:
     """HPIPM on the stage-wise QP of a `QpStructure`; ``mode`` one of `HPIPM_MODES`, ``n_blocks`` the stages after
-    partial condensing (0: none), ``warm_start`` reuses the previous solution as the starting point."""
+    partial condensing (0: none), ``warm_start`` reuses the previous solution as the starting point, ``screen_rows``
+    masks the soft rows that cannot become active (module docstring), ``mu0`` HPIPM's initial barrier parameter
+    (None: the mode's), ``build`` the library (`optimized.select_library`) unless ``library`` is given."""
 
     name = "hpipm"
 
     def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
                  mode: str = DEFAULT_MODE, n_blocks: int = DEFAULT_BLOCKS, warm_start: bool = False,
+                 screen_rows: bool = True, mu0: float | None = None, build: str = "generic",
                  library: HpipmLibrary | None = None) -> None:
         if mode not in HPIPM_MODES:
             raise ValueError(f"unknown HPIPM mode {mode!r}; choose one of {', '.join(HPIPM_MODES)}")
         if not 0 <= n_blocks <= structure.N:
             raise ValueError(f"partial condensing to {n_blocks} blocks needs 0 <= blocks <= N = {structure.N}")
         self.structure, self.mode, self.n_blocks, self.warm_start = structure, mode, n_blocks, warm_start
-        self.lib = lib = library or select_library()
+        self.screen_rows = screen_rows and structure.ng > 0
+        self.mu0 = mu0
+        self.lib = lib = library or select_library(build)
         self._memory = HpipmMemory()
         st = structure
         N, nx, nu, ng, nxb = st.N, st.nx, st.nu, st.ng, st.nxb
@@ -142,6 +161,8 @@ class HpipmBackend:
                        lib.d_ocp_qp_ipm_arg_set_tol_ineq, lib.d_ocp_qp_ipm_arg_set_tol_comp):
             setter(ctypes.byref(ctypes.c_double(tolerance)), struct)
         lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(1 if self.warm_start else 0)), struct)
+        if self.mu0 is not None:
+            lib.d_ocp_qp_ipm_arg_set_mu0(ctypes.byref(ctypes.c_double(self.mu0)), struct)
         # the multipliers of the shooting gaps (speed_abs skips them otherwise)
         lib.d_ocp_qp_ipm_arg_set_comp_dual_sol_eq(ctypes.byref(ctypes.c_int(1)), struct)
         return struct
@@ -187,7 +208,13 @@ class HpipmBackend:
         t["idxbx"].values[:] = [array.ctypes.data for array in self._idxbx]
         t["idxbu"].fill(self._idxbu.ctypes.data, slice(0, N))
         t["idxs"].point(self._idxs)
-        for name, array in (("Zl", self._l2), ("Zu", self._l2), ("zl", self._l1), ("zu", self._l1),
+        self._zu = self._l1.copy()  # the upper slacks' linear price, zeroed on masked rows
+        self._imposed = np.ones((N + 1, ng))  # 1: the row's upper side is a constraint of the interior point
+        self._mask_set = np.ones((N + 1, ng))  # the masks HPIPM holds now
+        self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
+        self._loaded_data: StageQp | None = None
+        self.screened_resolves = 0  #: solves repeated because a masked row was violated (see the module docstring)
+        for name, array in (("Zl", self._l2), ("Zu", self._l2), ("zl", self._zeros), ("zu", self._zu),
                             ("ls", self._zeros), ("us", self._zeros), ("lg", self._minus_g), ("ug", self._minus_g)):
             t[name].point(array)
         idxs_rev = [None] if self.lib.api == "ns" else []  # absent from the older API
@@ -227,14 +254,56 @@ class HpipmBackend:
         t["C"].point(data.Gx)
         t["D"].point(data.Gu, slice(0, N))
         np.negative(data.g, out=self._minus_g)
+        if self.screen_rows:
+            self._screen(data)
         self.lib.d_ocp_qp_set_all_rowmaj(*self._arguments, self.qp)
         if not self._data_set:  # masks and equality indices survive set_all: set once
             lib = self.lib
             for k in range(N + 1):
                 if self.structure.ng:
                     lib.d_ocp_qp_set_lg_mask(k, self._masks.ctypes.data, self.qp)
+                    lib.d_ocp_qp_set_lls_mask(k, self._masks.ctypes.data, self.qp)
             lib.d_ocp_qp_set_idxbxe(0, self._idxbx[0].ctypes.data, self.qp)
             self._data_set = True
+        if self.screen_rows:
+            self._apply_masks(set_prices=False)
+
+    # --- row screening (module docstring) ----------------------------------------------------------------------
+    @property
+    def masked_rows(self) -> int:
+        """Soft rows masked out of the last solve (0 without screening)."""
+        return int(np.sum(self._imposed == 0.0)) if self.screen_rows else 0
+
+    def _screen(self, data: StageQp) -> None:
+        """Choose the imposed rows of ``data`` from the previous step's reach; price the masked rows' slacks at 0."""
+        self._loaded_data = data
+        if self._step_reach is None:
+            self._imposed[:] = 1.0
+        else:
+            reach_x, reach_u = self._step_reach
+            reach = np.abs(data.Gx) @ reach_x
+            reach[:-1] += np.abs(data.Gu) @ reach_u
+            np.greater_equal(data.g + SCREEN_REACH_FACTOR * reach, 0.0, out=self._imposed, casting="unsafe")
+        np.multiply(self._l1, self._imposed, out=self._zu)
+
+    def _apply_masks(self, *, set_prices: bool) -> None:
+        """Hand HPIPM the masks of the stages whose imposed rows changed (and their slack prices if ``set_prices``:
+        after a load, `_screen` already priced them)."""
+        lib = self.lib
+        for k in np.flatnonzero(np.any(self._imposed != self._mask_set, axis=1)):
+            row = self._imposed[k]
+            lib.d_ocp_qp_set_ug_mask(int(k), row.ctypes.data, self.qp)
+            lib.d_ocp_qp_set_lus_mask(int(k), row.ctypes.data, self.qp)
+            if set_prices:
+                lib.d_ocp_qp_set_zu(int(k), self._zu[k].ctypes.data, self.qp)
+            self._mask_set[k] = row
+
+    def _violated_masked_rows(self, data: StageQp) -> np.ndarray:
+        """Boolean (N + 1, ng): masked rows that the current solution violates, g + Gx dx + Gu du > 0."""
+        out = self._out
+        value = data.g + np.einsum("kij,kj->ki", data.Gx, out["x"])
+        value[:-1] += np.einsum("kij,kj->ki", data.Gu, out["u"][:-1])
+        return (self._imposed == 0.0) & (value > 0.0)
 
     def solve(self, data: StageQp) -> QpResult:
         start = time.perf_counter()
@@ -257,6 +326,33 @@ class HpipmBackend:
         return self._solve(start)
 
     def _solve(self, start: float) -> QpResult:
+        code, iterations = self._interior_point()
+        if self.screen_rows and code == 0:
+            data = self._loaded_data
+            for round_ in range(SCREEN_ROUNDS + 1):
+                violated = self._violated_masked_rows(data)
+                if not violated.any():
+                    break
+                self._imposed[violated if round_ < SCREEN_ROUNDS else slice(None)] = 1.0
+                np.multiply(self._l1, self._imposed, out=self._zu)
+                self._apply_masks(set_prices=True)
+                self.screened_resolves += 1
+                code, more = self._interior_point()
+                iterations += more
+                if code != 0:
+                    break
+        elapsed = time.perf_counter() - start
+        solution = self._solution()
+        if self.screen_rows and code == 0:
+            self._step_reach = (np.abs(solution.dxs).max(axis=0), np.abs(solution.dus).max(axis=0))
+        solved = code == 0 and bool(np.all(np.isfinite(solution.dxs)) and np.all(np.isfinite(solution.dus)))
+        if code != 0 and not np.all(np.isfinite(solution.dxs)):
+            solution = failed_solution(self.structure)
+        return QpResult(solution=solution, status=HPIPM_STATUS.get(code, f"Unknown({code})"), solved=solved,
+                        iterations=iterations, solve_time=elapsed)
+
+    def _interior_point(self) -> tuple[int, int]:
+        """One HPIPM solve of the QP as loaded and masked, its solution read into the buffers: (status, iterations)."""
         lib = self.lib
         if self.n_blocks:
             lib.d_part_cond_qp_cond(self.qp, self.qp2, self.cond_arg, self.cond_ws)
@@ -267,14 +363,7 @@ class HpipmBackend:
         lib.d_ocp_qp_ipm_get_status(self.ws, ctypes.byref(self._status))
         lib.d_ocp_qp_ipm_get_iter(self.ws, ctypes.byref(self._iterations))
         lib.d_ocp_qp_sol_get_all_rowmaj(self.sol, *self._out_arguments)
-        elapsed = time.perf_counter() - start
-        code = self._status.value
-        solution = self._solution()
-        solved = code == 0 and bool(np.all(np.isfinite(solution.dxs)) and np.all(np.isfinite(solution.dus)))
-        if code != 0 and not np.all(np.isfinite(solution.dxs)):
-            solution = failed_solution(self.structure)
-        return QpResult(solution=solution, status=HPIPM_STATUS.get(code, f"Unknown({code})"), solved=solved,
-                        iterations=self._iterations.value, solve_time=elapsed)
+        return self._status.value, self._iterations.value
 
     def _solution(self) -> StagewiseSolution:
         st, out = self.structure, self._out

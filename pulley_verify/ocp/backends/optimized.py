@@ -8,8 +8,11 @@ never on ``sys.path``; only its two shared libraries are used, loaded into their
 
     python -m pulley_verify.ocp.backends.optimized          # install (about 40 MB), then say what will be loaded
 
-`select_library` loads, at run time, the optimized build when the CPU has AVX2 and FMA and the folder exists, else
-CasADi's generic one; `library_choice` says which and why, in one line.
+The optimized build is opt-in (``[solver] hpipm_build = "optimized"``): its HPIPM is older than CasADi's and stops at
+MinStep or MaxIterations, or away from the reference, on some QPs with soft rows (tests/test_qp.py), which the
+extended mode always has. `select_library` loads CasADi's generic build unless asked for "optimized" (an error when
+it is unavailable) or "auto" (optimized when the CPU has AVX2 and FMA and the folder exists); `library_choice` says
+which the "auto" choice would be and why, in one line.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import sys
 from pathlib import Path
 
 from pulley_verify.codegen import cache_dir
+from pulley_verify.names import HPIPM_BUILDS
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibrary, HpipmLibraryError, load_library
 
 #: The wheel that carries the optimized libraries, at a version measured here (the newest for Python 3.11).
@@ -68,11 +72,11 @@ def library_choice() -> tuple[Path | None, str]:
     return folder, f"optimized HPIPM from {folder}"
 
 
-def select_library(kind: str = "auto") -> HpipmLibrary:
-    """The HPIPM library to use: ``kind`` "auto" (optimized when available, else generic), "generic" or
-    "optimized" (an error when unavailable)."""
-    if kind not in ("auto", "generic", "optimized"):
-        raise ValueError(f"unknown HPIPM library {kind!r}; choose auto, generic or optimized")
+def select_library(kind: str = "generic") -> HpipmLibrary:
+    """The HPIPM library to use: ``kind`` "generic" (CasADi's, the default), "optimized" (an error when unavailable)
+    or "auto" (optimized when available, else generic)."""
+    if kind not in HPIPM_BUILDS:
+        raise ValueError(f"unknown HPIPM build {kind!r}; choose one of {', '.join(HPIPM_BUILDS)}")
     if kind == "generic":
         return load_library()
     folder, reason = library_choice()
@@ -103,11 +107,22 @@ def install(*, quiet: bool = False) -> Path:
     return folder
 
 
+def build_notice(kind: str) -> str:
+    """One line on what the HPIPM build ``kind`` leaves on the table (empty for the optimized build)."""
+    if kind == "optimized" or (kind == "auto" and library_choice()[0] is not None):
+        return ""
+    folder, reason = library_choice()
+    if folder is None:
+        return reason
+    return ("generic HPIPM: the optimized (AVX2/FMA) build is installed but opt-in ([solver] hpipm_build = "
+            "\"optimized\"; its older HPIPM is unreliable on soft-row QPs, docs/qp-backends.md)")
+
+
 def main() -> int:
     folder = install()
     library = load_library(folder, isolated=True, kind="optimized")
     print(f"installed: {library.description}")
-    print(library_choice()[1])
+    print('used only with [solver] hpipm_build = "optimized" (or "auto"): docs/qp-backends.md')
     return 0
 
 
