@@ -187,9 +187,20 @@ def _plain(value):
     return value
 
 
+def without_disturbance(function: ca.Function) -> ca.Function:
+    """``function(x, u, d)`` as ``function(x, u)`` with the disturbance d = 0 (the peers have no disturbance input;
+    `benchmarks/peers.py` flies with the estimator off); a two-input function is returned as it is."""
+    if function.n_in() == 2:
+        return function
+    x, u = ca.SX.sym("x", function.nnz_in(0)), ca.SX.sym("u", function.nnz_in(1))
+    zero = ca.DM.zeros(function.nnz_in(2))
+    return ca.Function(function.name(), [x, u], [function(x, u, zero)], ["x", "u"], [function.name_out(0)])
+
+
 def symbolic_functions(transcription) -> dict[str, ca.Function]:
-    """Every SX function of ``transcription`` (built with code generation off, so none is compiled C)."""
-    found = {"f": transcription.f, "F": transcription.F}
+    """Every SX function of ``transcription`` (built with code generation off, so none is compiled C); the dynamics
+    ``f`` and the RK4 step ``F`` with d = 0 (`without_disturbance`)."""
+    found = {"f": without_disturbance(transcription.f), "F": without_disturbance(transcription.F)}
     for group in transcription.codegen:
         for name, function in group.functions.items():
             found[name] = function
@@ -244,7 +255,8 @@ def export_ocp(transcription, reference=None, seed: int = 0) -> dict:
     is checked against what actually runs. Defaults to ``transcription`` itself.
     """
     functions = symbolic_functions(transcription)
-    reference_functions = {"f": (reference or transcription).f, "F": (reference or transcription).F}
+    reference_functions = {"f": without_disturbance((reference or transcription).f),
+                           "F": without_disturbance((reference or transcription).F)}
     for group in (reference or transcription).codegen:
         reference_functions.update(group.functions)
     points = check_points(functions, transcription, seed)

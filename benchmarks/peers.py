@@ -263,7 +263,8 @@ class IpoptMpc:
         x_low[b.x_index, 1:], x_high[b.x_index, 1:] = b.x_low[:, None], b.x_high[:, None]
         lower += [x_low.ravel(order="F"), np.tile(b.u_low, N)]
         upper += [x_high.ravel(order="F"), np.tile(b.u_high, N)]
-        constraints = [X[:, 0] - x_hat, ca.vec(tr.F.map(N)(X[:, :N], U) - X[:, 1:])]
+        step = fns.F.map(N)  # F(x, u) with d = 0 (`ocp_export.symbolic_functions`)
+        constraints = [X[:, 0] - x_hat, ca.vec(step(X[:, :N], U) - X[:, 1:])]
         g_low, g_high = [np.zeros(nx * (N + 1))], [np.zeros(nx * (N + 1))]
         for k in range(N):
             cost += 0.5 * ca.sumsqr(call_by_name(fns.stage, fns.symbols(X[:, k], U[:, k], P[:, k])))
@@ -469,7 +470,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{time.perf_counter() - started:6.1f} s] {message}", flush=True)
 
     params = load_params()
-    scenario = load_scenario(args.scenario)
+    # the estimator off in every configuration: the peers' dynamics are f(x, u) with the disturbance d = 0
+    # (`ocp_export.symbolic_functions`), so the project's MPC must not feed an estimate of d into its own
+    scenario = load_scenario(args.scenario).with_mpc(estimator=False)
     if args.duration is not None:
         scenario = scenario.replace(duration=args.duration)
     default_backend = scenario.solver.qp_backend

@@ -26,6 +26,7 @@ from benchmarks.ocp_export import (
     graph_to_function,
     load_export,
     window_values,
+    without_disturbance,
     write_export,
 )
 from pulley_verify import state as S
@@ -52,7 +53,8 @@ def exported(request, params, tmp_path_factory):
 
 
 def project_functions(transcription):
-    functions = {"f": transcription.f, "F": transcription.F}
+    """The compiled functions the project flies; f and F at d = 0, as the peers take them."""
+    functions = {"f": without_disturbance(transcription.f), "F": without_disturbance(transcription.F)}
     for group in transcription.codegen:
         functions.update(group.functions)
     return functions
