@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt_module
 import hashlib
-import inspect
 import json
 import os
 import subprocess
@@ -148,11 +147,6 @@ class AcadosWorker:
         self.process.stdin.flush()
 
 
-def is_state(value) -> bool:
-    """True for a state vector (20,), False for a time (s)."""
-    return np.ndim(value) == 1 and np.size(value) == S.NX
-
-
 class FlightBudgetError(RuntimeError):
     """A peer configuration took longer than its flight budget (``--budget``); its flight stops there."""
 
@@ -169,21 +163,30 @@ class AcadosMpc:
     def __init__(self, worker: AcadosWorker, config: str, transcription: Transcription, start_plan=None) -> None:
         self.name, self.worker, self.transcription = config, worker, transcription
         self.ocp = transcription  # what run_mpc may read about the problem (e.g. blocked passages)
-        self.start_plan = start_plan
+        self.shared_plan = start_plan
         self.worker.request(cmd="reset", config=config)
         self.records: list[dict] = []
         self.solution = None
         self._last_ps = None
 
-    def prepare(self, x_hat_or_t, t: float = 0.0) -> StepStats:
-        """Called by `run_mpc` where its loop has such a call. With a state: before the clock, start from the
-        project's own converged start plan, so that both loops fly from the same iterate. With a time (the
-        project's two-phase loop preparing its next step): nothing, the peer prepares inside its own step."""
-        if is_state(x_hat_or_t):
-            plan = self.start_plan(np.asarray(x_hat_or_t), t) if self.start_plan is not None else None
-            if plan is not None:
-                self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
+    def start_plan(self, x0: np.ndarray) -> StepStats | None:
+        """Before the clock (`run_mpc`): start from the project's own converged start plan, so that both loops fly
+        from the same iterate (None when the project has none: its strict mode starts from hover)."""
+        plan = self.shared_plan(np.asarray(x0)) if self.shared_plan is not None else None
+        if plan is None:
+            return None
+        self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
         return StepStats()
+
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        """A tunnel blocked during the run (`run_mpc`): the project's converged plan for the new goal."""
+        plan = self.shared_plan(np.asarray(x), t, fresh=True)
+        if plan is not None:
+            self.worker.request(cmd="start", xs=plan[0].tolist(), us=plan[1].tolist())
+        return StepStats()
+
+    def prepare(self, t: float) -> None:
+        """The project's two-phase loop preparing its next step: nothing, the peer prepares inside its own step."""
 
     def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         """The whole step (the project's two-phase loop calls this; the peer's phases are inside its step)."""
@@ -217,24 +220,22 @@ class _Horizon:
 
 
 class StartPlan:
-    """The project's converged start plan (its RTI solver's ``prepare``, where its closed loop has one), computed
-    once per start state and handed to the peers so that every loop starts from the same iterate."""
+    """The project's converged start plan (its RTI solver's ``start_plan``), computed once per start state and
+    handed to the peers so that every loop starts from the same iterate; ``fresh`` (a replan after a tunnel was
+    blocked during the run) solves it again for the transcription's current goal."""
 
     def __init__(self, params, scenario, transcription: Transcription) -> None:
         self.params, self.scenario, self.transcription = params, scenario, transcription
         self._plans: dict[bytes, tuple[np.ndarray, np.ndarray] | None] = {}
 
-    def __call__(self, x_hat: np.ndarray, t: float = 0.0):
+    def __call__(self, x_hat: np.ndarray, t: float = 0.0, *, fresh: bool = False):
         key = np.asarray(x_hat, dtype=float).tobytes() + np.float64(t).tobytes()
-        if key not in self._plans:
+        if fresh or key not in self._plans:
             solver = RtiSolver(self.params, self.scenario, transcription=self.transcription)
+            stats = solver.replan(np.asarray(x_hat), t) if fresh else solver.start_plan(np.asarray(x_hat))
             plan = None
-            # a loop that starts from a converged plan has prepare(x_hat, t) (a two-phase loop's prepare(t) is
-            # the preparation phase of a step instead, and there is no start plan to share)
-            if "x_hat" in inspect.signature(solver.prepare).parameters if hasattr(solver, "prepare") else False:
-                solver.prepare(x_hat, t)
-                if solver.iterate is not None:
-                    plan = (solver.iterate.xs.copy(), solver.iterate.us.copy())
+            if stats is not None and solver.iterate is not None:
+                plan = (solver.iterate.xs.copy(), solver.iterate.us.copy())
             self._plans[key] = plan
         return self._plans[key]
 
@@ -325,18 +326,22 @@ class IpoptMpc:
         g[nx:nx * (N + 1)] = shift_blocks(lam_g[nx:nx * (N + 1)], nx, N)
         return np.concatenate(parts), g
 
-    def prepare(self, x_hat_or_t, t: float = 0.0) -> StepStats:
-        """With a state (before the clock): the NLP solved there; its solution (not shifted) is the first guess.
-        With a time (the project's two-phase loop preparing its next step): nothing to prepare."""
-        if not is_state(x_hat_or_t):
-            return StepStats()
+    def start_plan(self, x0: np.ndarray, t: float = 0.0) -> StepStats:
+        """Before the clock (`run_mpc`): the NLP solved at ``x0``; its solution (not shifted) is the first guess."""
         self.z = None
-        z, lam_g, lam_x, info = self._solve(np.asarray(x_hat_or_t), t)
+        z, lam_g, lam_x, info = self._solve(np.asarray(x0), t)
         self.z, self.lam_g, self.lam_x = z, lam_g, lam_x
         stats = StepStats(sqp_iterations=int(info.get("iter_count", 0)))
         if not info.get("success", False):
             stats.fault = f"IPOPT {info.get('return_status', '')}"
         return stats
+
+    def replan(self, x: np.ndarray, t: float) -> StepStats:
+        """A tunnel blocked during the run: the NLP solved again at ``x`` for the new goal."""
+        return self.start_plan(x, t)
+
+    def prepare(self, t: float) -> None:
+        """The project's two-phase loop preparing its next step: nothing to prepare."""
 
     def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         """The whole step (the project's two-phase loop calls this)."""

@@ -18,6 +18,11 @@ violated are unmasked and the QP solved again (then all rows if that happens `SC
 the full QP's: a step that meets every masked row strictly is, with their multipliers and slacks zero, a KKT point
 of the full QP. The lower sides of the soft rows are not constraints (``lg_mask = 0``); their slacks are unpriced and
 unbounded (``lls_mask = 0``, zl = 0), so they are exactly 0 and add no inequality to the interior point.
+
+Row scaling: HPIPM sees each soft row multiplied by s = max(l1 / `ROW_PRICE`, 1) (C, D and the bound; the slack's prices
+l1 / s and l2 / s^2), the same QP in other units; slacks are divided and multipliers multiplied by s on the way back.
+Its cold start and step lengths depend on the units: with the prices as they are (up to 1000 per m), the first
+iterations take short steps while the slacks' stationarity residual (of the order of l1) comes down.
 Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
 solution expanded back; multipliers included.
 
@@ -57,6 +62,11 @@ DEFAULT_BLOCKS = 0
 SCREEN_REACH_FACTOR = 3.0
 #: Re-solves with the violated masked rows unmasked before every row is imposed.
 SCREEN_ROUNDS = 2
+#: A soft row whose slack's linear price is above this is scaled so that its price is this (module docstring).
+#: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): prices 10 to 100 cut the interior
+#: point's iterations in front of the tunnels by a quarter to a third and solve every QP; 300 and above (the
+#: extended mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations.
+ROW_PRICE = 30.0
 
 
 def _int_array(values) -> np.ndarray:
@@ -194,8 +204,12 @@ class HpipmBackend:
         self._idxbu = _int_array(np.arange(nu))
         nb = self._dims["nbx"] + self._dims["nbu"]
         self._idxs = _int_array(nb[:, None] + np.arange(ng)[None, :])  # (N + 1, ng): the rows, after the boxes
-        self._l1 = np.ascontiguousarray(np.tile(st.soft.l1, (N + 1, 1)))
-        self._l2 = np.ascontiguousarray(np.tile(st.soft.l2, (N + 1, 1)))
+        # each row scaled so that its slack's linear price is ROW_PRICE (rows with l1 = 0 are not scaled)
+        self.row_scale = np.maximum(st.soft.l1 / ROW_PRICE, 1.0)
+        self._l1 = np.ascontiguousarray(np.tile(st.soft.l1 / self.row_scale, (N + 1, 1)))
+        self._l2 = np.ascontiguousarray(np.tile(st.soft.l2 / self.row_scale ** 2, (N + 1, 1)))
+        self._scaled_gx = np.zeros((N + 1, ng, nx))
+        self._scaled_gu = np.zeros((N, ng, nu))
         self._zeros = np.zeros((N + 1, max(ng, 1)))
         self._minus_g = np.zeros((N + 1, ng))
         self._empty = np.zeros(1)
@@ -251,9 +265,12 @@ class HpipmBackend:
         t["ubx"].point(data.x_high, slice(1, N + 1), first=1)
         t["lbx"].fill(data.x0.ctypes.data, slice(0, 1))
         t["ubx"].fill(data.x0.ctypes.data, slice(0, 1))
-        t["C"].point(data.Gx)
-        t["D"].point(data.Gu, slice(0, N))
-        np.negative(data.g, out=self._minus_g)
+        scale = self.row_scale
+        np.multiply(data.Gx, scale[None, :, None], out=self._scaled_gx)
+        np.multiply(data.Gu, scale[None, :, None], out=self._scaled_gu)
+        t["C"].point(self._scaled_gx)
+        t["D"].point(self._scaled_gu, slice(0, N))
+        np.multiply(data.g, -scale, out=self._minus_g)
         if self.screen_rows:
             self._screen(data)
         self.lib.d_ocp_qp_set_all_rowmaj(*self._arguments, self.qp)
@@ -371,11 +388,11 @@ class HpipmBackend:
         lam_lb, lam_ub = out["lam_lb"], out["lam_ub"]
         # per stage, lam_lb holds [inputs (nbu), states (nbx)]: stage 0 has 5 + 20, stages 1..N-1 5 + nxb, N nxb
         return StagewiseSolution(
-            dxs=out["x"].copy(), dus=out["u"][:N].copy(), slacks=out["us"][:, :ng].copy(),
+            dxs=out["x"].copy(), dus=out["u"][:N].copy(), slacks=out["us"][:, :ng] / self.row_scale,
             dynamics=out["pi"].copy(), u_upper=lam_ub[:N, :nu].copy(), u_lower=lam_lb[:N, :nu].copy(),
             x_upper=np.vstack([lam_ub[1:N, nu:nu + nxb], lam_ub[N:, :nxb]]),
             x_lower=np.vstack([lam_lb[1:N, nu:nu + nxb], lam_lb[N:, :nxb]]),
-            rows=out["lam_ug"][:, :ng].copy())
+            rows=out["lam_ug"][:, :ng] * self.row_scale)
 
 
 def _contiguous(data: StageQp) -> StageQp:
