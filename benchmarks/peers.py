@@ -752,7 +752,9 @@ def plot(report: dict, trajectories: dict, path: Path) -> None:
     ax_bar.set_xscale("log")
     ax_bar.set_xlabel("ms per MPC step (median over repeats)")
     ax_bar.legend(loc="upper right")
-    ax_box.boxplot([trajectories[n].solve_time * 1e3 for n in names], orientation="horizontal", positions=y,
+    # a configuration stopped at the flight budget before its first whole flight has no distribution to draw
+    ax_box.boxplot([trajectories[n].solve_time * 1e3 if n in trajectories else np.zeros(0) for n in names],
+                   orientation="horizontal", positions=y,
                    widths=0.6, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
     for axis in (ax_bar, ax_box):
         axis.set_yticks(y, names if axis is ax_bar else [""] * len(names))

@@ -81,6 +81,16 @@ def _with_random_rows(lin, rng, ng, pattern_x, pattern_u, step):
     return dataclasses.replace(lin, g=offset - value, Gx=gx, Gu=gu)
 
 
+def _random_row_setup(ocp, seed, l1, l2):
+    """A seeded generator, random structural patterns of len(l1) rows, the QP patterns with them and their prices."""
+    rng = np.random.default_rng(seed)
+    ng = len(l1)
+    pattern_x = rng.random((ng, S.NX)) < 0.3
+    pattern_u = rng.random((ng, S.NU)) < 0.5
+    patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
+    return rng, pattern_x, pattern_u, patterns, SoftRowWeights(l1=np.array(l1), l2=np.array(l2))
+
+
 #: every backend, HPIPM with each of its builds (the optimized one where it is installed: `library_builds`)
 VARIANTS = [name for name in QP_BACKENDS if name != "hpipm"] + [f"hpipm-{kind}" for kind in library_builds()]
 
@@ -132,12 +142,8 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     feedback phase of the two-phase RTI), so Gx_0 acts too."""
     solver, records = recorded
     ocp = solver.ocp
-    rng = np.random.default_rng(12)
-    ng = 3
-    pattern_x = rng.random((ng, S.NX)) < 0.3
-    pattern_u = rng.random((ng, S.NU)) < 0.5
-    patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
-    soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0]), l2=np.array([100.0, 20.0, 1.0]))
+    rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 12, [10.0, 3.0, 30.0], [100.0, 20.0, 1.0])
+    ng = soft.ng
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
     # with random rows, HPIPM's default "speed" mode stalls above 1e-11 on a few QPs of the strict-mode loop; its
     # "robust" mode reaches the tolerance, and the comparison is of the QP's solution, not of the mode's speed
@@ -191,12 +197,9 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded):
     re-solve path runs."""
     solver, records = recorded
     ocp = solver.ocp
-    rng = np.random.default_rng(5)
-    ng = 4
-    pattern_x = rng.random((ng, S.NX)) < 0.3
-    pattern_u = rng.random((ng, S.NU)) < 0.5
-    patterns = {**ocp.patterns, "Gx": pattern_x, "Gu": pattern_u}
-    soft = SoftRowWeights(l1=np.array([10.0, 3.0, 30.0, 5.0]), l2=np.array([100.0, 20.0, 1.0, 10.0]))
+    rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 5, [10.0, 3.0, 30.0, 5.0],
+                                                                  [100.0, 20.0, 1.0, 10.0])
+    ng = soft.ng
     options = {"tolerance": QP_TOLERANCE["hpipm"], "soft": soft}
     screened = _qp(ocp, "hpipm-generic", patterns, **options)
     full = _qp(ocp, "hpipm-generic", patterns, backend_options={"screen_rows": False}, **options)
