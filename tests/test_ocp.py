@@ -118,7 +118,9 @@ def test_full_sqp_solution_is_a_fixed_point_of_rti(params, scenario):
     stats = StepStats()
     full = sqp.solve_nlp(sqp.embed(x0), 0.0, stats, max_iter=200)
     assert stats.converged, stats.kkt_residual
-    rti = RtiSolver(params, scenario)
+    # a fixed point to 1e-11 needs QPs solved below the default 1e-7: there the step's accuracy is the QP's (with the
+    # inactive rows screened out, HPIPM stops at the tolerance instead of over-solving; docs/qp-backends.md)
+    rti = RtiSolver(params, scenario.replace(solver=dataclasses.replace(scenario.solver, qp_tolerance=1e-9)))
     rti.iterate = full.copy()
     again = rti.converge(x0, 0.0, tol=1e-11)
     assert np.max(np.abs(again.xs - full.xs)) < 1e-6 and np.max(np.abs(again.us - full.us)) < 1e-6

@@ -16,11 +16,13 @@ g + SCREEN_REACH_FACTOR |G| |dz_prev| >= 0, |dz_prev| the largest step per compo
 kept at the first solve). After the solve every masked row is checked at the step, g + G dz <= 0; the rows found
 violated are unmasked and the QP solved again (then all rows if that happens `SCREEN_ROUNDS` times). The answer is
 the full QP's: a step that meets every masked row strictly is, with their multipliers and slacks zero, a KKT point
-of the full QP. The lower sides of the soft rows are not constraints (``lg_mask = 0``); their slacks are unpriced and
-unbounded (``lls_mask = 0``, zl = 0), so they are exactly 0 and add no inequality to the interior point.
+of the full QP (to the QP's tolerance: with fewer inequalities HPIPM stops nearer its tolerance instead of
+over-solving, so RTI iterates converge to the QP's accuracy, not further). The lower sides of the soft rows are
+not constraints (``lg_mask = 0``); their slacks are unpriced and unbounded (``lls_mask = 0``, zl = 0), so they are
+exactly 0 and add no inequality to the interior point.
 
-Row scaling: HPIPM sees each soft row multiplied by s = max(l1 / `ROW_PRICE`, 1) (C, D and the bound; the slack's prices
-l1 / s and l2 / s^2), the same QP in other units; slacks are divided and multipliers multiplied by s on the way back.
+Row scaling: HPIPM sees each soft row multiplied by s = max(l1 / `ROW_PRICE`, 1) (C, D and the bound; the slack's
+prices l1 / s and l2 / s^2), the same QP in other units; slacks are divided and multipliers multiplied by s on the way back.
 Its cold start and step lengths depend on the units: with the prices as they are (up to 1000 per m), the first
 iterations take short steps while the slacks' stationarity residual (of the order of l1) comes down.
 Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
