@@ -22,9 +22,9 @@ not constraints (``lg_mask = 0``); their slacks are unpriced and unbounded (``ll
 exactly 0 and add no inequality to the interior point.
 
 Row scaling: HPIPM sees each soft row multiplied by s = max(l1 / `ROW_PRICE`, 1) (C, D and the bound; the slack's
-prices l1 / s and l2 / s^2), the same QP in other units; slacks are divided and multipliers multiplied by s on the way back.
-Its cold start and step lengths depend on the units: with the prices as they are (up to 1000 per m), the first
-iterations take short steps while the slacks' stationarity residual (of the order of l1) comes down.
+prices l1 / s and l2 / s^2), the same QP in other units; slacks are divided and multipliers multiplied by s on the
+way back. Its cold start and step lengths depend on the units: with the prices as they are (up to 1000 per m), the
+first iterations take short steps while the slacks' stationarity residual (of the order of l1) comes down.
 Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
 solution expanded back; multipliers included.
 
