@@ -66,9 +66,11 @@ SCREEN_REACH_FACTOR = 3.0
 SCREEN_ROUNDS = 2
 #: A soft row whose slack's linear price is above this is scaled so that its price is this (module docstring).
 #: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): prices 10 to 100 cut the interior
-#: point's iterations in front of the tunnels by a quarter to a third and solve every QP; 300 and above (the
-#: extended mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations.
-ROW_PRICE = 30.0
+#: point's iterations in front of the tunnels by a fifth to a third and solve every QP; 300 and above (the extended
+#: mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations. Scaling a row by s also loosens
+#: the tolerance in the row's own units by up to s: at 30 (s = 33 for the geometry rows) fig4d's closed loop came
+#: 1 mm nearer the plate than unscaled (0.94 against 1.06 cm), at 100 (s = 10) within 0.2 mm (1.04 cm).
+ROW_PRICE = 100.0
 
 
 def _int_array(values) -> np.ndarray:
