@@ -83,6 +83,7 @@ def scheduler(tmp_path):
         processes.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--nworkers", "2", "--nthreads",
                                            "1", "--no-dashboard", "--local-directory", str(folder)],
                                           stdout=logs[1], stderr=subprocess.STDOUT, start_new_session=True))
+        _workers(address, 2)  # both connected before the sweep counts them (a loaded machine starts them slowly)
         yield address
     finally:
         for process in reversed(processes):
