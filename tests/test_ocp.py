@@ -114,7 +114,9 @@ def test_full_sqp_solution_is_a_fixed_point_of_rti(params, scenario):
     """With a tunnel the NLP is non-convex (the two may find different local minima from hover); the full SQP's
     solution must still be a stationary point that RTI iterations do not leave."""
     x0 = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
-    sqp = FullSqpSolver(params, _tight(scenario))
+    # a KKT residual below 1e-9 needs its QPs solved below that too (HPIPM stops at its tolerance, 1e-7 by default)
+    tight = _tight(scenario)
+    sqp = FullSqpSolver(params, tight.replace(solver=dataclasses.replace(tight.solver, qp_tolerance=1e-10)))
     stats = StepStats()
     full = sqp.solve_nlp(sqp.embed(x0), 0.0, stats, max_iter=200)
     assert stats.converged, stats.kkt_residual
