@@ -4,9 +4,9 @@
 kinematics, measures it through the scenario's `pulley_verify.sensor.Sensor` (noise, a delay of whole steps), runs
 one solver step and holds the input in its discrete state until the next update: a discrete controller around a
 continuous plant, simulated by one `Simulator` over the whole flight. With an input latency the input computed at
-t_k is kept pending and reaches the plant at t_k + latency, by a second periodic event with that offset. Its log (time, measured
-state, input, step statistics per update) is abstract state in the Context, and the plant's fine states go through
-Drake's `LogVectorOutput`, so two runs, or a cloned context, never mix their records. `fly_diagram` returns the run
+t_k is kept pending and reaches the plant at t_k + latency, by a second periodic event with that offset. Its log
+(time, measured state, input, step statistics per update) is abstract state in the Context, and the plant's fine
+states go through Drake's `LogVectorOutput`, so two runs, or a cloned context, never mix their records. `fly_diagram` returns the run
 as a `Trajectory`, the layout `verify` reads. (The interface-based `DrakePlant` under `pulley_verify.mpc.run_mpc`
 flies the same loop; a test checks that the two agree.)
 """
