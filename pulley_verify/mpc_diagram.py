@@ -6,9 +6,9 @@ one solver step and holds the input in its discrete state until the next update:
 continuous plant, simulated by one `Simulator` over the whole flight. With an input latency the input computed at
 t_k is kept pending and reaches the plant at t_k + latency, by a second periodic event with that offset. Its log
 (time, measured state, input, step statistics per update) is abstract state in the Context, and the plant's fine
-states go through Drake's `LogVectorOutput`, so two runs, or a cloned context, never mix their records. `fly_diagram` returns the run
-as a `Trajectory`, the layout `verify` reads. (The interface-based `DrakePlant` under `pulley_verify.mpc.run_mpc`
-flies the same loop; a test checks that the two agree.)
+states go through Drake's `LogVectorOutput`, so two runs, or a cloned context, never mix their records.
+`fly_diagram` returns the run as a `Trajectory`, the layout `verify` reads. (The interface-based `DrakePlant` under
+`pulley_verify.mpc.run_mpc` flies the same loop; a test checks that the two agree.)
 """
 
 from __future__ import annotations
