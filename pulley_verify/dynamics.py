@@ -56,9 +56,10 @@ def euler_rate_matrix_sym(phi_theta_psi):
 MODEL_DYNAMICS = SCENARIO_MODELS
 
 
-def _disturbance_parts(d):
-    """(F_L, M_d, tau_d) of a disturbance vector d (7) (see `pulley_verify.state.ND`)."""
-    return d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE]
+def _disturbance_parts(d, params: PhysicalParams):
+    """(F_L, M_d, tau_d, m_L exp(mu)) of a disturbance vector d (8) (see `pulley_verify.state.ND`): the external
+    parts and the load's mass (kg)."""
+    return d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE], params.m_L * ca.exp(d[S.D_LOAD_MASS])
 
 
 def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False, d=None):
@@ -74,11 +75,11 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
+    m_q, r, i_p, g = params.m_Q, params.r, params.I_p, params.g
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
     d = ca.DM.zeros(S.ND) if d is None else d
-    force_l, moment_d, tau_d = _disturbance_parts(d)
+    force_l, moment_d, tau_d, m_l = _disturbance_parts(d, params)
 
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
@@ -129,12 +130,12 @@ def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
     p, phi = x[S.P], x[S.PHI]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
-    m_total = m_q + m_l
+    m_q, r, i_p, g = params.m_Q, params.r, params.I_p, params.g
     inertia_inv = ca.DM(np.linalg.inv(params.I_Q))
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
-    force_l, moment_d, tau_d = _disturbance_parts(d)
+    force_l, moment_d, tau_d, m_l = _disturbance_parts(d, params)
+    m_total = m_q + m_l
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
     # the tension with L'' = 0, from the load's and the quadrotor's equations along p (p . p' = 0 on the sphere)
@@ -279,10 +280,11 @@ def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray |
         raise ValueError(f"unknown model dynamics {dynamics!r}; known: {', '.join(MODEL_DYNAMICS)}")
     d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
     force_z = d[S.D_FORCE][2]
-    tension = params.m_L * params.g - force_z
+    load_mass = params.m_L * np.exp(d[S.D_LOAD_MASS])
+    tension = load_mass * params.g - force_z
     tau = -params.r * tension - d[S.D_TORQUE]
     u = np.zeros(S.NU)
-    u[S.THRUST] = params.m_total * params.g - force_z
+    u[S.THRUST] = (params.m_Q + load_mass) * params.g - force_z
     u[S.MOMENT] = (tau * params.e_p if dynamics == "paper" else 0.0) - d[S.D_MOMENT]
     u[S.TAU] = tau
     return u

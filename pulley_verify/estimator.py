@@ -1,8 +1,9 @@
 """What the MPC knows of the plant: an EKF of the state and a disturbance, and the prediction through the delay.
 
 Offset-free MPC (Pannocchia and Rawlings 2003; Maeder, Borrelli and Morari 2009): the model ``f(x, u, d)`` of
-`pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d]`` (force on the load N,
-moment on the body N m, torque on the pulley N m), modelled as a random walk. An extended Kalman filter on the
+`pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d, mu]`` (force on the load N,
+moment on the body N m, torque on the pulley N m, and the log mu of the load-mass factor: what is wrong when the
+load is not the model's), modelled as a random walk. An extended Kalman filter on the
 augmented state ``[x, d]`` (27) estimates it from the measured states and the inputs the plant applied:
 
 - prediction: the mean through the model at the plant's step (RK4, the inputs exactly as the plant applied them,
@@ -50,9 +51,9 @@ def state_std(blocks: tuple[float, ...]) -> np.ndarray:
     return out
 
 
-def disturbance_std(blocks: tuple[float, ...]) -> np.ndarray:
-    """Per-entry standard deviations (7,) of [force, moment, torque] ones."""
-    return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2]]
+def disturbance_std(blocks: tuple[float, ...], load_mass: float) -> np.ndarray:
+    """Per-entry standard deviations (8,) of [force, moment, torque] ones and the log load-mass factor's."""
+    return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2], load_mass]
 
 
 @dataclass(frozen=True)
@@ -77,8 +78,9 @@ class DisturbanceEkf:
                                       [ca.jacobian(x_next, x), ca.jacobian(x_next, d)])
         self.r = np.diag(state_std(settings.measurement_std) ** 2)
         self.q = np.diag(np.r_[state_std(settings.process_std) ** 2,
-                               disturbance_std(settings.disturbance_rate_std) ** 2 * dt])
-        self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std) ** 2)
+                               disturbance_std(settings.disturbance_rate_std, settings.load_mass_rate_std) ** 2
+                               * dt])
+        self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std, settings.initial_load_mass_std) ** 2)
         self.z: np.ndarray | None = None
         self.cov: np.ndarray | None = None
 

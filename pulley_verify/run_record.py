@@ -8,7 +8,8 @@ Layout (schema `SCHEMA`):
     verify.json      the `VerificationReport` of `pulley-verify verify` (with ``"schema"``)
 
 A summary.json without ``"schema"`` was written before the schema existed (version 1, the same keys) and loads; a
-summary.json of any other schema fails with one line naming it. This module is the only one that knows the file
+summary.json of any other schema fails with one line naming it. A ``disturbance_estimate`` of 7 columns was written
+before the estimator had its load-mass entry: it loads with that entry 0 (the model's mass, as that estimator assumed). This module is the only one that knows the file
 names and the JSON keys: everything else holds the typed records.
 
 Adding a field to `RunSummary` or `VerificationReport` (or one of their parts) is one line: the JSON key is the
@@ -354,7 +355,8 @@ class Trajectory:
     #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
     preparation_time: np.ndarray | None = None
     feedback_time: np.ndarray | None = None
-    #: (T - 1, 7) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m)] (zeros: no estimator)
+    #: (T - 1, 8) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu] (mu: the log of the
+    #: load-mass factor; zeros: no estimator)
     disturbance_estimate: np.ndarray | None = None
     #: (5,) the input the plant held before u[0] arrived (seen only with an input latency)
     u_before: np.ndarray | None = None
@@ -488,6 +490,14 @@ def _fine_layout(traj: Trajectory, file: Path) -> int:
     return substeps
 
 
+def _with_load_mass_entry(traj: Trajectory) -> Trajectory:
+    """A trajectory whose 7-column ``disturbance_estimate`` (before the load-mass entry) gains that entry, 0."""
+    d = traj.disturbance_estimate
+    if d is None or d.ndim != 2 or d.shape[1] != S.D_LOAD_MASS:
+        return traj
+    return dataclasses.replace(traj, disturbance_estimate=np.hstack([d, np.zeros((len(d), S.ND - S.D_LOAD_MASS))]))
+
+
 def _checked_trajectory(npz: Path) -> Trajectory:
     """The trajectory of ``npz``, with the arrays `verify` needs present, shaped, finite and uniformly timed."""
     if not npz.is_file():
@@ -499,7 +509,7 @@ def _checked_trajectory(npz: Path) -> Trajectory:
     for name in REQUIRED_ARRAYS:
         if name not in arrays:
             raise ConfigError("required array is missing", file=npz, key=name)
-    traj = Trajectory.from_arrays(arrays)
+    traj = _with_load_mass_entry(Trajectory.from_arrays(arrays))
     t, x, u, t_fine = traj.t, traj.x, traj.u, traj.t_fine
     shapes = {"t": (t.ndim == 1 and len(t) >= 2, "(T,) with T >= 2"),
               "x": (x.shape == (len(t), S.NX), f"({len(t)}, {S.NX})"),

@@ -176,6 +176,8 @@ class EstimatorSettings:
     process_std: tuple[float, ...]  #: std of the state's process noise per MPC interval, the same blocks and units
     disturbance_rate_std: tuple[float, ...]  #: random walk of d: force N/s^0.5, moment N m/s^0.5, torque N m/s^0.5
     initial_disturbance_std: tuple[float, ...]  #: std of d at the start: N, N m, N m
+    load_mass_rate_std: float = 0.05  #: random walk of the log load-mass factor mu, 1/s^0.5
+    initial_load_mass_std: float = 0.3  #: std of mu at the start
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
@@ -496,7 +498,9 @@ def _read_estimator(estimator: Table) -> EstimatorSettings:
         measurement_std=tuple(estimator.vector("measurement_std", 6, positive=True).tolist()),
         process_std=tuple(estimator.vector("process_std", 6, positive=True).tolist()),
         disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
-        initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()))
+        initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()),
+        load_mass_rate_std=estimator.number("load_mass_rate_std", positive=True),
+        initial_load_mass_std=estimator.number("initial_load_mass_std", positive=True))
     estimator.finish()
     return values
 

@@ -44,15 +44,31 @@ TAU = 4
 
 E3 = np.array([0.0, 0.0, 1.0])
 
-#: Disturbance (7) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
-#: ``d = [F_L, M_d, tau_d]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B) and a torque on
-#: the pulley (N m, about its shaft, the sign of tau).
-ND = 7
+#: Disturbance (8) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
+#: ``d = [F_L, M_d, tau_d, mu]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B), a torque
+#: on the pulley (N m, about its shaft, the sign of tau) and the log of the load-mass factor (the load's mass is
+#: m_L exp(mu); mu = 0 is the model's mass, and every mu is a positive mass).
+ND = 8
 D_FORCE = slice(0, 3)
 D_MOMENT = slice(3, 6)
 D_TORQUE = 6
+D_LOAD_MASS = 7
 DISTURBANCE_BLOCKS: dict[str, slice] = {"force_on_load": D_FORCE, "moment_on_body": D_MOMENT,
-                                        "torque_on_pulley": slice(D_TORQUE, D_TORQUE + 1)}
+                                        "torque_on_pulley": slice(D_TORQUE, D_TORQUE + 1),
+                                        "load_mass_log_factor": slice(D_LOAD_MASS, D_LOAD_MASS + 1)}
+
+
+def external_disturbance(d) -> np.ndarray:
+    """The external forces and torques [F_L, M_d, tau_d] (7,) of a disturbance ``d`` (8,) that a multibody model
+    applies as forces; raises `ValueError` when its load-mass entry is not zero (a multibody model's load mass is
+    its parameter: build it with that mass instead)."""
+    d = np.asarray(d, dtype=float)
+    if d.shape != (ND,):
+        raise ValueError(f"a disturbance must have {ND} entries, got shape {d.shape}")
+    if d[D_LOAD_MASS] != 0.0:
+        raise ValueError(f"a multibody model cannot apply a load-mass disturbance (mu = {d[D_LOAD_MASS]}): build it "
+                         "with the load mass m_L exp(mu) instead")
+    return d[:D_LOAD_MASS]
 
 
 def rotation_zyx(phi_theta_psi: np.ndarray) -> np.ndarray:

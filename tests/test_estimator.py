@@ -23,27 +23,47 @@ def scenario_with(measurement=None, estimator=None, dynamics="paper"):
                         model=dataclasses.replace(base.model, dynamics=dynamics))
 
 
-@pytest.mark.parametrize("dynamics", ["paper", "exact"])
-def test_the_ekf_converges_to_a_constant_disturbance(params, dynamics):
-    """The true system is the model under a constant d; flown by its own (undisturbed) hover input plus a wobble,
-    the estimate reaches d within 2.4 s."""
-    scenario = scenario_with(dynamics=dynamics)
+def fly_open_loop(params, scenario, d_true, steps=40):
+    """The model under a constant ``d_true`` as the true system, flown by its own hover input plus a wobble for
+    ``steps`` MPC intervals; the estimator's last estimate."""
     dt, step = scenario.horizon.dt, scenario.plant.step
     substeps = round(dt / step)
-    d_true = np.array([0.3, -0.2, -0.9, 0.01, -0.03, 0.005, 0.004])
-    truth = ModelIntegrator(params, dynamics, step)
-    u_hover = hover_input(params, dynamics, d_true)
+    truth = ModelIntegrator(params, scenario.model.dynamics, step)
+    u_hover = hover_input(params, scenario.model.dynamics, d_true)
     estimator = StateEstimator(params, scenario, u_hover)
     x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
-    for k in range(40):
+    for k in range(steps):
         estimate = estimator.estimate(x)
         u = u_hover + np.array([0.3, 0.002, -0.002, 0.001, 0.005]) * np.sin(0.7 * k)
         estimator.sent(u)
         x = S.project_cable(truth.advance(x, np.repeat(u[None, :], substeps, axis=0), d_true))
-    error = estimate.disturbance - d_true
+    return estimate.disturbance
+
+
+@pytest.mark.parametrize("dynamics", ["paper", "exact"])
+def test_the_ekf_converges_to_a_constant_disturbance(params, dynamics):
+    """External forces and torques (the load's mass known to the estimator: at rest a vertical force and a mass
+    act alike): the estimate reaches d within 2.4 s."""
+    scenario = scenario_with(dynamics=dynamics, estimator={"initial_load_mass_std": 1e-9, "load_mass_rate_std": 1e-9})
+    d_true = np.array([0.3, -0.2, -0.9, 0.01, -0.03, 0.005, 0.004, 0.0])
+    error = fly_open_loop(params, scenario, d_true) - d_true
     assert np.max(np.abs(error[S.D_FORCE])) < 2e-2  # N
     assert np.max(np.abs(error[S.D_MOMENT])) < 2e-3  # N m
     assert abs(error[S.D_TORQUE]) < 1e-3  # N m
+    assert abs(error[S.D_LOAD_MASS]) < 1e-6
+
+
+@pytest.mark.parametrize("dynamics", ["paper", "exact"])
+@pytest.mark.parametrize("factor", [0.6, 1.2])
+def test_the_ekf_finds_the_load_mass(params, dynamics, factor):
+    """A load of another mass (the estimator at its defaults): the estimate's load-mass factor reaches it within
+    2.4 s, and the force on the load stays near 0."""
+    d_true = np.zeros(S.ND)
+    d_true[S.D_LOAD_MASS] = np.log(factor)
+    error = fly_open_loop(params, scenario_with(dynamics=dynamics), d_true) - d_true
+    assert abs(error[S.D_LOAD_MASS]) < 1e-2
+    assert np.max(np.abs(error[S.D_FORCE])) < 5e-2  # N
+    assert np.max(np.abs(error[S.D_MOMENT])) < 2e-3  # N m
 
 
 @pytest.mark.parametrize("enabled", [True, False])
@@ -80,7 +100,7 @@ def test_an_input_latency_must_be_whole_plant_steps_below_dt():
 
 @pytest.mark.slow
 def test_offset_free_mpc_removes_the_load_mass_offset(params, tmp_path):
-    """A load 40 % heavier than the model's on the closed-form plant: the estimator finds the extra weight, and the
+    """A load 40 % heavier than the model's on the closed-form plant: the estimator finds the extra mass, and the
     load reaches the goal (without it, the load settles short)."""
     from pulley_verify.mpc import run_mpc
 
@@ -94,5 +114,8 @@ def test_offset_free_mpc_removes_the_load_mass_offset(params, tmp_path):
         errors[enabled] = float(np.linalg.norm(traj.x[-1, S.X_L] - scenario.goal_load_position))
         if enabled:
             assert traj.disturbance_estimate.shape == (len(traj.u), S.ND)
-            assert traj.disturbance_estimate[-1, 2] == pytest.approx(-0.4 * params.m_L * params.g, rel=2e-2)
+            d = traj.disturbance_estimate[-1]
+            assert np.exp(d[S.D_LOAD_MASS]) == pytest.approx(1.4, rel=5e-2)
+            extra_weight = (np.exp(d[S.D_LOAD_MASS]) - 1.0) * params.m_L * params.g - d[S.D_FORCE][2]  # N, at rest
+            assert extra_weight == pytest.approx(0.4 * params.m_L * params.g, rel=2e-2)
     assert errors[True] < 0.02 < errors[False]

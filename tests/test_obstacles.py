@@ -147,6 +147,30 @@ def test_the_transcriptions_compiled_rows_are_the_numpy_rows_at_nodes_and_midpoi
         np.testing.assert_allclose(lin.Gx[k][:, i], diff, rtol=1e-5, atol=1e-6)
 
 
+def test_the_tension_rows_see_the_tension_of_the_estimated_load(params, random_state):
+    """Under a disturbance estimate, the tension rows are T_min - T of (6) under that estimate: for a load-mass entry
+    mu alone, the tension of the model built with the load mass m_L exp(mu) (the load that flies), at the node and
+    at the midpoint of the disturbed RK4 half step."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=6, dt=0.06)
+    ocp = Transcription(params, scenario)
+    c = scenario.constraints
+    rng = np.random.default_rng(RNG_SEED + 5)
+    for factor in (0.6, 1.4):
+        d = np.zeros(S.ND)
+        d[S.D_LOAD_MASS] = np.log(factor)
+        ocp.set_disturbance(d)
+        lighter = ClosedFormModel(params.replace(m_L=params.m_L * factor))
+        xs = np.array([random_state(rng) for _ in range(ocp.N + 1)])
+        us = hover_input(params, d=d) + 0.3 * rng.standard_normal((ocp.N, S.NU))
+        ps = ocp.node_parameters(0.0)
+        g = ocp.row_values(xs, us, ps, ocp.windows(xs, ps))
+        for k in range(ocp.N):
+            x_mid = np.asarray(ocp.F_half(xs[k], us[k], d)).ravel()
+            np.testing.assert_allclose(g[k, -2:], [c.min_tension - lighter.tension(xs[k], us[k]),
+                                                   c.min_tension - lighter.tension(x_mid, us[k])],
+                                       rtol=1e-10, atol=1e-10)
+
+
 def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
     extent = smallest_vertical_extent(params, base.bounds)

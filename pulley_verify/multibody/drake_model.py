@@ -132,13 +132,13 @@ class DrakeModel:
         return np.array([u[S.TAU] / self.params.r])
 
     def apply_inputs(self, context, u: np.ndarray, d: np.ndarray | None = None) -> None:
-        """Fix the plant's input ports of a context to the paper's input ``u`` (5,) and disturbance ``d`` (7,): the
+        """Fix the plant's input ports of a context to the paper's input ``u`` (5,) and disturbance ``d`` (8,, its load-mass entry 0): the
         load force F_L on the load, M_d added to M and tau_d to the pulley's torque (not to its reaction)."""
         u = np.asarray(u, dtype=float)
         forces = [self.body_wrench(context, u)]
         actuation = self.generalized_actuation(u)
         if d is not None:
-            d = np.asarray(d, dtype=float)
+            d = S.external_disturbance(d)
             rotation = self.plant.EvalBodyPoseInWorld(context, self.quadrotor).rotation().matrix()
             forces[0].F_Bq_W = SpatialForce(forces[0].F_Bq_W.rotational() + rotation @ d[S.D_MOMENT],
                                             forces[0].F_Bq_W.translational())

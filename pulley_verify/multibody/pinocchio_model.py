@@ -88,7 +88,7 @@ class PinocchioModel:
     def external_forces(self, q: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> list:
         """Per-joint external forces (LOCAL frames): thrust, body moment (+ M_d) and, as in the paper's attitude
         equation, the pulley's reaction on the quadrotor; the disturbance's load force F_L on the load."""
-        d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
+        d = np.zeros(S.ND - 1) if d is None else S.external_disturbance(d)
         forces = [pin.Force.Zero() for _ in range(self.model.njoints)]
         reaction = u[S.TAU] * self.params.e_p if self.pulley_reaction else np.zeros(3)
         forces[self.root] = pin.Force(np.array([0.0, 0.0, u[S.THRUST]]), u[S.MOMENT] + d[S.D_MOMENT] - reaction)

@@ -63,7 +63,7 @@ class RotorDrakeModel(DrakeModel):
     def xdot(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """The paper's xdot (20,) of the exact model, from Drake's M, C v and generalized forces."""
         plant, context = self.plant, self.context
-        d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
+        d = np.zeros(S.ND - 1) if d is None else S.external_disturbance(d)
         self.set_state(context, x)
         rotation = plant.EvalBodyPoseInWorld(context, self.quadrotor).rotation().matrix()
         forces = MultibodyForces(plant)

@@ -29,7 +29,7 @@ from pulley_verify import state as S
 from pulley_verify.codegen import BufferedCall, compile_functions
 from pulley_verify.dynamics import (
     build_model_dynamics,
-    build_tension,
+    build_model_tension,
     hover_input,
     paper_hover_input,
     rk4_step_function,
@@ -86,7 +86,7 @@ class Transcription:
         self.goal_position = ob.stop_point(scenario, params, self.passages)
         locked = scenario.plant.lock_pulley
         self.f = build_model_dynamics(params, self.dynamics, locked_pulley=locked)
-        self.tension = build_tension(params, locked_pulley=locked, dynamics=self.dynamics)
+        self.tension = build_model_tension(params, self.dynamics, locked_pulley=locked)
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
         self.F_half = rk4_step_function(self.f, 0.5 * h.dt, h.rk4_steps, name="F_half")
         self._build()
@@ -190,10 +190,11 @@ class Transcription:
 
     def _stage_rows(self, x, u, p, w, w_mid):
         """Rows of node k (ng,): geometry at x_k and x_{k+1/2}, then tension at both (see the module docstring)."""
-        x_mid = self.F_half(x, u, p[self.d_slice])
+        d = p[self.d_slice]
+        x_mid = self.F_half(x, u, d)
         t_min = self.scenario.constraints.min_tension
         return ca.vertcat(self._rows_at(x, p, w), self._rows_at(x_mid, p, w_mid),
-                          t_min - self.tension(x, u), t_min - self.tension(x_mid, u))
+                          t_min - self.tension(x, u, d), t_min - self.tension(x_mid, u, d))
 
     def _terminal_rows(self, x, p, w):
         inactive = -ca.DM.ones(ob.ROWS_PER_TUNNEL * self.n_tunnels + 2)
