@@ -85,10 +85,11 @@ def random_states(params: PhysicalParams, n: int, seed: int, ranges: SamplingRan
 
 
 def random_disturbances(n: int, seed: int, ranges: SamplingRanges = SamplingRanges()) -> np.ndarray:
-    """``n`` seeded random disturbances d (n, 8) = [F_L, M_d, tau_d, 0] (Gaussian, standard deviations in ``ranges``).
-    The load-mass entry stays 0: a multibody model's load mass is a parameter (`state.external_disturbance`), and the
-    closed form's load-mass entry is checked against the closed form built with that mass."""
-    scale = np.r_[[ranges.load_force] * 3, [ranges.body_moment] * 3, ranges.pulley_torque, 0.0]
+    """``n`` seeded random disturbances d (n, 9) = [F_L, M_d, tau_d, 0, 0] (Gaussian, standard deviations in
+    ``ranges``). The parameter entries stay 0: a multibody model's load mass and pulley inertia are its parameters
+    (`state.external_disturbance`), and the closed form's parameter entries are checked against the closed form built
+    with those values."""
+    scale = np.r_[[ranges.load_force] * 3, [ranges.body_moment] * 3, ranges.pulley_torque, 0.0, 0.0]
     return np.random.default_rng(seed + 1_000_003).normal(size=(n, S.ND)) * scale
 
 

@@ -57,9 +57,10 @@ MODEL_DYNAMICS = SCENARIO_MODELS
 
 
 def _disturbance_parts(d, params: PhysicalParams):
-    """(F_L, M_d, tau_d, m_L exp(mu)) of a disturbance vector d (8) (see `pulley_verify.state.ND`): the external
-    parts and the load's mass (kg)."""
-    return d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE], params.m_L * ca.exp(d[S.D_LOAD_MASS])
+    """(F_L, M_d, tau_d, m_L exp(mu), I_p exp(nu)) of a disturbance vector d (9) (see `pulley_verify.state.ND`): the
+    external parts, the load's mass (kg) and the pulley's inertia (kg m^2)."""
+    return (d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE], params.m_L * ca.exp(d[S.D_LOAD_MASS]),
+            params.I_p * ca.exp(d[S.D_PULLEY_INERTIA]))
 
 
 def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False, d=None):
@@ -75,11 +76,11 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, r, i_p, g = params.m_Q, params.r, params.I_p, params.g
+    m_q, r, g = params.m_Q, params.r, params.g
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
     d = ca.DM.zeros(S.ND) if d is None else d
-    force_l, moment_d, tau_d, m_l = _disturbance_parts(d, params)
+    force_l, moment_d, tau_d, m_l, i_p = _disturbance_parts(d, params)
 
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
@@ -130,11 +131,11 @@ def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
     p, phi = x[S.P], x[S.PHI]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, r, i_p, g = params.m_Q, params.r, params.I_p, params.g
+    m_q, r, g = params.m_Q, params.r, params.g
     inertia_inv = ca.DM(np.linalg.inv(params.I_Q))
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
-    force_l, moment_d, tau_d, m_l = _disturbance_parts(d, params)
+    force_l, moment_d, tau_d, m_l, i_p = _disturbance_parts(d, params)
     m_total = m_q + m_l
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)

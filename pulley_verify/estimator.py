@@ -1,15 +1,16 @@
 """What the MPC knows of the plant: an EKF of the state and a disturbance, and the prediction through the delay.
 
 Offset-free MPC (Pannocchia and Rawlings 2003; Maeder, Borrelli and Morari 2009): the model ``f(x, u, d)`` of
-`pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d, mu]`` (force on the load N,
-moment on the body N m, torque on the pulley N m, and the log mu of the load-mass factor: what is wrong when the
-load is not the model's), modelled as a random walk. An extended Kalman filter on the
+`pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d, mu, nu]`` (force on the load
+N, moment on the body N m, torque on the pulley N m, and the logs mu and nu of the load-mass and pulley-inertia
+factors: what is wrong when the load or the pulley is not the model's), modelled as a random walk. An extended Kalman filter on the
 augmented state ``[x, d]`` (27) estimates it from the measured states and the inputs the plant applied:
 
 - prediction: the mean through the model at the plant's step (RK4, the inputs exactly as the plant applied them,
   with the input latency), the covariance through the Jacobians [[A, B_d], [0, I]] of one MPC interval of the
   MPC's own RK4 step (CasADi, built once); process noise ``process_std`` on x, ``disturbance_rate_std^2 dt`` on d;
-- update: the whole state is measured (std ``measurement_std``), Euler angles wrapped; Joseph form.
+- update: the whole state is measured (std ``measurement_std``, or the ``[measurement]`` noise where that is larger:
+  `measurement_std`), Euler angles wrapped; Joseph form.
 
 Delay compensation: the measurement at step k is the state of step k - delay_steps, and the plant applies u_k
 ``input_latency`` late. `StateEstimator.estimate` therefore predicts the estimate forward through the inputs already
@@ -26,7 +27,7 @@ import numpy as np
 from pulley_verify import state as S
 from pulley_verify.dynamics import ModelIntegrator, build_model_dynamics, rk4_step_function
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import Scenario, check_input_latency
+from pulley_verify.scenario import EstimatorSettings, Measurement, Scenario, check_input_latency
 
 NZ = S.NX + S.ND  #: the EKF's augmented state [x, d]
 
@@ -51,9 +52,18 @@ def state_std(blocks: tuple[float, ...]) -> np.ndarray:
     return out
 
 
-def disturbance_std(blocks: tuple[float, ...], load_mass: float) -> np.ndarray:
-    """Per-entry standard deviations (8,) of [force, moment, torque] ones and the log load-mass factor's."""
-    return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2], load_mass]
+def measurement_std(settings: EstimatorSettings, measurement: Measurement) -> tuple[float, ...]:
+    """The EKF's measurement standard deviations per block (position, velocity, angle, rate, length, length rate):
+    ``[estimator] measurement_std``, but never below the ``[measurement]`` noise of the same block (the sensor's
+    specification, known to the MPC like its delay)."""
+    noise = (measurement.position_noise, measurement.velocity_noise, measurement.angle_noise, measurement.rate_noise,
+             measurement.length_noise, measurement.length_rate_noise)
+    return tuple(max(assumed, actual) for assumed, actual in zip(settings.measurement_std, noise, strict=True))
+
+
+def disturbance_std(blocks: tuple[float, ...], parameters: tuple[float, ...]) -> np.ndarray:
+    """Per-entry standard deviations (9,) of [force, moment, torque] ones and of the log parameter factors [mu, nu]."""
+    return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2], parameters]
 
 
 @dataclass(frozen=True)
@@ -76,11 +86,11 @@ class DisturbanceEkf:
         x_next = coarse(x, u, d)
         self._jacobians = ca.Function("ekf_jacobians", [x, u, d],
                                       [ca.jacobian(x_next, x), ca.jacobian(x_next, d)])
-        self.r = np.diag(state_std(settings.measurement_std) ** 2)
+        self.r = np.diag(state_std(measurement_std(settings, scenario.measurement)) ** 2)
         self.q = np.diag(np.r_[state_std(settings.process_std) ** 2,
-                               disturbance_std(settings.disturbance_rate_std, settings.load_mass_rate_std) ** 2
+                               disturbance_std(settings.disturbance_rate_std, settings.parameter_rate_std) ** 2
                                * dt])
-        self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std, settings.initial_load_mass_std) ** 2)
+        self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std, settings.initial_parameter_std) ** 2)
         self.z: np.ndarray | None = None
         self.cov: np.ndarray | None = None
 

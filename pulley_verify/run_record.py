@@ -9,7 +9,7 @@ Layout (schema `SCHEMA`):
 
 A summary.json without ``"schema"`` was written before the schema existed (version 1, the same keys) and loads; a
 summary.json of any other schema fails with one line naming it. A ``disturbance_estimate`` of 7 columns was written
-before the estimator had its load-mass entry: it loads with that entry 0 (the model's mass, as that estimator assumed). This module is the only one that knows the file
+before the estimator had its parameter entries: it loads with them 0 (the model's values, as that estimator assumed). This module is the only one that knows the file
 names and the JSON keys: everything else holds the typed records.
 
 Adding a field to `RunSummary` or `VerificationReport` (or one of their parts) is one line: the JSON key is the
@@ -355,8 +355,8 @@ class Trajectory:
     #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
     preparation_time: np.ndarray | None = None
     feedback_time: np.ndarray | None = None
-    #: (T - 1, 8) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu] (mu: the log of the
-    #: load-mass factor; zeros: no estimator)
+    #: (T - 1, 9) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu, nu] (the logs of the
+    #: load-mass and pulley-inertia factors; zeros: no estimator)
     disturbance_estimate: np.ndarray | None = None
     #: (5,) the input the plant held before u[0] arrived (seen only with an input latency)
     u_before: np.ndarray | None = None
@@ -491,7 +491,7 @@ def _fine_layout(traj: Trajectory, file: Path) -> int:
 
 
 def _with_load_mass_entry(traj: Trajectory) -> Trajectory:
-    """A trajectory whose 7-column ``disturbance_estimate`` (before the load-mass entry) gains that entry, 0."""
+    """A trajectory whose 7-column ``disturbance_estimate`` (before the parameter entries) gains them, 0."""
     d = traj.disturbance_estimate
     if d is None or d.ndim != 2 or d.shape[1] != S.D_LOAD_MASS:
         return traj

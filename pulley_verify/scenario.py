@@ -176,8 +176,9 @@ class EstimatorSettings:
     process_std: tuple[float, ...]  #: std of the state's process noise per MPC interval, the same blocks and units
     disturbance_rate_std: tuple[float, ...]  #: random walk of d: force N/s^0.5, moment N m/s^0.5, torque N m/s^0.5
     initial_disturbance_std: tuple[float, ...]  #: std of d at the start: N, N m, N m
-    load_mass_rate_std: float = 0.05  #: random walk of the log load-mass factor mu, 1/s^0.5
-    initial_load_mass_std: float = 0.3  #: std of mu at the start
+    #: random walk of the log parameter factors [mu (load mass), nu (pulley inertia)], 1/s^0.5
+    parameter_rate_std: tuple[float, ...] = (0.05, 0.05)
+    initial_parameter_std: tuple[float, ...] = (0.3, 1.0)  #: std of [mu, nu] at the start
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
@@ -499,8 +500,8 @@ def _read_estimator(estimator: Table) -> EstimatorSettings:
         process_std=tuple(estimator.vector("process_std", 6, positive=True).tolist()),
         disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
         initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()),
-        load_mass_rate_std=estimator.number("load_mass_rate_std", positive=True),
-        initial_load_mass_std=estimator.number("initial_load_mass_std", positive=True))
+        parameter_rate_std=tuple(estimator.vector("parameter_rate_std", 2, positive=True).tolist()),
+        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()))
     estimator.finish()
     return values
 

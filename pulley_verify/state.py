@@ -44,31 +44,35 @@ TAU = 4
 
 E3 = np.array([0.0, 0.0, 1.0])
 
-#: Disturbance (8) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
-#: ``d = [F_L, M_d, tau_d, mu]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B), a torque
-#: on the pulley (N m, about its shaft, the sign of tau) and the log of the load-mass factor (the load's mass is
-#: m_L exp(mu); mu = 0 is the model's mass, and every mu is a positive mass).
-ND = 8
+#: Disturbance (9) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
+#: ``d = [F_L, M_d, tau_d, mu, nu]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B), a torque
+#: on the pulley (N m, about its shaft, the sign of tau), and two parameters as the logs of their factors: the load's
+#: mass is m_L exp(mu) and the pulley's inertia I_p exp(nu) (0 is the model's value, and every value is positive).
+ND = 9
 D_FORCE = slice(0, 3)
 D_MOMENT = slice(3, 6)
 D_TORQUE = 6
 D_LOAD_MASS = 7
+D_PULLEY_INERTIA = 8
+D_EXTERNAL = slice(0, 7)  #: the forces and torques
+D_PARAMETERS = slice(7, 9)  #: the log parameter factors [mu, nu]
 DISTURBANCE_BLOCKS: dict[str, slice] = {"force_on_load": D_FORCE, "moment_on_body": D_MOMENT,
                                         "torque_on_pulley": slice(D_TORQUE, D_TORQUE + 1),
-                                        "load_mass_log_factor": slice(D_LOAD_MASS, D_LOAD_MASS + 1)}
+                                        "load_mass_log_factor": slice(D_LOAD_MASS, D_LOAD_MASS + 1),
+                                        "pulley_inertia_log_factor": slice(D_PULLEY_INERTIA, D_PULLEY_INERTIA + 1)}
 
 
 def external_disturbance(d) -> np.ndarray:
-    """The external forces and torques [F_L, M_d, tau_d] (7,) of a disturbance ``d`` (8,) that a multibody model
-    applies as forces; raises `ValueError` when its load-mass entry is not zero (a multibody model's load mass is
-    its parameter: build it with that mass instead)."""
+    """The external forces and torques [F_L, M_d, tau_d] (7,) of a disturbance ``d`` (9,) that a multibody model
+    applies as forces; raises `ValueError` when its parameter entries [mu, nu] are not zero (a multibody model's load
+    mass and pulley inertia are its parameters: build it with those values instead)."""
     d = np.asarray(d, dtype=float)
     if d.shape != (ND,):
         raise ValueError(f"a disturbance must have {ND} entries, got shape {d.shape}")
-    if d[D_LOAD_MASS] != 0.0:
-        raise ValueError(f"a multibody model cannot apply a load-mass disturbance (mu = {d[D_LOAD_MASS]}): build it "
-                         "with the load mass m_L exp(mu) instead")
-    return d[:D_LOAD_MASS]
+    if np.any(d[D_PARAMETERS] != 0.0):
+        raise ValueError(f"a multibody model cannot apply a load-mass or pulley-inertia disturbance "
+                         f"(mu, nu = {d[D_PARAMETERS].tolist()}): build it with m_L exp(mu) and I_p exp(nu) instead")
+    return d[D_EXTERNAL]
 
 
 def rotation_zyx(phi_theta_psi: np.ndarray) -> np.ndarray:

@@ -23,8 +23,11 @@ def scenario_with(measurement=None, estimator=None, dynamics="paper"):
                         model=dataclasses.replace(base.model, dynamics=dynamics))
 
 
-def fly_open_loop(params, scenario, d_true, steps=40):
-    """The model under a constant ``d_true`` as the true system, flown by its own hover input plus a wobble for
+SMALL_WOBBLE = np.array([0.3, 0.002, -0.002, 0.001, 0.005])  #: input wobble amplitudes: f N, M N m, tau N m
+
+
+def fly_open_loop(params, scenario, d_true, steps=40, wobble=SMALL_WOBBLE):
+    """The model under a constant ``d_true`` as the true system, flown by its own hover input plus a ``wobble`` for
     ``steps`` MPC intervals; the estimator's last estimate."""
     dt, step = scenario.horizon.dt, scenario.plant.step
     substeps = round(dt / step)
@@ -34,7 +37,7 @@ def fly_open_loop(params, scenario, d_true, steps=40):
     x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
     for k in range(steps):
         estimate = estimator.estimate(x)
-        u = u_hover + np.array([0.3, 0.002, -0.002, 0.001, 0.005]) * np.sin(0.7 * k)
+        u = u_hover + wobble * np.sin(0.7 * k)
         estimator.sent(u)
         x = S.project_cable(truth.advance(x, np.repeat(u[None, :], substeps, axis=0), d_true))
     return estimate.disturbance
@@ -42,27 +45,32 @@ def fly_open_loop(params, scenario, d_true, steps=40):
 
 @pytest.mark.parametrize("dynamics", ["paper", "exact"])
 def test_the_ekf_converges_to_a_constant_disturbance(params, dynamics):
-    """External forces and torques (the load's mass known to the estimator: at rest a vertical force and a mass
-    act alike): the estimate reaches d within 2.4 s."""
-    scenario = scenario_with(dynamics=dynamics, estimator={"initial_load_mass_std": 1e-9, "load_mass_rate_std": 1e-9})
-    d_true = np.array([0.3, -0.2, -0.9, 0.01, -0.03, 0.005, 0.004, 0.0])
+    """External forces and torques (the load's mass and the pulley's inertia known to the estimator: at rest a
+    vertical force and a mass act alike): the estimate reaches d within 2.4 s."""
+    scenario = scenario_with(dynamics=dynamics, estimator={"initial_parameter_std": (1e-9, 1e-9),
+                                                                   "parameter_rate_std": (1e-9, 1e-9)})
+    d_true = np.array([0.3, -0.2, -0.9, 0.01, -0.03, 0.005, 0.004, 0.0, 0.0])
     error = fly_open_loop(params, scenario, d_true) - d_true
     assert np.max(np.abs(error[S.D_FORCE])) < 2e-2  # N
     assert np.max(np.abs(error[S.D_MOMENT])) < 2e-3  # N m
     assert abs(error[S.D_TORQUE]) < 1e-3  # N m
-    assert abs(error[S.D_LOAD_MASS]) < 1e-6
+    assert np.max(np.abs(error[S.D_PARAMETERS])) < 1e-6
 
 
 @pytest.mark.parametrize("dynamics", ["paper", "exact"])
-@pytest.mark.parametrize("factor", [0.6, 1.2])
-def test_the_ekf_finds_the_load_mass(params, dynamics, factor):
-    """A load of another mass (the estimator at its defaults): the estimate's load-mass factor reaches it within
-    2.4 s, and the force on the load stays near 0."""
+@pytest.mark.parametrize("mass, inertia", [(0.6, 1.0), (1.2, 1.0), (1.0, 4.0)])
+def test_the_ekf_finds_the_load_mass_and_the_pulley_inertia(params, dynamics, mass, inertia):
+    """A load and a pulley of other masses (the estimator at its defaults), the pulley torque wobbling by 0.04 N m
+    (the inertia shows only through L''): the estimate's parameter factors reach them within 2.4 s, and the force on
+    the load stays near 0."""
     d_true = np.zeros(S.ND)
-    d_true[S.D_LOAD_MASS] = np.log(factor)
-    error = fly_open_loop(params, scenario_with(dynamics=dynamics), d_true) - d_true
+    d_true[S.D_PARAMETERS] = np.log([mass, inertia])
+    wobble = SMALL_WOBBLE.copy()
+    wobble[S.TAU] = 0.04
+    error = fly_open_loop(params, scenario_with(dynamics=dynamics), d_true, wobble=wobble) - d_true
     assert abs(error[S.D_LOAD_MASS]) < 1e-2
-    assert np.max(np.abs(error[S.D_FORCE])) < 5e-2  # N
+    assert abs(error[S.D_PULLEY_INERTIA]) < 3e-2
+    assert np.max(np.abs(error[S.D_FORCE])) < 3e-2  # N
     assert np.max(np.abs(error[S.D_MOMENT])) < 2e-3  # N m
 
 
@@ -119,3 +127,15 @@ def test_offset_free_mpc_removes_the_load_mass_offset(params, tmp_path):
             extra_weight = (np.exp(d[S.D_LOAD_MASS]) - 1.0) * params.m_L * params.g - d[S.D_FORCE][2]  # N, at rest
             assert extra_weight == pytest.approx(0.4 * params.m_L * params.g, rel=2e-2)
     assert errors[True] < 0.02 < errors[False]
+
+
+def test_the_ekf_never_assumes_a_better_sensor_than_the_measurements(params):
+    """The EKF's measurement std per block is ``[estimator] measurement_std``, raised to ``[measurement]``'s noise."""
+    from pulley_verify.estimator import measurement_std
+
+    quiet = scenario_with()
+    assert measurement_std(quiet.estimator, quiet.measurement) == quiet.estimator.measurement_std
+    noisy = scenario_with(measurement={"position_noise": 0.015, "rate_noise": 1e-3})
+    expected = list(noisy.estimator.measurement_std)
+    expected[0] = 0.015
+    assert measurement_std(noisy.estimator, noisy.measurement) == tuple(expected)

@@ -39,9 +39,9 @@ def test_the_paper_model_fails_the_rotor_body_check(params):
     assert errors["drake_vs_pinocchio"]["overall"]["max_rel_err"] < TOLERANCE
 
 
-@pytest.mark.parametrize("d", [np.zeros(S.ND), np.array([0.0, 0.0, -0.8, 0.0, 0.0, 0.0, 0.0, 0.0]),
-                               np.array([0.0, 0.0, 0.6, 0.02, -0.05, 0.01, 0.004, 0.0]),
-                               np.array([0.0, 0.0, 0.3, 0.01, 0.02, -0.01, 0.002, np.log(0.6)])])
+@pytest.mark.parametrize("d", [np.zeros(S.ND), np.array([0.0, 0.0, -0.8, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+                               np.array([0.0, 0.0, 0.6, 0.02, -0.05, 0.01, 0.004, 0.0, 0.0]),
+                               np.array([0.0, 0.0, 0.3, 0.01, 0.02, -0.01, 0.002, np.log(0.6), np.log(3.0)])])
 def test_hanging_still_is_an_equilibrium_with_the_offset_free_target(params, d):
     for dynamics in ("paper", "exact"):
         x = S.hanging_state([0.3, -1.0, 1.2], 0.8, yaw=0.4)
@@ -92,22 +92,24 @@ def test_verify_tension_of_a_hifi_run_is_drakes_cable_force(params):
 
 
 @pytest.mark.parametrize("dynamics", ["paper", "exact"])
-def test_the_load_mass_entry_is_the_model_built_with_that_load_mass(params, dynamics):
-    """d's last entry mu flies the model with the load mass m_L exp(mu), at seeded random states, inputs and
-    external disturbances (that model is itself cross-checked against Drake and Pinocchio); the multibody models,
-    whose load mass is a parameter, refuse it."""
+def test_the_parameter_entries_are_the_model_built_with_those_parameters(params, dynamics):
+    """d's entries mu and nu fly the model with the load mass m_L exp(mu) and the pulley inertia I_p exp(nu), at
+    seeded random states, inputs and external disturbances (that model is itself cross-checked against Drake and
+    Pinocchio); the multibody models, whose load mass and pulley inertia are parameters, refuse them."""
     xs, us = random_states(params, 30, seed=6)
     ds = random_disturbances(30, 6)
-    for mu in (np.log(0.5), np.log(1.6)):
-        heavier = ClosedFormModel(params.replace(m_L=params.m_L * np.exp(mu)), dynamics=dynamics)
-        model = ClosedFormModel(params, dynamics=dynamics)
+    model = ClosedFormModel(params, dynamics=dynamics)
+    for mu, nu in ((np.log(0.5), 0.0), (np.log(1.6), np.log(0.25)), (0.0, np.log(8.0))):
+        other = ClosedFormModel(params.replace(m_L=params.m_L * np.exp(mu), I_p=params.I_p * np.exp(nu)),
+                                dynamics=dynamics)
         for x, u, d in zip(xs, us, ds, strict=True):
-            with_mass = d.copy()
-            with_mass[S.D_LOAD_MASS] = mu
-            np.testing.assert_allclose(model.xdot(x, u, with_mass), heavier.xdot(x, u, d), rtol=1e-12, atol=1e-12)
-    d = np.zeros(S.ND)
-    d[S.D_LOAD_MASS] = 0.1
-    with pytest.raises(ValueError, match="load-mass"):
-        RotorDrakeModel(params).xdot(xs[0], us[0], d)
-    with pytest.raises(ValueError, match="load-mass"):
-        RotorPinocchioModel(params).xdot(xs[0], us[0], d)
+            with_parameters = d.copy()
+            with_parameters[S.D_PARAMETERS] = mu, nu
+            np.testing.assert_allclose(model.xdot(x, u, with_parameters), other.xdot(x, u, d), rtol=1e-12,
+                                       atol=1e-12)
+    for entry in (S.D_LOAD_MASS, S.D_PULLEY_INERTIA):
+        d = np.zeros(S.ND)
+        d[entry] = 0.1
+        for multibody in (RotorDrakeModel(params), RotorPinocchioModel(params)):
+            with pytest.raises(ValueError, match="load-mass or pulley-inertia"):
+                multibody.xdot(xs[0], us[0], d)

@@ -74,7 +74,7 @@ class PlantComparison:
     disturbance_figure: str | None = None  #: the disturbance estimate's figure, relative to the report folder
     estimator: bool = False  #: whether the offset-free MPC's estimator flew it
     model: str = "paper"  #: the MPC's model
-    final_disturbance_estimate: tuple[float, ...] = ()  #: d at the last step [F_L (N), M_d (N m), tau_d (N m), mu]
+    final_disturbance_estimate: tuple[float, ...] = ()  #: d at the last step [F_L (N), M_d (N m), tau_d (N m), mu, nu]
 
     def to_json(self) -> dict:
         return {"divergence_from_closed_form": self.divergence.to_json(), "reached": self.summary.reached,

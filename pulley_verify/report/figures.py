@@ -117,12 +117,13 @@ def overview_figure(runs: list[tuple[Trajectory, Scenario, str]], params: Physic
 def known_mismatch(traj: Trajectory, scenario: Scenario, params: PhysicalParams) -> np.ndarray:
     """The disturbance (T - 1, 8) the plant's known mismatch amounts to, NaN where it is not known in closed form:
     a load of mass factor k is mu = ln k and no force (the estimator may split it at rest, where mu and F_z act
-    alike); the paper's model flown on the drake-hifi plant misses the motor's reaction, a moment tau e_p on the
-    body (the rotor terms are left out)."""
+    alike), a pulley of inertia factor j is nu = ln j; the paper's model flown on the drake-hifi plant misses the
+    motor's reaction, a moment tau e_p on the body (the rotor terms are left out)."""
     out = np.full((len(traj.u), S.ND), np.nan)
     factor = scenario.plant.load_mass_factor
     out[:, S.D_FORCE] = 0.0
     out[:, S.D_LOAD_MASS] = np.log(factor)
+    out[:, S.D_PULLEY_INERTIA] = np.log(scenario.plant.pulley_inertia_factor)
     if scenario.plant.model == "drake-hifi" and scenario.model.dynamics == "paper":
         out[:, S.D_MOMENT] = traj.u[:, S.TAU, None] * params.e_p[None, :]
     elif scenario.plant.pulley_inertia_factor == 1.0:
@@ -134,15 +135,15 @@ def known_mismatch(traj: Trajectory, scenario: Scenario, params: PhysicalParams)
 
 def disturbance_figure(traj: Trajectory, scenario: Scenario, params: PhysicalParams, title: str | None = None):
     """The MPC's disturbance estimate over time (force on the load, moment on the body, torque on the pulley, load
-    mass factor), with the known mismatch (`known_mismatch`) dashed."""
+    mass and pulley inertia factors), with the known mismatch (`known_mismatch`) dashed."""
     fig = Figure(figsize=(10, 6.6), layout="constrained")
     axes = fig.subplots(4, 1, sharex=True)
     t = traj.t[:-1]
     d, known = traj.disturbance_estimate.copy(), known_mismatch(traj, scenario, params)
-    d[:, S.D_LOAD_MASS], known[:, S.D_LOAD_MASS] = np.exp(d[:, S.D_LOAD_MASS]), np.exp(known[:, S.D_LOAD_MASS])
+    d[:, S.D_PARAMETERS], known[:, S.D_PARAMETERS] = np.exp(d[:, S.D_PARAMETERS]), np.exp(known[:, S.D_PARAMETERS])
     panels = (("force on load (N)", S.D_FORCE, ("x", "y", "z")), ("moment on body (N m)", S.D_MOMENT, ("x", "y", "z")),
               ("torque on pulley (N m)", slice(S.D_TORQUE, S.D_TORQUE + 1), ("",)),
-              ("load mass factor exp(mu)", slice(S.D_LOAD_MASS, S.D_LOAD_MASS + 1), ("",)))
+              ("parameter factor", S.D_PARAMETERS, ("load mass exp(mu)", "pulley inertia exp(nu)")))
     for ax, (label, sl, names) in zip(axes, panels, strict=True):
         for i, name in enumerate(names):
             line, = ax.plot(t, d[:, sl][:, i], lw=1.2, label=f"estimate {name}".strip())
