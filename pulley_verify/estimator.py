@@ -3,12 +3,14 @@
 Offset-free MPC (Pannocchia and Rawlings 2003; Maeder, Borrelli and Morari 2009): the model ``f(x, u, d)`` of
 `pulley_verify.dynamics.build_model_dynamics` with a disturbance ``d = [F_L, M_d, tau_d, mu, nu]`` (force on the load
 N, moment on the body N m, torque on the pulley N m, and the logs mu and nu of the load-mass and pulley-inertia
-factors: what is wrong when the load or the pulley is not the model's), modelled as a random walk. An extended Kalman filter on the
-augmented state ``[x, d]`` (27) estimates it from the measured states and the inputs the plant applied:
+factors: what is wrong when the load or the pulley is not the model's), modelled as a random walk. An extended
+Kalman filter on the augmented state ``[x, d]`` (29) estimates it from the measured states and the inputs the plant
+applied:
 
 - prediction: the mean through the model at the plant's step (RK4, the inputs exactly as the plant applied them,
   with the input latency), the covariance through the Jacobians [[A, B_d], [0, I]] of one MPC interval of the
-  MPC's own RK4 step (CasADi, built once); process noise ``process_std`` on x, ``disturbance_rate_std^2 dt`` on d;
+  MPC's own RK4 step (CasADi, built once); process noise ``process_std`` on x, ``disturbance_rate_std^2 dt`` and
+  ``parameter_rate_std^2 dt`` on d;
 - update: the whole state is measured (std ``measurement_std``, or the ``[measurement]`` noise where that is larger:
   `measurement_std`), Euler angles wrapped; Joseph form.
 

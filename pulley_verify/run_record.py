@@ -9,8 +9,9 @@ Layout (schema `SCHEMA`):
 
 A summary.json without ``"schema"`` was written before the schema existed (version 1, the same keys) and loads; a
 summary.json of any other schema fails with one line naming it. A ``disturbance_estimate`` of 7 columns was written
-before the estimator had its parameter entries: it loads with them 0 (the model's values, as that estimator assumed). This module is the only one that knows the file
-names and the JSON keys: everything else holds the typed records.
+before the estimator had its parameter entries: it loads with them 0 (the model's values, as that estimator
+assumed). This module is the only one that knows the file names and the JSON keys: everything else holds the typed
+records.
 
 Adding a field to `RunSummary` or `VerificationReport` (or one of their parts) is one line: the JSON key is the
 field's name, and a field with a default may be absent from older files.

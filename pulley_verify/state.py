@@ -45,9 +45,9 @@ TAU = 4
 E3 = np.array([0.0, 0.0, 1.0])
 
 #: Disturbance (9) of the offset-free MPC, an extra input of the dynamics ``f(x, u, d)``:
-#: ``d = [F_L, M_d, tau_d, mu, nu]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B), a torque
-#: on the pulley (N m, about its shaft, the sign of tau), and two parameters as the logs of their factors: the load's
-#: mass is m_L exp(mu) and the pulley's inertia I_p exp(nu) (0 is the model's value, and every value is positive).
+#: ``d = [F_L, M_d, tau_d, mu, nu]``: a force on the load (N, in I), a moment on the quadrotor body (N m, in B), a
+#: torque on the pulley (N m, about its shaft, the sign of tau), and two parameters as the logs of their factors: the
+#: load's mass is m_L exp(mu) and the pulley's inertia I_p exp(nu) (0 is the model's value, every value positive).
 ND = 9
 D_FORCE = slice(0, 3)
 D_MOMENT = slice(3, 6)

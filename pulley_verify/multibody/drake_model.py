@@ -132,8 +132,9 @@ class DrakeModel:
         return np.array([u[S.TAU] / self.params.r])
 
     def apply_inputs(self, context, u: np.ndarray, d: np.ndarray | None = None) -> None:
-        """Fix the plant's input ports of a context to the paper's input ``u`` (5,) and disturbance ``d`` (8,, its load-mass entry 0): the
-        load force F_L on the load, M_d added to M and tau_d to the pulley's torque (not to its reaction)."""
+        """Fix the plant's input ports of a context to the paper's input ``u`` (5,) and disturbance ``d`` (9,, its
+        parameter entries 0): the load force F_L on the load, M_d added to M and tau_d to the pulley's torque (not to
+        its reaction)."""
         u = np.asarray(u, dtype=float)
         forces = [self.body_wrench(context, u)]
         actuation = self.generalized_actuation(u)
