@@ -69,8 +69,9 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
 
     ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
     alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
-    ``d`` (7, default 0): the disturbance [F_L, M_d, tau_d]. F_L acts on the load, so the load's acceleration gains
-    (I - p p^T) F_L / m_L across the cable, (4) gains (m_Q / m_L) p x F_L and the cable pulls with
+    ``d`` (9, default 0): the disturbance [F_L, M_d, tau_d, mu, nu]. The load's mass is m_L exp(mu) and the pulley's
+    inertia I_p exp(nu) in every term below (m_L and I_p stand for them). F_L acts on the load, so the load's
+    acceleration gains (I - p p^T) F_L / m_L across the cable, (4) gains (m_Q / m_L) p x F_L and the cable pulls with
     T = -m_L p.(v_L' + g e3) + p.F_L; M_d adds to M in (5) and tau_d to tau in the second row of (6) (only there).
     """
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
@@ -125,7 +126,8 @@ def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
 
     extending the paper's attitude equation and the pulley row of `_accelerations`, with T = T_0 - (m_Q m_L / m) L''
     from the translational rows (the load and the quadrotor along p), which are the paper's cable and load rows
-    unchanged (with the load force F_L as in `_accelerations`). Hanging still is an equilibrium at M = 0
+    unchanged (with the load force F_L, the load mass m_L exp(mu) and the pulley inertia I_p exp(nu) as in
+    `_accelerations`). Hanging still is an equilibrium at M = 0
     (`hover_input` with ``dynamics="exact"``).
     """
     p, phi = x[S.P], x[S.PHI]
@@ -273,9 +275,10 @@ def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray |
     equation turns into a pitching acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the
     rotors. With ``dynamics="exact"`` (`exact_rotor_accelerations`) the reaction is internal and M = 0.
 
-    ``d`` (7,): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
-    MPC's target): the vertical load force F_z (f = m g - F_z, T = m_L g - F_z, tau = -r T - tau_d) and the body
-    moment (M = tau e_p - M_d, or -M_d). A horizontal load force would swing the cable and has no such equilibrium.
+    ``d`` (9,): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
+    MPC's target), with the load's mass m_L' = m_L exp(mu): the vertical load force F_z (f = (m_Q + m_L') g - F_z,
+    T = m_L' g - F_z, tau = -r T - tau_d) and the body moment (M = tau e_p - M_d, or -M_d). A horizontal load force
+    would swing the cable and has no such equilibrium; the pulley inertia (nu) does not enter.
     """
     if dynamics not in MODEL_DYNAMICS:
         raise ValueError(f"unknown model dynamics {dynamics!r}; known: {', '.join(MODEL_DYNAMICS)}")

@@ -115,21 +115,19 @@ def overview_figure(runs: list[tuple[Trajectory, Scenario, str]], params: Physic
 
 
 def known_mismatch(traj: Trajectory, scenario: Scenario, params: PhysicalParams) -> np.ndarray:
-    """The disturbance (T - 1, 8) the plant's known mismatch amounts to, NaN where it is not known in closed form:
+    """The disturbance (T - 1, 9) the plant's known mismatch amounts to, NaN where it is not known in closed form:
     a load of mass factor k is mu = ln k and no force (the estimator may split it at rest, where mu and F_z act
-    alike), a pulley of inertia factor j is nu = ln j; the paper's model flown on the drake-hifi plant misses the
-    motor's reaction, a moment tau e_p on the body (the rotor terms are left out)."""
+    alike), a pulley of inertia factor j is nu = ln j, with no torque; the paper's model flown on the drake-hifi plant
+    misses the motor's reaction, a moment tau e_p on the body (the rotor terms are left out)."""
     out = np.full((len(traj.u), S.ND), np.nan)
-    factor = scenario.plant.load_mass_factor
     out[:, S.D_FORCE] = 0.0
-    out[:, S.D_LOAD_MASS] = np.log(factor)
+    out[:, S.D_TORQUE] = 0.0
+    out[:, S.D_LOAD_MASS] = np.log(scenario.plant.load_mass_factor)
     out[:, S.D_PULLEY_INERTIA] = np.log(scenario.plant.pulley_inertia_factor)
     if scenario.plant.model == "drake-hifi" and scenario.model.dynamics == "paper":
         out[:, S.D_MOMENT] = traj.u[:, S.TAU, None] * params.e_p[None, :]
-    elif scenario.plant.pulley_inertia_factor == 1.0:
+    else:
         out[:, S.D_MOMENT] = 0.0
-    if scenario.plant.pulley_inertia_factor == 1.0 and factor == 1.0:
-        out[:, S.D_TORQUE] = 0.0
     return out
 
 
