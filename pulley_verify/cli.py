@@ -121,7 +121,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from pulley_verify.params import load_params
-    from pulley_verify.report.build import REPORT_PLANTS, build_report
+    from pulley_verify.report.build import MISMATCH_SCENARIOS, REPORT_PLANTS, build_report
     from pulley_verify.resources import data_dir
     from pulley_verify.scenario import load_scenario, paper_scenarios
 
@@ -134,8 +134,10 @@ def _cmd_report(args: argparse.Namespace) -> int:
     for plant in plants:
         if plant not in REPORT_PLANTS:
             raise ConfigError(f"must be among {', '.join(REPORT_PLANTS)} (or none)", key="--plants", value=plant)
+    mismatch = (MISMATCH_SCENARIOS if args.mismatch is None else () if args.mismatch == "none"
+                else tuple(name.strip() for name in args.mismatch.split(",") if name.strip()))
     report = build_report(args.out, params, scenarios=scenarios, bench_scenario=bench_scenario,
-                          progress=not args.quiet, plants=plants)
+                          progress=not args.quiet, plants=plants, mismatch_scenarios=mismatch)
     failed = [name for name, result in report.scenarios.items() if not result.passed]
     print(f"wrote {args.out / 'index.html'}: {len(report.scenarios)} scenarios"
           + (f"; not passed: {', '.join(failed)}" if failed else "; all reached, collision-free, verified")
@@ -271,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--no-bench", action="store_true", help="skip the timing benchmark (Table 3)")
     report.add_argument("--plants", default=",".join(DRAKE_PLANTS),
                         help=f"Drake plants each scenario is also flown on (default {','.join(DRAKE_PLANTS)}; "
+                             "none)")
+    report.add_argument("--mismatch",
+                        help="scenario names also flown on mismatched plants (hifi, load 0.6x and 1.4x) with the "
+                             "estimator on and off (default: report.build.MISMATCH_SCENARIOS, fig4a,fig4d,fig5c; "
                              "none)")
     report.add_argument("--params", type=Path, help="parameter TOML (default: models/default.toml)")
     report.add_argument("--quiet", action="store_true", help="no progress bar")

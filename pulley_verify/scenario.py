@@ -177,14 +177,15 @@ class EstimatorSettings:
     disturbance_rate_std: tuple[float, ...]  #: random walk of d: force N/s^0.5, moment N m/s^0.5, torque N m/s^0.5
     initial_disturbance_std: tuple[float, ...]  #: std of d at the start: N, N m, N m
     #: random walk of the log parameter factors [mu (load mass), nu (pulley inertia)], 1/s^0.5
-    parameter_rate_std: tuple[float, ...] = (0.05, 0.05)
-    initial_parameter_std: tuple[float, ...] = (0.3, 1.0)  #: std of [mu, nu] at the start
+    parameter_rate_std: tuple[float, ...]
+    initial_parameter_std: tuple[float, ...]  #: std of [mu, nu] at the start
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
 ESTIMATOR_OFF = EstimatorSettings(enabled=False, compensate_delay=True, measurement_std=(1e-3,) * 6,
                                   process_std=(1e-3,) * 6, disturbance_rate_std=(1.0,) * 3,
-                                  initial_disturbance_std=(1.0,) * 3)
+                                  initial_disturbance_std=(1.0,) * 3, parameter_rate_std=(1.0,) * 2,
+                                  initial_parameter_std=(1.0,) * 2)
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,23 @@ def test_the_report_writes_its_pages_figures_replays_and_runs(report_dir):
     assert results == render_results(data) and "| fig5a | pass |" in results
 
 
+def test_the_report_flies_the_mismatched_plants_with_and_without_the_estimator(report_dir):
+    """fig4a (of the default mismatch scenarios) on the hifi plant and with a load 0.6x and 1.4x: with the estimator
+    every run reaches the goal and passes verify, and finds the load; without it the hifi plant settles short."""
+    data = json.loads((report_dir / "report.json").read_text())
+    rows = {(row["label"], row["estimator"]): row for row in data["mismatch"]}
+    assert {row["scenario"] for row in data["mismatch"]} == {"fig4a"} and len(rows) == 6
+    for (label, estimator), row in rows.items():
+        assert "error" not in row and (report_dir / row["run_dir"] / "verify.json").exists()
+        if estimator:
+            assert row["reached"] and row["final_error_m"] < 0.02 and row["verify"]["passed"], label
+    assert rows[("drake, load 0.6x", True)]["estimated_load_mass_factor"] == pytest.approx(0.6, rel=0.03)
+    assert rows[("drake, load 1.4x", True)]["estimated_load_mass_factor"] == pytest.approx(1.4, rel=0.03)
+    assert rows[("drake-hifi", False)]["final_error_m"] > 0.1
+    assert "Mismatched plants, with and without the estimator" in (report_dir / "index.html").read_text()
+    assert "## Mismatched plants" in (report_dir / "RESULTS.md").read_text(encoding="utf-8")
+
+
 def test_no_page_references_a_network_resource(report_dir):
     for page in [report_dir / "index.html", *report_dir.glob("*_replay.html")]:
         match = FETCHED.search(page.read_text())

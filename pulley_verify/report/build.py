@@ -9,6 +9,7 @@ Layout of ``out`` (default ``reports/``):
     <scenario>.png             the run in the style of the paper's Fig. 4 / 5
     <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
     runs/<scenario>/           the `plan` run directory (`pulley_verify.run_record`), with its verify report
+    runs/<scenario>_<plant>_estimator_<on|off>/   the mismatch study's runs (`MISMATCH_PLANTS`)
 
 Each scenario's files are written atomically as it completes; a Ctrl-C stops after the current scenario and still
 writes index.html and report.json for what is done. Runs are deterministic (no randomness but the seeded
@@ -22,9 +23,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from pydrake.geometry import Meshcat
 from tqdm import tqdm
 
+from pulley_verify import state as S
 from pulley_verify.bench import PAPER_TABLE_3, bench, machine, versions
 from pulley_verify.consistency import check_model
 from pulley_verify.interrupt import DeferredInterrupt
@@ -51,6 +54,29 @@ from pulley_verify.verify.settings import STEP_DEFECT_TOLERANCE, SUBSAMPLES
 
 #: Drake plants each scenario is also flown on (`plan --plant`), compared with the closed-form plant's run.
 REPORT_PLANTS = DRAKE_PLANTS
+
+
+@dataclass(frozen=True)
+class MismatchPlant:
+    """A plant the MPC's model does not describe: a Drake plant, its load mass a factor of the model's."""
+
+    plant: str  #: a name of `pulley_verify.scenario.DRAKE_PLANTS`
+    load_mass_factor: float = 1.0
+
+    @property
+    def label(self) -> str:
+        return self.plant + ("" if self.load_mass_factor == 1.0 else f", load {self.load_mass_factor:g}x")
+
+    @property
+    def slug(self) -> str:
+        return self.plant + ("" if self.load_mass_factor == 1.0 else f"_load{self.load_mass_factor:g}")
+
+
+#: The mismatch study: each plant flown with and without the estimator (issue 13's real-vehicle targets: the hifi
+#: plant, and a load 0.6x and 1.4x the model's).
+MISMATCH_PLANTS = (MismatchPlant("drake-hifi"), MismatchPlant("drake", 0.6), MismatchPlant("drake", 1.4))
+#: The scenarios of the mismatch study, by name: the reference tunnel, the lowest gap and the longest tunnel.
+MISMATCH_SCENARIOS = ("fig4a", "fig4d", "fig5c")
 
 
 def verify_digest(report: VerificationReport) -> dict:
@@ -132,6 +158,35 @@ def compare_plants(scenario, run_dir: Path, traj, params: PhysicalParams,
     return result
 
 
+def mismatch_runs(scenario, runs_dir: Path, params: PhysicalParams, plants: tuple[MismatchPlant, ...] = MISMATCH_PLANTS,
+                  interrupt: DeferredInterrupt | None = None) -> list[dict]:
+    """``scenario`` flown on each mismatched plant with the estimator on and off, each run verified (its directory
+    under ``runs_dir``); a run that raises is a row with its error (a plant's integrator can fail on a wild flight).
+    Stops before the next run once ``interrupt`` is requested."""
+    rows = []
+    for case in plants:
+        for estimator in (True, False):
+            if interrupt is not None and interrupt.requested:
+                return rows
+            flown = scenario.with_plant(case.plant, load_mass_factor=case.load_mass_factor).with_mpc(
+                estimator=estimator)
+            run_dir = runs_dir / f"{scenario.name}_{case.slug}_estimator_{'on' if estimator else 'off'}"
+            row = {"scenario": scenario.name, "plant": case.plant, "load_mass_factor": case.load_mass_factor,
+                   "label": case.label, "estimator": estimator, "run_dir": f"runs/{run_dir.name}"}
+            try:
+                traj, summary = plan(flown, run_dir, params)
+                verification = verify_and_write(run_dir, params)
+            except Exception as exc:  # that run's outcome, not the report's: recorded, and the study goes on
+                rows.append({**row, "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            final = traj.disturbance_estimate[-1] if len(traj.u) else np.zeros(S.ND)
+            rows.append({**row, "reached": summary.reached, "final_error_m": summary.final_error_m,
+                         "status": summary.status, "verify": verify_digest(verification),
+                         "estimated_load_mass_factor": float(np.exp(final[S.D_LOAD_MASS])),
+                         "estimated_pulley_inertia_factor": float(np.exp(final[S.D_PULLEY_INERTIA]))})
+    return rows
+
+
 @dataclass
 class Report:
     """What `build_report` made: the typed scenario results and report.json's data."""
@@ -146,13 +201,15 @@ class Report:
 
 def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Path] | None = None,
                  bench_scenario: Path | None = None, consistency_states: int = 300, progress: bool = True,
-                 plants: tuple[str, ...] = REPORT_PLANTS) -> Report:
-    """Build the report in ``out``; returns the scenario results and what report.json holds."""
+                 plants: tuple[str, ...] = REPORT_PLANTS,
+                 mismatch_scenarios: tuple[str, ...] = MISMATCH_SCENARIOS) -> Report:
+    """Build the report in ``out``; returns the scenario results and what report.json holds. The scenarios named in
+    ``mismatch_scenarios`` are also flown on `MISMATCH_PLANTS`, with and without the estimator."""
     out = Path(out)
     scenario_paths = list(scenarios) if scenarios is not None else paper_scenarios()
     started = time.time()
     data: dict = {"scenarios": {}, "machine": machine(), "versions": versions(), "params": params.to_dict(),
-                  "interrupted": False}
+                  "interrupted": False, "mismatch": []}
     results: dict[str, ScenarioResult] = {}
     with DeferredInterrupt() as interrupt:
         steps = tqdm(total=len(scenario_paths) + 2, desc="report", unit="part", disable=not progress)
@@ -181,6 +238,8 @@ def build_report(out: str | Path, params: PhysicalParams, *, scenarios: list[Pat
                 plants=compare_plants(scenario, run_dir, traj, params, plants), figure=f"{scenario.name}.png",
                 replay=f"{scenario.name}_replay.html", run_dir=f"runs/{scenario.name}", source=portable_path(path))
             data["scenarios"][scenario.name] = results[scenario.name].to_json()
+            if scenario.name in mismatch_scenarios:
+                data["mismatch"] += mismatch_runs(scenario, out / "runs", params, interrupt=interrupt)
             steps.update(1)
         for prefix, title in (("fig4", "Fig. 4: tunnels of decreasing height"),
                               ("fig5", "Fig. 5: tunnels of increasing length")):
@@ -349,9 +408,30 @@ def _sweeps_section(sweeps: list[dict]) -> tuple[str, str]:
             + "".join(parts))
 
 
+def _mismatch_section(rows: list[dict]) -> tuple[str, str]:
+    table = []
+    for row in rows:
+        head = [row["scenario"], row["label"], "on" if row["estimator"] else "off"]
+        if "error" in row:
+            table.append([*head, H.Raw(f"<b>raised</b>: {H.esc(row['error'])}"), "", "", "", ""])
+            continue
+        v = row["verify"]
+        table.append([*head, H.Raw(f"{H.verdict(row['reached'])} ({row['final_error_m']:.3f})"),
+                      H.verdict(v["passed"], "pass", "FAIL"), H.Raw(_cm(v["min_clearance_m"])),
+                      f"{v['min_tension_N']:.2f}",
+                      f"{row['estimated_load_mass_factor']:.3f} / {row['estimated_pulley_inertia_factor']:.3f}"
+                      if row["estimator"] else ""])
+    return ("Mismatched plants, with and without the estimator", H.table(
+        ["scenario", "plant", "estimator", "reached (final error m)", "verify", "min clearance (cm)",
+         "min tension (N)", "estimated load mass / pulley inertia factor"], table)
+        + "<p class='small'>Each run judged by verify on the plant that flew (docs/real-vehicle.md).</p>")
+
+
 def render_index(data: dict, results: dict[str, ScenarioResult]) -> str:
     """index.html from the scenario results and report.json's data (machine, bench, model consistency, sweeps)."""
     sections = [_results_section(results), _verification_section(results)]
+    if data.get("mismatch"):
+        sections.append(_mismatch_section(data["mismatch"]))
     if "bench" in data:
         sections.append(_bench_section(data["bench"]))
     sections += [_consistency_section(data["model_consistency"]), _figures_section(data, results)]

@@ -89,6 +89,26 @@ def _verification_section(scenarios: dict) -> list[str]:
             *_table(headers, rows), ""]
 
 
+def _mismatch_section(rows: list[dict]) -> list[str]:
+    table = []
+    for row in rows:
+        head = [row["scenario"], row["label"], "on" if row["estimator"] else "off"]
+        if "error" in row:
+            table.append([*head, f"**raised**: {row['error']}", DASH, DASH, DASH, DASH])
+            continue
+        v = row["verify"]
+        estimate = (f"{row['estimated_load_mass_factor']:.3f} / {row['estimated_pulley_inertia_factor']:.3f}"
+                    if row["estimator"] else DASH)
+        table.append([*head, f"{_yes(row['reached'])} ({row['final_error_m']:.3f})",
+                      "pass" if v["passed"] else "**FAIL** (" + ", ".join(v["failures"]) + ")",
+                      _fixed(v["min_clearance_m"], 2, 100), _fixed(v["min_tension_N"], 2), estimate])
+    return ["## Mismatched plants, with and without the estimator", "",
+            "Each scenario on the hifi plant and on Drake's plant with the load 0.6x and 1.4x the model's, the "
+            "offset-free MPC's estimator on and off; each run judged by `verify` on the plant that flew.", "",
+            *_table(["scenario", "plant", "estimator", "reached (final error m)", "verify", "min clearance (cm)",
+                     "min tension (N)", "estimated load mass / pulley inertia factor"], table), ""]
+
+
 def _run_row(label: str, run: dict, paper: dict | None) -> list[str]:
     outcome = ("reached" if run["reached"] else "goal not reached") + (
         ", collision-free" if run["collision_free"] else ", **collision**")
@@ -162,6 +182,8 @@ def render_results(data: dict) -> str:
              + ("; **interrupted**: only the scenarios below were run" if data.get("interrupted") else "") + ".", ""]
     if data["scenarios"]:
         lines += _scenario_section(data["scenarios"]) + _verification_section(data["scenarios"])
+    if data.get("mismatch"):
+        lines += _mismatch_section(data["mismatch"])
     if "bench" in data:
         lines += _bench_section(data["bench"])
     if "model_consistency" in data:
