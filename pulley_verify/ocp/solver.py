@@ -144,7 +144,8 @@ class GaussNewtonSqp:
         sv = self.scenario.solver
         return GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
                              backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
-                             max_iter=sv.qp_max_iter, curvature_patterns=curvature_patterns)
+                             max_iter=sv.qp_max_iter, curvature_patterns=curvature_patterns,
+                             backend_options={"build": sv.hpipm_build} if sv.qp_backend == "hpipm" else None)
 
     def nlp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats,
                       ws: np.ndarray) -> tuple[QpResult, Linearization]:
