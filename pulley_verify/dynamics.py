@@ -56,9 +56,11 @@ def euler_rate_matrix_sym(phi_theta_psi):
 MODEL_DYNAMICS = SCENARIO_MODELS
 
 
-def _disturbance_parts(d):
-    """(F_L, M_d, tau_d) of a disturbance vector d (7) (see `pulley_verify.state.ND`)."""
-    return d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE]
+def _disturbance_parts(d, params: PhysicalParams):
+    """(F_L, M_d, tau_d, m_L exp(mu), I_p exp(nu)) of a disturbance vector d (9) (see `pulley_verify.state.ND`): the
+    external parts, the load's mass (kg) and the pulley's inertia (kg m^2)."""
+    return (d[S.D_FORCE], d[S.D_MOMENT], d[S.D_TORQUE], params.m_L * ca.exp(d[S.D_LOAD_MASS]),
+            params.I_p * ca.exp(d[S.D_PULLEY_INERTIA]))
 
 
 def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_pulley: bool = False, d=None):
@@ -67,18 +69,19 @@ def _accelerations(x, u, params: PhysicalParams, sign: dict[str, float], locked_
 
     ``locked_pulley``: the cable length is held fixed (a brake takes the torque): L'' = 0 and the first row of (6)
     alone gives the load's acceleration, the suspended-load model of Sreenath et al. without a pulley.
-    ``d`` (7, default 0): the disturbance [F_L, M_d, tau_d]. F_L acts on the load, so the load's acceleration gains
-    (I - p p^T) F_L / m_L across the cable, (4) gains (m_Q / m_L) p x F_L and the cable pulls with
+    ``d`` (9, default 0): the disturbance [F_L, M_d, tau_d, mu, nu]. The load's mass is m_L exp(mu) and the pulley's
+    inertia I_p exp(nu) in every term below (m_L and I_p stand for them). F_L acts on the load, so the load's
+    acceleration gains (I - p p^T) F_L / m_L across the cable, (4) gains (m_Q / m_L) p x F_L and the cable pulls with
     T = -m_L p.(v_L' + g e3) + p.F_L; M_d adds to M in (5) and tau_d to tau in the second row of (6) (only there).
     """
     p, phi, v_l = x[S.P], x[S.PHI], x[S.V_L]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
+    m_q, r, g = params.m_Q, params.r, params.g
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
     d = ca.DM.zeros(S.ND) if d is None else d
-    force_l, moment_d, tau_d = _disturbance_parts(d)
+    force_l, moment_d, tau_d, m_l, i_p = _disturbance_parts(d, params)
 
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
@@ -123,18 +126,19 @@ def exact_rotor_accelerations(x, u, d, params: PhysicalParams):
 
     extending the paper's attitude equation and the pulley row of `_accelerations`, with T = T_0 - (m_Q m_L / m) L''
     from the translational rows (the load and the quadrotor along p), which are the paper's cable and load rows
-    unchanged (with the load force F_L as in `_accelerations`). Hanging still is an equilibrium at M = 0
+    unchanged (with the load force F_L, the load mass m_L exp(mu) and the pulley inertia I_p exp(nu) as in
+    `_accelerations`). Hanging still is an equilibrium at M = 0
     (`hover_input` with ``dynamics="exact"``).
     """
     p, phi = x[S.P], x[S.PHI]
     omega, omega_b, length, length_dot = x[S.OMEGA], x[S.OMEGA_B], x[S.L], x[S.LDOT]
     f, moment, tau = u[S.THRUST], u[S.MOMENT], u[S.TAU]
-    m_q, m_l, r, i_p, g = params.m_Q, params.m_L, params.r, params.I_p, params.g
-    m_total = m_q + m_l
+    m_q, r, g = params.m_Q, params.r, params.g
     inertia_inv = ca.DM(np.linalg.inv(params.I_Q))
     inertia = ca.DM(params.I_Q)
     e_p = ca.DM(params.e_p)
-    force_l, moment_d, tau_d = _disturbance_parts(d)
+    force_l, moment_d, tau_d, m_l, i_p = _disturbance_parts(d, params)
+    m_total = m_q + m_l
     thrust_w = f * rotation_zyx_sym(phi)[:, 2]
     p_dot = ca.cross(omega, p)
     # the tension with L'' = 0, from the load's and the quadrotor's equations along p (p . p' = 0 on the sphere)
@@ -271,18 +275,20 @@ def hover_input(params: PhysicalParams, dynamics: str = "paper", d: np.ndarray |
     equation turns into a pitching acceleration -tau e_p / I_Q: the motor's reaction torque must be cancelled by the
     rotors. With ``dynamics="exact"`` (`exact_rotor_accelerations`) the reaction is internal and M = 0.
 
-    ``d`` (7,): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
-    MPC's target): the vertical load force F_z (f = m g - F_z, T = m_L g - F_z, tau = -r T - tau_d) and the body
-    moment (M = tau e_p - M_d, or -M_d). A horizontal load force would swing the cable and has no such equilibrium.
+    ``d`` (9,): the equilibrium under the disturbance's parts that hanging straight down can balance (the offset-free
+    MPC's target), with the load's mass m_L' = m_L exp(mu): the vertical load force F_z (f = (m_Q + m_L') g - F_z,
+    T = m_L' g - F_z, tau = -r T - tau_d) and the body moment (M = tau e_p - M_d, or -M_d). A horizontal load force
+    would swing the cable and has no such equilibrium; the pulley inertia (nu) does not enter.
     """
     if dynamics not in MODEL_DYNAMICS:
         raise ValueError(f"unknown model dynamics {dynamics!r}; known: {', '.join(MODEL_DYNAMICS)}")
     d = np.zeros(S.ND) if d is None else np.asarray(d, dtype=float)
     force_z = d[S.D_FORCE][2]
-    tension = params.m_L * params.g - force_z
+    load_mass = params.m_L * np.exp(d[S.D_LOAD_MASS])
+    tension = load_mass * params.g - force_z
     tau = -params.r * tension - d[S.D_TORQUE]
     u = np.zeros(S.NU)
-    u[S.THRUST] = params.m_total * params.g - force_z
+    u[S.THRUST] = (params.m_Q + load_mass) * params.g - force_z
     u[S.MOMENT] = (tau * params.e_p if dynamics == "paper" else 0.0) - d[S.D_MOMENT]
     u[S.TAU] = tau
     return u

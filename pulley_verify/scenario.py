@@ -176,12 +176,16 @@ class EstimatorSettings:
     process_std: tuple[float, ...]  #: std of the state's process noise per MPC interval, the same blocks and units
     disturbance_rate_std: tuple[float, ...]  #: random walk of d: force N/s^0.5, moment N m/s^0.5, torque N m/s^0.5
     initial_disturbance_std: tuple[float, ...]  #: std of d at the start: N, N m, N m
+    #: random walk of the log parameter factors [mu (load mass), nu (pulley inertia)], 1/s^0.5
+    parameter_rate_std: tuple[float, ...]
+    initial_parameter_std: tuple[float, ...]  #: std of [mu, nu] at the start
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
 ESTIMATOR_OFF = EstimatorSettings(enabled=False, compensate_delay=True, measurement_std=(1e-3,) * 6,
                                   process_std=(1e-3,) * 6, disturbance_rate_std=(1.0,) * 3,
-                                  initial_disturbance_std=(1.0,) * 3)
+                                  initial_disturbance_std=(1.0,) * 3, parameter_rate_std=(1.0,) * 2,
+                                  initial_parameter_std=(1.0,) * 2)
 
 
 @dataclass(frozen=True)
@@ -498,7 +502,9 @@ def _read_estimator(estimator: Table) -> EstimatorSettings:
         measurement_std=tuple(estimator.vector("measurement_std", 6, positive=True).tolist()),
         process_std=tuple(estimator.vector("process_std", 6, positive=True).tolist()),
         disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
-        initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()))
+        initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()),
+        parameter_rate_std=tuple(estimator.vector("parameter_rate_std", 2, positive=True).tolist()),
+        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()))
     estimator.finish()
     return values
 
