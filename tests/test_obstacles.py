@@ -84,8 +84,9 @@ def test_the_disc_rows_bound_the_tilted_cylinders_top_from_above(params):
                                      + np.sin(angles)[:, None] * rotation[:, 1])
                + 0.5 * g.quadrotor_height * rotation[:, 2])
         sampled = rim[:, 2].max()  # the top face's rim is the highest part for a tilt below 90 deg
-        bound = float(np.max(rims(attitude)))
-        np.testing.assert_allclose(np.asarray(rims(attitude)).ravel(),
+        heights = np.asarray(rims(attitude)).ravel()
+        bound = float(heights.max())
+        np.testing.assert_allclose(heights,
                                    np_disc_rim_heights(np.concatenate([np.zeros(6), attitude, np.zeros(11)]),
                                                        g.quadrotor_radius, g.quadrotor_height), rtol=1e-12)
         assert bound >= sampled - 1e-9
