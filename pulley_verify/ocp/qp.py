@@ -38,11 +38,10 @@ def hessian_patterns(jacobian_patterns: dict[str, np.ndarray]) -> dict[str, np.n
             "R": ((ju.T @ ju) > 0) | np.eye(S.NU, dtype=bool), "Q_N": ((jn.T @ jn) > 0) | np.eye(S.NX, dtype=bool)}
 
 
-def _padded(block: np.ndarray, size: int) -> np.ndarray:
-    """``block`` (n, n) in the top-left corner of a (size, size) zero matrix."""
-    out = np.zeros((size, size))
-    out[:block.shape[0], :block.shape[1]] = block
-    return out
+def _convex_part(blocks: np.ndarray) -> np.ndarray:
+    """Each symmetrized block of ``blocks`` (k, n, n) projected onto the positive semidefinite cone."""
+    values, vectors = np.linalg.eigh(0.5 * (blocks + blocks.transpose(0, 2, 1)))
+    return (vectors * np.maximum(values, 0.0)[:, None, :]) @ vectors.transpose(0, 2, 1)
 
 
 class GaussNewtonQp:
@@ -122,12 +121,11 @@ class GaussNewtonQp:
         ``terminal`` (20, 20) in dx_N, each block projected onto the positive semidefinite cone (its negative
         eigenvalues set to zero), so the QP stays convex. The terms must lie in this QP's ``curvature_patterns``."""
         nx = S.NX
-        blocks = np.concatenate([stage, _padded(terminal, stage.shape[1])[None]])
-        blocks = 0.5 * (blocks + blocks.transpose(0, 2, 1))
-        values, vectors = np.linalg.eigh(blocks)
-        convex = (vectors * np.maximum(values, 0.0)[:, None, :]) @ vectors.transpose(0, 2, 1)
-        Q, S_, R = data.Q + convex[:, :nx, :nx], data.S + convex[:-1, nx:, :nx], data.R + convex[:-1, nx:, nx:]
-        return dataclasses.replace(data, Q=Q, S=S_, R=R)
+        convex, convex_n = _convex_part(stage), _convex_part(terminal[None])[0]
+        Q = data.Q.copy()
+        Q[:-1] += convex[:, :nx, :nx]
+        Q[-1] += convex_n
+        return dataclasses.replace(data, Q=Q, S=data.S + convex[:, nx:, :nx], R=data.R + convex[:, nx:, nx:])
 
     @staticmethod
     def with_initial_state(data: StageQp, x0: np.ndarray) -> StageQp:

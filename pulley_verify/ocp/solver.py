@@ -118,10 +118,10 @@ class GaussNewtonSqp:
         return Iterate(np.tile(x_hat, (self.N + 1, 1)), np.tile(self.ocp.u_des(), (self.N, 1)),
                        np.zeros((self.N, S.NX)))
 
-    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats,
-                      ws: np.ndarray | None = None) -> tuple[QpResult, np.ndarray, Linearization]:
+    def sqp_iteration(self, it: Iterate, ps: np.ndarray, stats: StepStats) -> tuple[QpResult, np.ndarray,
+                                                                                     Linearization]:
         """Linearize at ``it``, assemble and solve the QP; returns the QP result, windows and linearization."""
-        data, ws, lin = self.linearize_and_assemble(it, ps, stats, ws)
+        data, ws, lin = self.linearize_and_assemble(it, ps, stats)
         return self.solve_qp(data, stats), ws, lin
 
     @property
@@ -130,9 +130,9 @@ class GaussNewtonSqp:
         curvature, sum y_i d2 g_i with the multipliers of the last QP. Built once, on first use; without rows it is
         the RTI's QP.
 
-        Gauss-Newton leaves the rows' curvature out. Where a curved row is active (the tilted rotor disc's extent
-        R sqrt(R31^2 + R32^2 + eps^2) against a plate, near level), the steps then alternate between two points:
-        fig4d's converged start plan did, 2.5e-4 KKT after 200 iterations; with the curvature it converges in 41."""
+        Gauss-Newton leaves the rows' curvature out. Where a curved row is active, the steps can then alternate
+        between two points: with the first disc row (the smoothed norm R sqrt(R31^2 + R32^2 + eps^2), since replaced)
+        fig4d's converged start plan did, 2.5e-4 KKT after 200 iterations; with the curvature it converged in 41."""
         if not self.ocp.ng:
             return self.qp
         if self._nlp_qp is None:

@@ -286,7 +286,7 @@ class Transcription:
         group = compile_functions("row_curvature", [stage, terminal], self.scenario.solver.codegen)
         self.codegen.append(group)
         # a PSD projection fills in each connected block of the Hessian's graph: the patterns cover those blocks
-        pattern, nx = _connected_blocks(_pattern(h) | _padded_pattern(_pattern(h_n), S.NX + S.NU)), S.NX
+        pattern, nx = _connected_blocks(_pattern(h) | np.pad(_pattern(h_n), (0, S.NU))), S.NX
         return {"stage": BufferedCall(group.functions["row_curvature"].map(self.N)),
                 "terminal": BufferedCall(group.functions["terminal_row_curvature"]),
                 "patterns": {"Q": pattern[:nx, :nx], "S": pattern[nx:, :nx], "R": pattern[nx:, nx:]}}
@@ -417,13 +417,6 @@ class Transcription:
         x_low = np.array([length_low, -b.tilt, -b.tilt])
         x_high = np.array([length_high, b.tilt, b.tilt])
         return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)
-
-
-def _padded_pattern(pattern: np.ndarray, size: int) -> np.ndarray:
-    """``pattern`` (n, n) in the top-left corner of a (size, size) False matrix."""
-    out = np.zeros((size, size), dtype=bool)
-    out[:pattern.shape[0], :pattern.shape[1]] = pattern
-    return out
 
 
 def _connected_blocks(pattern: np.ndarray) -> np.ndarray:
