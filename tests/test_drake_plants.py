@@ -194,3 +194,10 @@ def test_the_diagram_keeps_its_log_in_the_context(params, short_scenario):
     updates = controller.updates(controller.GetMyContextFromRoot(context))
     assert [round(e.t / scenario.horizon.dt) for e in updates] == [0, 1, 2]  # the update at the end time is not due
     assert controller.updates(controller.GetMyContextFromRoot(before)) == ()
+
+
+def test_the_diagram_controller_refuses_an_input_latency_of_a_whole_step_or_more():
+    from pulley_verify.mpc_diagram import MpcController
+
+    with pytest.raises(ValueError, match=r"input_latency must be in \[0, dt = 0.06\) s, not 0.06"):
+        MpcController(None, None, 0.06, np.zeros(S.NU), input_latency=0.06)
