@@ -1,6 +1,6 @@
 """The RTI step in thread CPU time: one closed loop of a scenario, each MPC step's CPU time (ms) printed as JSON.
 
-    PYTHONPATH=<tree> .venv/bin/python benchmarks/rti_cpu_time.py ocp/fig4a.toml [--json out.json]
+    PYTHONPATH=<tree> .venv/bin/python benchmarks/rti_cpu_time.py ocp/fig4a.toml [--backend clarabel] [--json out.json]
 
 Run from each of two trees with its own ``PYTHONPATH`` (it uses only what both a tree without the two-phase RTI and
 one with it have), interleaved, and compare the runs pair by pair. `RtiSolver.feedback` and `prepare` (or `step`)
@@ -11,6 +11,7 @@ CPU time is steadier than the wall time `pulley-verify bench` reports, because w
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -23,9 +24,12 @@ from pulley_verify.params import load_params
 from pulley_verify.scenario import load_scenario
 
 
-def timed_flight(scenario_path: str) -> dict:
-    """Fly the scenario with the RTI solver; per-step thread CPU time statistics (ms) and QP iterations."""
+def timed_flight(scenario_path: str, backend: str | None = None) -> dict:
+    """Fly the scenario with the RTI solver (its QP backend, or ``backend``); per-step thread CPU time statistics
+    (ms) and QP iterations."""
     params, scenario = load_params(), load_scenario(scenario_path)
+    if backend is not None:
+        scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend))
     mpc = SOLVERS["rti"](params, scenario)
     per_step: list[float] = []
 
@@ -51,17 +55,19 @@ def timed_flight(scenario_path: str) -> dict:
         timed("step", True)
     trajectory = run_mpc(params, scenario, solver_object=mpc)
     ms = np.asarray(per_step) * 1e3
-    return {"scenario": scenario.name, "steps": int(ms.size), "mean_ms": float(ms.mean()),
-            "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
+    return {"scenario": scenario.name, "qp_backend": scenario.solver.qp_backend, "steps": int(ms.size),
+            "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+            "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
             "qp_iterations_mean": float(np.mean(trajectory.qp_iterations))}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenario")
+    parser.add_argument("--backend", default=None, help="QP backend (default: the scenario's)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    report = timed_flight(args.scenario)
+    report = timed_flight(args.scenario, args.backend)
     text = json.dumps(report, indent=2)
     if args.json is not None:
         args.json.write_text(text + "\n", encoding="utf-8")

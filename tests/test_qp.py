@@ -11,6 +11,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_ocp import kkt_residuals  # the QP's KKT conditions, written out independently of any backend
 
 from pulley_verify import codegen
 from pulley_verify import state as S
@@ -189,20 +190,21 @@ def test_the_optimized_build_is_opt_in(params, scenario):
         assert select_library("auto").kind == "optimized"
 
 
-def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded):
-    """HPIPM's row screening (rows that cannot become active masked out, checked after the solve, re-solved with
-    the violated ones) returns the solution of the QP with every row imposed (whose HPIPM solution the test above
-    compares with the cvxpy reference): primal step, slacks and multipliers, on a sequence where the steps grow
-    (residuals, shooting gaps and dx_0 about three times larger each QP), so masked rows are found violated and the
-    re-solve path runs."""
+@pytest.mark.parametrize("backend", ["hpipm-generic", "clarabel"])
+def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, backend):
+    """Row screening (rows that cannot become active left out, checked after the solve, re-solved with the violated
+    ones; Clarabel screens the bounds too) returns the solution of the QP with every row imposed (whose solution the
+    tests above compare with the cvxpy reference): primal step, slacks and multipliers, on a sequence where the steps
+    grow (residuals, shooting gaps and dx_0 about three times larger each QP), so rows left out are found violated and
+    the re-solve path runs."""
     solver, records = recorded
     ocp = solver.ocp
     rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 5, [10.0, 3.0, 30.0, 5.0],
                                                                   [100.0, 20.0, 1.0, 10.0])
     ng = soft.ng
-    options = {"tolerance": QP_TOLERANCE["hpipm"], "soft": soft}
-    screened = _qp(ocp, "hpipm-generic", patterns, **options)
-    full = _qp(ocp, "hpipm-generic", patterns, backend_options={"screen_rows": False}, **options)
+    options = {"tolerance": QP_TOLERANCE[backend.split("-")[0]], "soft": soft}
+    screened = _qp(ocp, backend, patterns, **options)
+    full = _qp(ocp, backend, patterns, backend_options={**_qp_options(backend), "screen_rows": False}, **options)
     assert screened.backend.screen_rows and not full.backend.screen_rows
     lin, xs, us = records[len(records) // 2]
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
@@ -222,7 +224,15 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded):
         data = screened.assemble(rows, xs, us, x0)
         ours, theirs = screened.solve(data), full.solve(data)
         assert ours.solved and theirs.solved, (ours.status, theirs.status)
-        _compare(ours.solution, theirs.solution, f"screened rows, steps scaled by {scale:g}")
+        if backend == "clarabel":
+            # Clarabel solves the small-step QPs of this sequence only to about 1e-4 relative of the step, screened
+            # or not (the cvxpy reference, itself Clarabel refined at 1e-13, is 2e-5 away): its screened solution
+            # is checked as a KKT point of the full QP, and against the full solve to that accuracy
+            residuals = kkt_residuals(data, ours.solution, soft, ocp.bounds.x_index)
+            assert max(residuals[0], residuals[1], -residuals[2], residuals[3]) < 1e-9, residuals
+            _compare(ours.solution, theirs.solution, f"screened rows, steps scaled by {scale:g}", tolerance=1e-3)
+        else:
+            _compare(ours.solution, theirs.solution, f"screened rows, steps scaled by {scale:g}")
         masked += screened.backend.masked_rows
     assert masked > 0, "no row was screened out: the comparison did not cover the masks"
     assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"

@@ -13,6 +13,14 @@ The QP of one Gauss-Newton SQP iteration, in the variables of a step from the li
 
 Multipliers follow one convention in every backend: each row is written ``expression (==, <=) 0`` as above and
 stationarity reads grad(cost) + sum_rows y_row grad(expression) = 0, with y >= 0 on the inequalities.
+
+Row screening, shared by the backends: an inequality that cannot become active in this QP is left out of the interior
+point, and the answer is still the full QP's. A row g + G dz <= 0 is kept when g + SCREEN_REACH_FACTOR |G| |dz_prev|
+>= 0, |dz_prev| the largest step per component of the previous QP (`step_reach`; every row is kept at the first
+solve): `rows_in_reach` for the soft rows, `bounds_in_reach` for the bounds (rows with G = +-1 on one variable).
+After the solve every row left out is checked at the step (`violated_rows`, `violated_bounds`); the rows found
+violated are put back and the QP solved again (then every row, if that happens `SCREEN_ROUNDS` times). A step that
+meets every row left out, with their multipliers and slacks zero, is a KKT point of the full QP.
 """
 
 from __future__ import annotations
@@ -23,6 +31,12 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from pulley_verify.ocp.linearization import SoftRowWeights
+
+#: A row is screened out when it stays met after this many times the previous step's reach (module docstring); only
+#: speed depends on it, the solution is the full QP's either way.
+SCREEN_REACH_FACTOR = 3.0
+#: Re-solves with the violated rows put back before every row is imposed.
+SCREEN_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -176,3 +190,48 @@ class LoadThenSolve:
         if self._loaded is None:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         return self.solve(replace(self._loaded, x0=np.ascontiguousarray(x0, dtype=float)))
+
+
+# --- row screening (module docstring) ---------------------------------------------------------------------------
+def step_reach(dxs: np.ndarray, dus: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(|dx| (nx,), |du| (nu,)): the largest step per component of a solution, the next screening's reach."""
+    return np.abs(dxs).max(axis=0), np.abs(dus).max(axis=0)
+
+
+def rows_in_reach(data: StageQp, reach: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray:
+    """Boolean (N + 1, ng): the soft rows that a step of SCREEN_REACH_FACTOR times ``reach`` (`step_reach`) could
+    make active, g + F (|Gx| |dx| + |Gu| |du|) >= 0; every row when ``reach`` is None."""
+    if reach is None:
+        return np.ones(data.g.shape, dtype=bool)
+    reach_x, reach_u = reach
+    value = np.abs(data.Gx) @ reach_x
+    value[:-1] += np.abs(data.Gu) @ reach_u
+    return data.g + SCREEN_REACH_FACTOR * value >= 0.0
+
+
+def violated_rows(data: StageQp, dxs: np.ndarray, dus: np.ndarray) -> np.ndarray:
+    """Boolean (N + 1, ng): the soft rows that the step (dxs (N + 1, nx), dus (N, nu)) violates, g + Gx dx + Gu du
+    > 0 (a violated row needs a positive slack, so it cannot be left out)."""
+    value = data.g + np.einsum("kij,kj->ki", data.Gx, dxs)
+    value[:-1] += np.einsum("kij,kj->ki", data.Gu, dus)
+    return value > 0.0
+
+
+def bounds_in_reach(data: StageQp, reach: tuple[np.ndarray, np.ndarray] | None,
+                    x_bounded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean (N, nu, 2) and (N, nxb, 2), [..., 0] the upper and [..., 1] the lower bounds of du_k and of
+    dx_k[x_bounded] (k = 1..N) that a step of SCREEN_REACH_FACTOR times ``reach`` could reach; all when None."""
+    if reach is None:
+        return (np.ones((*data.u_high.shape, 2), dtype=bool), np.ones((*data.x_high.shape, 2), dtype=bool))
+    reach_u = SCREEN_REACH_FACTOR * reach[1]
+    reach_x = SCREEN_REACH_FACTOR * reach[0][x_bounded]
+    return (np.stack([reach_u - data.u_high >= 0.0, data.u_low + reach_u >= 0.0], axis=-1),
+            np.stack([reach_x - data.x_high >= 0.0, data.x_low + reach_x >= 0.0], axis=-1))
+
+
+def violated_bounds(data: StageQp, dxs: np.ndarray, dus: np.ndarray,
+                    x_bounded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boolean (N, nu, 2) and (N, nxb, 2) as in `bounds_in_reach`: the bounds that the step violates."""
+    x = dxs[1:, x_bounded]
+    return (np.stack([dus > data.u_high, dus < data.u_low], axis=-1),
+            np.stack([x > data.x_high, x < data.x_low], axis=-1))

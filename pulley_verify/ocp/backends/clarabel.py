@@ -1,25 +1,52 @@
 """Clarabel (a sparse interior point on the whole KKT system) as a QP backend.
 
 The stage-wise QP is stacked once into a fixed sparsity pattern of structural nonzeros (those of the stage blocks'
-patterns in `QpStructure`: at N = 24, P has about 1.1k entries instead of the 7.7k of dense stage blocks, and the
-interior-point step costs about a quarter); each solve gathers the stage numbers into the CSC data by precomputed
-index maps (no Python loop over the horizon) and updates the solver in place. Explicit zeros inside the pattern
-are kept, so the pattern never changes.
+patterns in `QpStructure`); each solve gathers the stage numbers into the CSC data by precomputed index maps (no
+Python loop over the horizon). Explicit zeros inside the pattern are kept, so the pattern never changes.
 
 Stacked layout: z = [dx_0, du_0, dx_1, du_1, ..., dx_{N-1}, du_{N-1}, dx_N, s_0, ..., s_N]; rows of A z + s = b: the
 20 rows dx_0 = x0 and the N * 20 shooting gaps (zero cone), then the bound rows (+-1 times one variable, ordered
 (k, i, upper/lower)), the (N + 1) ng soft rows ``Gx_k dx_k + Gu_k du_k - s_k <= -g_k`` and the (N + 1) ng slack
 signs ``-s_k <= 0`` (nonnegative cone). Clarabel's convention (P z + q + A' y = 0, y >= 0 on the nonnegative cone)
 is the backends' convention, so the multipliers need no sign change.
+
+Row screening (``screen_rows``, on by default; `base`'s rule, shared with HPIPM): the soft rows and the bounds that
+cannot become active in this QP are left out of the problem Clarabel sees, a soft row together with its slack and
+the slack's sign row. Dropping rows changes the sparsity, so the problem solved is a `RowSubset` of the stacked
+pattern (its CSC structure and the entries it keeps, computed by masks); the solver of the last subset is updated in
+place while a QP needs exactly its rows, and a solver is set up for the new subset otherwise (about 3 ms at N = 40:
+AMD ordering, equilibration, the data crossing into Clarabel). A solver kept with rows the QP does not need was
+measured slower: each inactive row costs Clarabel's interior point iterations. After the solve every row left out is
+checked at the step and the QP solved again with the violated ones (`base`): the answer is the full QP's, the rows
+left out with zero slack and zero multiplier (the sign row of a left-out slack, whose multiplier is not reported,
+would carry l1).
+
+Two phases: `load` stacks the QP, screens it and hands Clarabel every number (setting a solver up if the subset
+changed); `solve_loaded` changes the 20 numbers of dx_0 = x0 and solves.
 """
 
 from __future__ import annotations
+
+import time
+from dataclasses import replace
 
 import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from pulley_verify.ocp.backends.base import LoadThenSolve, QpResult, QpStructure, StageQp, StagewiseSolution
+from pulley_verify.ocp.backends.base import (
+    SCREEN_ROUNDS,
+    QpResult,
+    QpStructure,
+    StageQp,
+    StagewiseSolution,
+    bounds_in_reach,
+    failed_solution,
+    rows_in_reach,
+    step_reach,
+    violated_bounds,
+    violated_rows,
+)
 
 #: Settings beyond the required ones (measured on fig4a at N = 40: docs/qp-backends.md).
 DEFAULT_SETTINGS: dict = {}
@@ -39,6 +66,7 @@ class SparsityMap:
         self.to_csc = (matrix.data - 1).astype(np.int64)  # csc.data[j] = entry to_csc[j]
         self.indices, self.indptr, self.shape = matrix.indices.copy(), matrix.indptr.copy(), shape
         self.nnz = rows.size
+        self.columns = np.repeat(np.arange(shape[1]), np.diff(self.indptr))  #: column of each CSC entry
 
     def matrix_from_data(self, data: np.ndarray) -> sp.csc_matrix:
         """CSC matrix with the pattern's structure (explicit zeros kept) and data in CSC order."""
@@ -46,6 +74,47 @@ class SparsityMap:
 
     def data(self, entry_values: np.ndarray) -> np.ndarray:
         return entry_values[self.to_csc]
+
+    def submatrix(self, keep_rows: np.ndarray, keep_cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(entries kept (boolean over the CSC data), indices, indptr) of the pattern restricted to the rows and
+        columns where ``keep_rows`` and ``keep_cols`` are True, renumbered; the kept data stays in CSC order."""
+        kept = keep_rows[self.indices] & keep_cols[self.columns]
+        new_row = np.cumsum(keep_rows) - 1
+        counts = np.bincount(self.columns[kept], minlength=self.shape[1])[keep_cols]
+        return kept, new_row[self.indices[kept]].astype(np.int64), np.concatenate([[0], np.cumsum(counts)])
+
+
+class RowSubset:
+    """The stacked QP with only some of its inequality rows: which rows and variables Clarabel sees, the CSC
+    structure of its P and A, and the entries of the full pattern's data that they keep."""
+
+    def __init__(self, stacked: StackedQp, soft: np.ndarray, bounds: np.ndarray) -> None:
+        self.soft, self.bounds = soft, bounds  #: boolean, the kept soft rows (n_slack,) and bound rows (n_bound,)
+        self.size = int(soft.sum() + bounds.sum())
+        keep_cols = np.concatenate([np.ones(stacked.n_primal, dtype=bool), soft])
+        keep_rows = np.concatenate([np.ones(stacked.n_eq, dtype=bool), bounds, soft, soft])
+        self.cols, self.rows = np.flatnonzero(keep_cols), np.flatnonzero(keep_rows)
+        self.n_eq, self.n_ineq = stacked.n_eq, self.rows.size - stacked.n_eq
+        self.p_kept, p_indices, p_indptr = stacked.P_map.submatrix(keep_cols, keep_cols)
+        self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols)
+        n = self.cols.size
+        self._p_structure = (p_indices, p_indptr, (n, n))
+        self._a_structure = (a_indices, a_indptr, (self.rows.size, n))
+
+    def equals(self, soft: np.ndarray, bounds: np.ndarray) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds)."""
+        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds))
+
+    def cones(self) -> list:
+        cones = [clarabel.ZeroConeT(self.n_eq)]
+        return [*cones, clarabel.NonnegativeConeT(self.n_ineq)] if self.n_ineq else cones
+
+    def matrices(self, p_data: np.ndarray, a_data: np.ndarray) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+        """P (upper triangle) and A of this subset from the full pattern's CSC data."""
+        p_indices, p_indptr, p_shape = self._p_structure
+        a_indices, a_indptr, a_shape = self._a_structure
+        return (sp.csc_matrix((p_data[self.p_kept], p_indices, p_indptr), shape=p_shape),
+                sp.csc_matrix((a_data[self.a_kept], a_indices, a_indptr), shape=a_shape))
 
 
 class StackedQp:
@@ -156,6 +225,10 @@ class StackedQp:
                             self._slack_signs])
         return p_data, q, a_data, b
 
+    def all_rows(self) -> RowSubset:
+        """The subset of every row: the full stacked QP."""
+        return RowSubset(self, np.ones(self.n_slack, dtype=bool), np.ones(self.n_bound, dtype=bool))
+
     def unstack(self, z: np.ndarray, y: np.ndarray) -> StagewiseSolution:
         """The stage-wise solution of a stacked primal-dual pair."""
         st = self.structure
@@ -177,19 +250,21 @@ class StackedQp:
         return (upper + sp.triu(upper, k=1).T).tocsc()
 
 
-class ClarabelBackend(LoadThenSolve):
-    """Clarabel on the stacked QP; set up on placeholder numbers in the final pattern, then updated in place.
+class ClarabelBackend:
+    """Clarabel on the stacked QP, its rows screened (``screen_rows``, module docstring); ``settings`` overrides
+    Clarabel's settings by name.
 
     Settings: presolve and the dropping of explicit zeros are off (required for in-place updates of a fixed
     pattern); iterative refinement is off, which at these tolerances changes the solution by less than the tolerance
-    and saves about a quarter of the time.
+    and saves about a quarter of the time. The solver of the full pattern is set up in the constructor, on
+    placeholder numbers, so the first MPC step does not pay for it.
     """
 
     name = "clarabel"
 
     def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
-                 settings: dict | None = None) -> None:
-        self.structure = structure
+                 screen_rows: bool = True, settings: dict | None = None) -> None:
+        self.structure, self.screen_rows = structure, screen_rows
         overrides = dict(DEFAULT_SETTINGS, **(settings or {}))
         stacked = self.stacked = StackedQp(structure)
         settings = clarabel.DefaultSettings()
@@ -205,22 +280,119 @@ class ClarabelBackend(LoadThenSolve):
                 raise ValueError(f"Clarabel has no setting {name!r}")
             setattr(settings, name, value)
         self.settings, self.setting_overrides = settings, overrides
-        self.cones = [clarabel.ZeroConeT(stacked.n_eq), clarabel.NonnegativeConeT(stacked.n_ineq)]
-        # the ordering and symbolic factorization happen now, not in the first MPC step
+        self._all_rows = stacked.all_rows()
         p_placeholder = stacked.diagonal_mask.astype(float)
         a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])[stacked._a_source]
-        self._solver = clarabel.DefaultSolver(stacked.P_map.matrix_from_data(p_placeholder), np.zeros(stacked.nz),
-                                              stacked.A_map.matrix_from_data(a_placeholder),
-                                              np.zeros(stacked.n_eq + stacked.n_ineq), self.cones, settings)
+        self._subset = self._all_rows
+        self._solver = self._set_up(self._subset, p_placeholder, np.zeros(stacked.nz), a_placeholder,
+                                    np.zeros(stacked.n_eq + stacked.n_ineq))
+        self._loaded: tuple | None = None  # (data, P data, q, A data, b) of the loaded QP
+        self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
+        self.setups = 1  #: Clarabel solvers set up so far (one per change of the screened rows beyond reuse)
+        self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
+        self.masked_rows = 0  #: soft rows and bounds left out of the last solve
 
+    def _set_up(self, subset: RowSubset, p_data, q, a_data, b) -> clarabel.DefaultSolver:
+        P, A = subset.matrices(p_data, a_data)
+        return clarabel.DefaultSolver(P, q[subset.cols], A, b[subset.rows], subset.cones(), self.settings)
+
+    # --- the two phases --------------------------------------------------------------------------------------
     def solve(self, data: StageQp) -> QpResult:
+        self.load(data)
+        return self._solve(data)
+
+    def load(self, data: StageQp) -> None:
+        """Stack ``data``, choose the rows it needs and hand every number to a solver for them."""
         self.structure.check(data)
         p_data, q, a_data, b = self.stacked.stack(data)
-        # Python lists cross into Clarabel faster than numpy arrays (0.3 vs 0.56 ms for P and A at N = 24)
-        self._solver.update(P=p_data.tolist(), q=q, A=a_data.tolist(), b=b)
-        solution = self._solver.solve()
+        self._loaded = (data, p_data, q, a_data, b)
+        if self.screen_rows:
+            bounds_u, bounds_x = bounds_in_reach(data, self._step_reach, self.structure.x_bounded)
+            self._use_rows(rows_in_reach(data, self._step_reach).ravel(),
+                           np.concatenate([bounds_u.ravel(), bounds_x.ravel()]))
+        else:
+            self._use_subset(self._all_rows)
+
+    def solve_loaded(self, x0: np.ndarray) -> QpResult:
+        """Solve the loaded QP with dx_0 fixed to ``x0`` instead (20 numbers of b change)."""
+        if self._loaded is None:
+            raise RuntimeError(f"{self.name}: solve_loaded before load")
+        if x0.shape != (self.structure.nx,):
+            raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
+        data, p_data, q, a_data, b = self._loaded
+        data = replace(data, x0=np.ascontiguousarray(x0, dtype=float))
+        b = b.copy()
+        b[:self.structure.nx] = x0
+        self._loaded = (data, p_data, q, a_data, b)
+        self._solver.update(b=b[self._subset.rows])
+        return self._solve(data)
+
+    # --- screening -------------------------------------------------------------------------------------------
+    def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
+        """Solve with exactly the rows (soft, bounds): the current solver if it has them, else a new one."""
+        subset = self._subset
+        if not subset.equals(soft, bounds):
+            subset = self._all_rows if self._all_rows.equals(soft, bounds) else RowSubset(self.stacked, soft, bounds)
+        self._use_subset(subset)
+
+    def _use_subset(self, subset: RowSubset) -> None:
+        _, p_data, q, a_data, b = self._loaded
+        if subset is self._subset:
+            # Python lists cross into Clarabel faster than numpy arrays (1.0 against 1.5 ms for P and A at N = 40)
+            self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols],
+                                A=a_data[subset.a_kept].tolist(), b=b[subset.rows])
+        else:
+            self._solver = self._set_up(subset, p_data, q, a_data, b)
+            self._subset = subset
+            self.setups += 1
+
+    def _solve(self, data: StageQp) -> QpResult:
+        start = time.perf_counter()
+        solution, iterations = self._interior_point()
+        if self.screen_rows:
+            x_bounded = self.structure.x_bounded
+            for round_ in range(SCREEN_ROUNDS + 1):
+                if str(solution.status) not in CLARABEL_SOLVED:
+                    break
+                dxs, dus = self._step(np.asarray(solution.x))
+                subset = self._subset
+                soft = violated_rows(data, dxs, dus).ravel() & ~subset.soft
+                bounds_u, bounds_x = violated_bounds(data, dxs, dus, x_bounded)
+                bounds = np.concatenate([bounds_u.ravel(), bounds_x.ravel()]) & ~subset.bounds
+                if not (soft.any() or bounds.any()):
+                    break
+                if round_ < SCREEN_ROUNDS:
+                    self._use_subset(RowSubset(self.stacked, subset.soft | soft, subset.bounds | bounds))
+                else:
+                    self._use_subset(self._all_rows)
+                self.screened_resolves += 1
+                solution, more = self._interior_point()
+                iterations += more
         status = str(solution.status)
-        z = np.asarray(solution.x)
-        solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(z)))
-        return QpResult(solution=self.stacked.unstack(z, np.asarray(solution.z)), status=status, solved=solved,
-                        iterations=int(solution.iterations), solve_time=float(solution.solve_time))
+        z_subset = np.asarray(solution.x)
+        solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(z_subset)))
+        subset, stacked = self._subset, self.stacked
+        self.masked_rows = self._all_rows.size - subset.size
+        if not np.all(np.isfinite(z_subset)):
+            return QpResult(solution=failed_solution(self.structure), status=status, solved=False,
+                            iterations=iterations, solve_time=time.perf_counter() - start)
+        z = np.zeros(stacked.nz)
+        z[subset.cols] = z_subset
+        y = np.zeros(stacked.n_eq + stacked.n_ineq)
+        y[subset.rows] = np.asarray(solution.z)
+        result = stacked.unstack(z, y)
+        if solved and self.screen_rows:
+            self._step_reach = step_reach(result.dxs, result.dus)
+        return QpResult(solution=result, status=status, solved=solved, iterations=iterations,
+                        solve_time=time.perf_counter() - start)
+
+    def _interior_point(self):
+        solution = self._solver.solve()
+        return solution, int(solution.iterations)
+
+    def _step(self, z_subset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dxs, dus) of a solution of the current subset (the primal variables come first in every subset)."""
+        st = self.structure
+        N, nx, nu = st.N, st.nx, st.nu
+        stages = z_subset[:N * (nx + nu)].reshape(N, nx + nu)
+        return np.vstack([stages[:, :nx], z_subset[None, N * (nx + nu):self.stacked.n_primal]]), stages[:, nx:]

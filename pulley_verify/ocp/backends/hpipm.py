@@ -44,7 +44,17 @@ import time
 
 import numpy as np
 
-from pulley_verify.ocp.backends.base import QpResult, QpStructure, StageQp, StagewiseSolution, failed_solution
+from pulley_verify.ocp.backends.base import (
+    SCREEN_ROUNDS,
+    QpResult,
+    QpStructure,
+    StageQp,
+    StagewiseSolution,
+    failed_solution,
+    rows_in_reach,
+    step_reach,
+    violated_rows,
+)
 from pulley_verify.ocp.backends.hpipm_c import (
     HPIPM_MODES,
     HPIPM_STATUS,
@@ -59,11 +69,6 @@ from pulley_verify.ocp.backends.optimized import select_library
 #: 1e-5 (relative) even at tight tolerances; partial condensing and warm start were slower with CasADi's BLASFEO.
 DEFAULT_MODE = "speed"
 DEFAULT_BLOCKS = 0
-#: A row is screened out when it stays met after this many times the previous step's reach (see the module
-#: docstring); only speed depends on it, the solution is the full QP's either way.
-SCREEN_REACH_FACTOR = 3.0
-#: Re-solves with the violated masked rows unmasked before every row is imposed.
-SCREEN_ROUNDS = 2
 #: A soft row whose slack's linear price is above this is scaled so that its price is this (module docstring).
 #: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): prices 10 to 100 cut the interior
 #: point's iterations in front of the tunnels by a fifth to a third and solve every QP; 300 and above (the extended
@@ -298,13 +303,7 @@ class HpipmBackend:
     def _screen(self, data: StageQp) -> None:
         """Choose the imposed rows of ``data`` from the previous step's reach; price the masked rows' slacks at 0."""
         self._loaded_data = data
-        if self._step_reach is None:
-            self._imposed[:] = 1.0
-        else:
-            reach_x, reach_u = self._step_reach
-            reach = np.abs(data.Gx) @ reach_x
-            reach[:-1] += np.abs(data.Gu) @ reach_u
-            np.greater_equal(data.g + SCREEN_REACH_FACTOR * reach, 0.0, out=self._imposed, casting="unsafe")
+        np.copyto(self._imposed, rows_in_reach(data, self._step_reach))
         np.multiply(self._l1, self._imposed, out=self._zu)
 
     def _apply_masks(self, *, set_prices: bool) -> None:
@@ -321,10 +320,7 @@ class HpipmBackend:
 
     def _violated_masked_rows(self, data: StageQp) -> np.ndarray:
         """Boolean (N + 1, ng): masked rows that the current solution violates, g + Gx dx + Gu du > 0."""
-        out = self._out
-        value = data.g + np.einsum("kij,kj->ki", data.Gx, out["x"])
-        value[:-1] += np.einsum("kij,kj->ki", data.Gu, out["u"][:-1])
-        return (self._imposed == 0.0) & (value > 0.0)
+        return (self._imposed == 0.0) & violated_rows(data, self._out["x"], self._out["u"][:-1])
 
     def solve(self, data: StageQp) -> QpResult:
         start = time.perf_counter()
@@ -365,7 +361,7 @@ class HpipmBackend:
         elapsed = time.perf_counter() - start
         solution = self._solution()
         if self.screen_rows and code == 0:
-            self._step_reach = (np.abs(solution.dxs).max(axis=0), np.abs(solution.dus).max(axis=0))
+            self._step_reach = step_reach(solution.dxs, solution.dus)
         solved = code == 0 and bool(np.all(np.isfinite(solution.dxs)) and np.all(np.isfinite(solution.dus)))
         if code != 0 and not np.all(np.isfinite(solution.dxs)):
             solution = failed_solution(self.structure)
