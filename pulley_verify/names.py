@@ -10,7 +10,7 @@ from __future__ import annotations
 #: QP solvers of the SQP iterations: HPIPM through its C API (Riccati interior point, the default) and Clarabel
 #: (sparse interior point on the whole KKT system).
 QP_BACKENDS = ("hpipm", "clarabel")
-#: HPIPM libraries of the "hpipm" backend (``[solver] hpipm_build``): CasADi's generic build (the default), the
-#: optional AVX2/FMA build (opt-in: its older HPIPM is unreliable on soft-row QPs; docs/qp-backends.md), or "auto"
-#: (the optimized build where it is installed and the CPU has AVX2 and FMA).
+#: HPIPM libraries of the "hpipm" backend (``[solver] hpipm_build``): CasADi's generic build, the optional
+#: optimized one (CasADi's HPIPM on an AVX2/FMA BLASFEO; docs/qp-backends.md), or "auto" (the default: the optimized
+#: build where it is installed and the CPU has AVX2 and FMA, else the generic one).
 HPIPM_BUILDS = ("generic", "optimized", "auto")

@@ -198,7 +198,7 @@ class SolverSettings:
     qp_fallback: str  #: backend tried when the first fails on a QP: "clarabel" (default), "hpipm" or "none"
     codegen: str  #: "auto", "never" or "always": CasADi functions compiled to C
     kkt_tolerance: float = 1e-6  #: full SQP: a step is converged when its KKT residual is below this
-    hpipm_build: str = "generic"  #: HPIPM library: "generic" (CasADi's), "optimized" (AVX2, opt-in) or "auto"
+    hpipm_build: str = "auto"  #: HPIPM library: "auto" (optimized where installed), "generic" or "optimized"
 
 
 @dataclass(frozen=True, eq=False)

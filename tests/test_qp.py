@@ -129,13 +129,7 @@ def _active_bounds(solution):
     return int(sum(np.sum(getattr(solution, name) > 1e-3) for name in ("u_upper", "u_lower", "x_upper", "x_lower")))
 
 
-_OLD_HPIPM_ROWS = pytest.mark.xfail(strict=True, reason=(
-    "acados' older HPIPM (the optimized build) stops at MinStep or MaxIterations, or 3e-4 off the reference, on a few "
-    "of these QPs with random rows; CasADi's current HPIPM (generic) meets 1e-6"))
-_SOFT_ROW_VARIANTS = [pytest.param(v, marks=_OLD_HPIPM_ROWS) if v == "hpipm-optimized" else v for v in VARIANTS]
-
-
-@pytest.mark.parametrize("backend", _SOFT_ROW_VARIANTS)
+@pytest.mark.parametrize("backend", VARIANTS)
 def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, recorded, backend):
     """Recorded QPs plus seeded random rows: primal step, slacks and all multipliers equal the reference's, with
     bounds and rows active and slacks both zero and positive; every other QP with dx_0 fixed away from zero (the
@@ -178,15 +172,21 @@ def test_without_the_optimized_build_the_generic_one_is_chosen_and_the_reason_sa
         select_library("optimized")
 
 
-def test_the_optimized_build_is_opt_in(params, scenario):
-    """Installed or not, the hpipm backend loads CasADi's generic build unless ``[solver] hpipm_build`` asks for the
-    optimized one (whose older HPIPM is unreliable on soft-row QPs: the xfail above)."""
-    assert select_library().kind == "generic"
-    assert RtiSolver(params, scenario).qp.backend.lib.kind == "generic"
-    if "optimized" in library_builds():
+def test_the_default_build_is_the_optimized_one_where_installed(params, scenario):
+    """``[solver] hpipm_build`` defaults to "auto": the optimized build where it is installed, else CasADi's generic
+    one; "generic" always loads CasADi's."""
+    installed = "optimized" in library_builds()
+    assert scenario.solver.hpipm_build == "auto"
+    assert RtiSolver(params, scenario).qp.backend.lib.kind == ("optimized" if installed else "generic")
+    assert select_library("auto").kind == ("optimized" if installed else "generic")
+    generic = scenario.replace(solver=dataclasses.replace(scenario.solver, hpipm_build="generic"))
+    assert RtiSolver(params, generic).qp.backend.lib.kind == "generic"
+    if installed:  # CasADi's own libhpipm (the same, newer HPIPM), only its BLASFEO differs
         chosen = scenario.replace(solver=dataclasses.replace(scenario.solver, hpipm_build="optimized"))
-        assert RtiSolver(params, chosen).qp.backend.lib.kind == "optimized"
-        assert select_library("auto").kind == "optimized"
+        optimized = RtiSolver(params, chosen).qp.backend.lib
+        assert optimized.kind == "optimized" and optimized.path.resolve() == select_library("generic").path.resolve()
+        assert "AVX2" in optimized.blasfeo_features
+        assert optimized.blasfeo_features != select_library("generic").blasfeo_features
 
 
 def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded):
@@ -494,3 +494,4 @@ def test_the_two_phase_loop_passes_like_the_one_phase_loop(params, path):
     for summary in (two_phase, one_phase):
         assert summary.reached and summary.collision_free and summary.faults == 0, summary.status
     assert abs(two_phase.min_clearance_m - one_phase.min_clearance_m) < 0.005
+

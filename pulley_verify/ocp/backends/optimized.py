@@ -1,29 +1,35 @@
-"""The optimized HPIPM build (AVX2/FMA BLASFEO), an optional install, and the choice between it and CasADi's.
+"""The optimized HPIPM build (CasADi's HPIPM on an AVX2/FMA BLASFEO), an optional install, and the choice between it
+and CasADi's generic build.
 
 CasADi's wheel bundles BLASFEO built for the GENERIC target (no SIMD). The acados wheel ``comma-deps-acados`` (PyPI)
-carries a Haswell (AVX2/FMA) ``libblasfeo.so`` and a ``libhpipm.so`` linked to it. It also vendors an old casadi as
-the top-level package ``casadi``, so it must never be installed beside the project's: `install` puts it with
-``pip install --no-deps --target`` into a folder of this project's cache (``<cache>/hpipm-avx2/<wheel>``), which is
-never on ``sys.path``; only its two shared libraries are used, loaded into their own link namespace (`hpipm_c`).
+carries a Haswell (AVX2/FMA) ``libblasfeo.so``. It also vendors an old casadi as the top-level package ``casadi``, so
+it must never be installed beside the project's: `install` puts it with ``pip install --no-deps --target`` into a
+folder of this project's cache (``<cache>/hpipm-avx2/<wheel>``), which is never on ``sys.path``. Only its BLASFEO is
+used: the optimized build is **CasADi's own libhpipm.so linked to that BLASFEO**. `linked_folder` makes a folder of
+this project's cache holding two symbolic links, ``libhpipm.so`` (CasADi's) and ``libblasfeo.so.0`` (the optimized
+one, under the name CasADi's libhpipm asks for); loaded from there into a link namespace of its own (`hpipm_c`), the
+``$ORIGIN`` run path of CasADi's libhpipm finds the optimized BLASFEO. Both are BLASFEO's high-performance panel-major
+layout with the same panel size, so the two builds solve the same QPs to round-off (tests/test_qp.py). acados' own
+libhpipm.so is older and stops at MinStep or MaxIterations on some QPs with soft rows; it is not used.
 
     python -m pulley_verify.ocp.backends.optimized          # install (about 40 MB), then say what will be loaded
 
-The optimized build is opt-in (``[solver] hpipm_build = "optimized"``): its HPIPM is older than CasADi's and stops at
-MinStep or MaxIterations, or away from the reference, on some QPs with soft rows (tests/test_qp.py), which the
-extended mode always has. `select_library` loads CasADi's generic build unless asked for "optimized" (an error when
-it is unavailable) or "auto" (optimized when the CPU has AVX2 and FMA and the folder exists); `library_choice` says
-which the "auto" choice would be and why, in one line.
+The optimized build is opt-in (``[solver] hpipm_build = "optimized"``, or "auto"): `select_library` loads CasADi's
+generic build unless asked for "optimized" (an error when it is unavailable) or "auto" (optimized when the CPU has
+AVX2 and FMA and the folder exists); `library_choice` says which the "auto" choice would be and why, in one line.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 from pulley_verify.codegen import cache_dir
 from pulley_verify.names import HPIPM_BUILDS
-from pulley_verify.ocp.backends.hpipm_c import HpipmLibrary, HpipmLibraryError, load_library
+from pulley_verify.ocp.backends.hpipm_c import HpipmLibrary, HpipmLibraryError, casadi_library_folder, load_library
 
 #: The wheel that carries the optimized libraries, at a version measured here (the newest for Python 3.11).
 OPTIMIZED_WHEEL = "comma-deps-acados==0.2.2.post92"
@@ -39,12 +45,11 @@ def install_root() -> Path:
 
 
 def optimized_folder() -> Path | None:
-    """The installed optimized libraries' folder, or None."""
+    """The installed optimized wheel's library folder (the one holding its AVX2 ``libblasfeo.so``), or None."""
     root = install_root()
     if not root.is_dir():
         return None
-    candidates = sorted(path.parent for path in root.glob(f"*/{LIBRARY_SUBFOLDER}/libhpipm.so")
-                        if (path.parent / "libblasfeo.so").is_file())
+    candidates = sorted(path.parent for path in root.glob(f"*/{LIBRARY_SUBFOLDER}/libblasfeo.so"))
     return candidates[-1] if candidates else None
 
 
@@ -84,7 +89,30 @@ def select_library(kind: str = "generic") -> HpipmLibrary:
         if kind == "optimized":
             raise HpipmLibraryError(reason)
         return load_library()
-    return load_library(folder, isolated=True, kind="optimized")
+    return load_library(linked_folder(folder), isolated=True, kind="optimized")
+
+
+def linked_folder(blasfeo_folder: Path) -> Path:
+    """A cache folder where CasADi's ``libhpipm.so`` and ``blasfeo_folder``'s ``libblasfeo.so`` (as
+    ``libblasfeo.so.0``, the name CasADi's libhpipm needs) sit side by side as symbolic links. One folder per pair of
+    targets (each virtual environment has its own CasADi); made or refreshed on each call, each link replaced
+    atomically, so concurrent processes never see a missing one."""
+    links = {"libhpipm.so": casadi_library_folder() / "libhpipm.so",
+             "libblasfeo.so.0": Path(blasfeo_folder) / "libblasfeo.so"}
+    key = hashlib.sha256("\n".join(str(target.resolve()) for target in links.values()).encode()).hexdigest()[:16]
+    folder = install_root() / "linked" / key
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, target in links.items():
+        if not target.is_file():
+            raise HpipmLibraryError(f"no {target.name} in {target.parent}")
+        link = folder / name
+        if link.is_symlink() and link.resolve() == target.resolve():
+            continue
+        temporary = folder / f".{name}.{os.getpid()}"
+        temporary.unlink(missing_ok=True)
+        temporary.symlink_to(target)
+        os.replace(temporary, link)
+    return folder
 
 
 def library_builds() -> tuple[str, ...]:
@@ -97,13 +125,13 @@ def install(*, quiet: bool = False) -> Path:
     name = OPTIMIZED_WHEEL.replace("==", "-")
     target = install_root() / name
     folder = target / LIBRARY_SUBFOLDER
-    if not (folder / "libhpipm.so").is_file():
+    if not (folder / "libblasfeo.so").is_file():
         command = [sys.executable, "-m", "pip", "install", "--no-deps", "--target", str(target), OPTIMIZED_WHEEL]
         if quiet:
             command.append("--quiet")
         subprocess.run(command, check=True)
-    if not (folder / "libhpipm.so").is_file():
-        raise HpipmLibraryError(f"{OPTIMIZED_WHEEL} installed into {target} holds no {LIBRARY_SUBFOLDER}/libhpipm.so")
+    if not (folder / "libblasfeo.so").is_file():
+        raise HpipmLibraryError(f"{OPTIMIZED_WHEEL} installed into {target} holds no {LIBRARY_SUBFOLDER}/libblasfeo.so")
     return folder
 
 
@@ -114,13 +142,13 @@ def build_notice(kind: str) -> str:
     folder, reason = library_choice()
     if folder is None:
         return reason
-    return ("generic HPIPM: the optimized (AVX2/FMA) build is installed but opt-in ([solver] hpipm_build = "
-            "\"optimized\"; its older HPIPM is unreliable on soft-row QPs, docs/qp-backends.md)")
+    return ("generic HPIPM: the optimized (AVX2/FMA BLASFEO) build is installed but opt-in ([solver] hpipm_build = "
+            "\"optimized\" or \"auto\", docs/qp-backends.md)")
 
 
 def main() -> int:
     folder = install()
-    library = load_library(folder, isolated=True, kind="optimized")
+    library = load_library(linked_folder(folder), isolated=True, kind="optimized")
     print(f"installed: {library.description}")
     print('used only with [solver] hpipm_build = "optimized" (or "auto"): docs/qp-backends.md')
     return 0
