@@ -32,3 +32,10 @@ class NumericalFault(ArithmeticError):  # noqa: N818 (a fault the flight survive
     The closed loop survives it (the step falls back on the shifted previous solution and is recorded as a fault);
     any other exception inside a step is a bug and surfaces.
     """
+
+
+class PlantFailure(ArithmeticError):  # noqa: N818 (the simulated flight ends, the run is recorded)
+    """The simulated plant could not advance (Drake's integrator or discrete solver gave up, or a non-finite force).
+
+    The closed loop ends the flight there with the status ``diverged: ...`` and keeps everything flown until then.
+    """

@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pulley_verify import state as S
-from pulley_verify.errors import ConfigError
+from pulley_verify.errors import ConfigError, PlantFailure
 from pulley_verify.estimator import StateEstimator
 from pulley_verify.geometry import BODIES, clearances
 from pulley_verify.interrupt import DeferredInterrupt
@@ -96,7 +96,11 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")
             else:
                 consecutive = 0
-            fine = plant.advance(x, u, u_previous, latency_steps) if latency_steps else plant.advance(x, u)
+            try:
+                fine = plant.advance(x, u, u_previous, latency_steps) if latency_steps else plant.advance(x, u)
+            except PlantFailure as exc:  # the flight ends here; what was flown is kept
+                status = f"diverged: step {k} (t = {t:.2f} s): {exc}"
+                break
             u_previous = u
             x = plant.renormalize(fine[-1])
             fine = np.vstack([fine[:-1], x])  # the plant goes on from x: the fine sample at t_{k+1} is x_{k+1} exactly

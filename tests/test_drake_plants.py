@@ -13,7 +13,8 @@ import pytest
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import hover_input, paper_hover_input
-from pulley_verify.errors import ConfigError
+from pulley_verify.errors import ConfigError, PlantFailure
+from pulley_verify.mpc import run_mpc
 from pulley_verify.multibody.drake_plant import DrakePlant, HifiPlant
 from pulley_verify.plant import ClosedFormPlant, make_plant
 from pulley_verify.scenario import load_scenario
@@ -201,3 +202,29 @@ def test_the_diagram_controller_refuses_an_input_latency_of_a_whole_step_or_more
 
     with pytest.raises(ValueError, match=r"input_latency must be in \[0, dt = 0.06\) s, not 0.06"):
         MpcController(None, None, 0.06, np.zeros(S.NU), input_latency=0.06)
+
+
+class _FailingAt(DrakePlant):
+    """The Drake plant, handed a non-finite input from its ``fail_at``-th interval on: Drake's own exception."""
+
+    def __init__(self, *args, fail_at: int, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.fail_at, self.calls = fail_at, 0
+
+    def advance(self, x, u, previous=None, latency_steps=0):
+        self.calls += 1
+        if self.calls > self.fail_at:
+            u = np.full_like(u, np.nan)
+        return super().advance(x, u, previous, latency_steps)
+
+
+def test_a_plant_that_fails_ends_the_flight_as_diverged_and_keeps_what_was_flown(params, short_scenario):
+    """Drake's failure to advance is a `PlantFailure`; the closed loop ends there with status "diverged: ..." and a
+    run record of the steps flown before it (finite, so verify can read it)."""
+    plant = DrakePlant(params, DT, STEP)
+    with pytest.raises(PlantFailure, match="drake plant failed"):
+        plant.advance(S.hanging_state([0.0, 0.0, 1.0], 0.8), np.full(5, np.nan))
+    traj = run_mpc(params, short_scenario, plant=_FailingAt(params, DT, STEP, fail_at=5))
+    assert traj.status.startswith("diverged: step 5 (t = 0.30 s): the drake plant failed"), traj.status
+    assert traj.u.shape == (5, S.NU) and traj.x.shape == (6, S.NX) and np.all(np.isfinite(traj.x))
+    assert traj.t_fine[-1] == pytest.approx(0.30) and len(traj.solve_time) == 5

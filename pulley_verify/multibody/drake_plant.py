@@ -28,7 +28,7 @@ from pydrake.systems.primitives import MatrixGain
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import held_inputs
-from pulley_verify.errors import ConfigError
+from pulley_verify.errors import ConfigError, PlantFailure
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
 from pulley_verify.multibody.hifi_model import HifiModel
@@ -121,15 +121,25 @@ class _SimulatedPlant:
         for i in range(self.substeps):
             if i == latency_steps and latency_steps:
                 self._u_port.FixValue(self.context, inputs[i])
-            self.simulator.AdvanceTo((i + 1) * self.step)
+            self._advance_to((i + 1) * self.step)
             out[i] = self.model.paper_state(self.plant_context)
         return out
 
     def advance_to(self, x: np.ndarray, u: np.ndarray, duration: float) -> np.ndarray:
         """The state (20,) ``duration`` (s) after ``x`` under constant ``u``, without stops in between."""
         self._start(x, u)
-        self.simulator.AdvanceTo(float(duration))
+        self._advance_to(float(duration))
         return self.model.paper_state(self.plant_context)
+
+    def _advance_to(self, t: float) -> None:
+        """Simulate to ``t`` (s); Drake's failure to get there (its integrator or discrete solver giving up, or a
+        non-finite force) is a `PlantFailure`."""
+        try:
+            self.simulator.AdvanceTo(t)
+        except RuntimeError as exc:
+            reached = self.context.get_time()
+            raise PlantFailure(f"the {self.name} plant failed at {reached:.4f} s into the step: "
+                               f"{' '.join(str(exc).split())[:300]}") from exc
 
     def renormalize(self, x: np.ndarray) -> np.ndarray:
         """The state with p projected to the unit sphere and omega normal to it (a no-op up to round-off here)."""
