@@ -8,7 +8,8 @@ sensor, through `pulley_verify.mpc.run_mpc`, in this process. The configurations
 (repeat 1: A B C ..., repeat 2: B C ... A, ...), and each figure is the median over repeats of one flight's mean,
 median, p99 and max per MPC step. Only ratios within one run mean something (machines differ 3-4x).
 
-- pulley-verify RTI with each QP backend (the project's API, compiled CasADi functions);
+- pulley-verify RTI with each QP backend (the project's API, compiled CasADi functions), and, when the default
+  HPIPM build is the optimized one (installed here), also with the generic build a machine without it gets;
 - acados SQP_RTI from the project's *own* CasADi functions, exported by `ocp_export` (SX graphs that acados'
   casadi 3.6.7 rebuilds; checked equal on load): HPIPM with partial condensing (cond_N = N and the best measured
   cond_N), with acados' ERK (classic RK4, the same steps) and with the project's RK4 map as discrete dynamics;
@@ -46,6 +47,7 @@ from pulley_verify.bench import machine, versions
 from pulley_verify.codegen import cache_dir
 from pulley_verify.io import write_json
 from pulley_verify.mpc import run_mpc
+from pulley_verify.ocp.backends.optimized import select_library
 from pulley_verify.ocp.solver import RtiSolver, StepStats
 from pulley_verify.ocp.transcription import Transcription
 from pulley_verify.params import load_params
@@ -56,6 +58,8 @@ HERE = Path(__file__).resolve().parent
 ACADOS_PACKAGE = "comma-deps-acados"
 #: cond_N candidates tried for the best partial-condensing block size (N itself is always tried)
 COND_N_CANDIDATES = (20, 10, 5, 2)
+#: The row of the generic HPIPM build, flown beside the default when the default loads the optimized one.
+GENERIC_NAME = "pulley-verify RTI (hpipm, generic build)"
 
 
 # --- the acados venv ------------------------------------------------------------------------------------------------
@@ -494,6 +498,9 @@ def main(argv: list[str] | None = None) -> int:
     configs: dict[str, dict] = {}  # name -> {"kind", ...}
     for backend in QP_BACKENDS:
         configs[f"pulley-verify RTI ({backend})"] = {"kind": "project", "backend": backend}
+    default_build = select_library(scenario.solver.hpipm_build).kind
+    if default_backend == "hpipm" and default_build != "generic":  # what a machine without the optional build gets
+        configs[GENERIC_NAME] = {"kind": "project", "backend": "hpipm", "build": "generic"}
     acados_note, worker, acados_build = "", None, {}
     best_cond, calibration = None, {}
     if not args.no_acados:
@@ -571,7 +578,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             records = None
             if config["kind"] == "project":
-                variant = scenario.replace(solver=replace(scenario.solver, qp_backend=config["backend"]))
+                variant = scenario.replace(solver=replace(scenario.solver, qp_backend=config["backend"],
+                                                          hpipm_build=config.get("build", scenario.solver.hpipm_build)))
                 mpc = RtiSolver(params, variant, transcription=reference if config["backend"] == default_backend
                                 else None)
             elif config["kind"] == "acados":
@@ -613,6 +621,12 @@ def main(argv: list[str] | None = None) -> int:
         row = table[f"pulley-verify RTI ({backend})"]
         ratios[f"{backend} / {default_backend} (mean)"] = row["mean_ms"] / ours["mean_ms"]
         ratios[f"{backend} / {default_backend} (p99)"] = row["p99_ms"] / ours["p99_ms"]
+    if GENERIC_NAME in table:
+        generic = table[GENERIC_NAME]
+        for backend in other_backends:
+            row = table[f"pulley-verify RTI ({backend})"]
+            ratios[f"{backend} / {default_backend} generic build (mean)"] = row["mean_ms"] / generic["mean_ms"]
+            ratios[f"{backend} / {default_backend} generic build (p99)"] = row["p99_ms"] / generic["p99_ms"]
     if worker is not None:
         acados_default = table[f"acados ERK, HPIPM cond_N={N}"]
         acados_rows = {n: r for n, r in table.items() if n.startswith("acados") and "two-phase" not in n}
@@ -623,6 +637,11 @@ def main(argv: list[str] | None = None) -> int:
             "pulley-verify default / acados fastest (mean)": ours["mean_ms"] / acados_rows[fastest]["mean_ms"],
             "pulley-verify default / acados fastest (p99)": ours["p99_ms"] / acados_rows[fastest]["p99_ms"],
         })
+        if GENERIC_NAME in table:
+            ratios["pulley-verify generic build / acados default (mean)"] = (table[GENERIC_NAME]["mean_ms"]
+                                                                             / acados_default["mean_ms"])
+            ratios["pulley-verify generic build / acados default (p99)"] = (table[GENERIC_NAME]["p99_ms"]
+                                                                            / acados_default["p99_ms"])
         two_phase = table[f"acados ERK, HPIPM cond_N={N}, two-phase"]
         feedback = {"acados two-phase feedback, from Python": two_phase.get("feedback_ms"),
                     "acados two-phase feedback, acados' time_tot": two_phase.get("feedback_time_tot_ms"),
@@ -641,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "scenario": scenario.name, "N": N, "dt": reference.dt, "duration_s": scenario.duration,
         "repeats": args.repeats, "ipopt_repeats": args.ipopt_repeats, "default_qp_backend": default_backend,
+        "default_hpipm_build": default_build,
         "date": dt_module.datetime.now(dt_module.UTC).isoformat(timespec="seconds"),
         "machine": {**machine(), "load_average": [round(v, 2) for v in load]}, "versions": versions(),
         "acados": {"available": worker is not None, "note": acados_note, "build": acados_build,
