@@ -1,6 +1,8 @@
 """The RTI step in thread CPU time: one closed loop of a scenario, each MPC step's CPU time (ms) printed as JSON.
 
-    PYTHONPATH=<tree> .venv/bin/python benchmarks/rti_cpu_time.py ocp/fig4a.toml [--backend clarabel] [--json out.json]
+    PYTHONPATH=<tree> .venv/bin/python benchmarks/rti_cpu_time.py ocp/fig4a.toml [--backend clarabel]
+        [--hpipm-build generic]
+        [--json out.json]
 
 Run from each of two trees with its own ``PYTHONPATH`` (it uses only what both a tree without the two-phase RTI and
 one with it have), interleaved, and compare the runs pair by pair. `RtiSolver.feedback` and `prepare` (or `step`)
@@ -24,12 +26,13 @@ from pulley_verify.params import load_params
 from pulley_verify.scenario import load_scenario
 
 
-def timed_flight(scenario_path: str, backend: str | None = None) -> dict:
-    """Fly the scenario with the RTI solver (its QP backend, or ``backend``); per-step thread CPU time statistics
-    (ms) and QP iterations."""
+def timed_flight(scenario_path: str, backend: str | None = None, hpipm_build: str | None = None) -> dict:
+    """Fly the scenario with the RTI solver (its QP backend and HPIPM build, or ``backend``, ``hpipm_build``);
+    per-step thread CPU time statistics (ms) and QP iterations."""
     params, scenario = load_params(), load_scenario(scenario_path)
-    if backend is not None:
-        scenario = scenario.replace(solver=dataclasses.replace(scenario.solver, qp_backend=backend))
+    changes = {"qp_backend": backend, "hpipm_build": hpipm_build}
+    scenario = scenario.replace(solver=dataclasses.replace(
+        scenario.solver, **{name: value for name, value in changes.items() if value is not None}))
     mpc = SOLVERS["rti"](params, scenario)
     per_step: list[float] = []
 
@@ -55,7 +58,8 @@ def timed_flight(scenario_path: str, backend: str | None = None) -> dict:
         timed("step", True)
     trajectory = run_mpc(params, scenario, solver_object=mpc)
     ms = np.asarray(per_step) * 1e3
-    return {"scenario": scenario.name, "qp_backend": scenario.solver.qp_backend, "steps": int(ms.size),
+    return {"scenario": scenario.name, "qp_backend": scenario.solver.qp_backend,
+            "hpipm_build": scenario.solver.hpipm_build, "steps": int(ms.size),
             "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
             "qp_iterations_mean": float(np.mean(trajectory.qp_iterations))}
@@ -65,9 +69,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scenario")
     parser.add_argument("--backend", default=None, help="QP backend (default: the scenario's)")
+    parser.add_argument("--hpipm-build", default=None, help="HPIPM build (default: the scenario's)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    report = timed_flight(args.scenario, args.backend)
+    report = timed_flight(args.scenario, args.backend, args.hpipm_build)
     text = json.dumps(report, indent=2)
     if args.json is not None:
         args.json.write_text(text + "\n", encoding="utf-8")
