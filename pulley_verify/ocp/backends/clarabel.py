@@ -288,7 +288,7 @@ class ClarabelBackend:
                                     np.zeros(stacked.n_eq + stacked.n_ineq))
         self._loaded: tuple | None = None  # (data, P data, q, A data, b) of the loaded QP
         self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
-        self.setups = 1  #: Clarabel solvers set up so far (one per change of the screened rows beyond reuse)
+        self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
         self.masked_rows = 0  #: soft rows and bounds left out of the last solve
 
