@@ -1,7 +1,8 @@
 """Timing benchmark: closed-loop runs of one scenario with the RTI solver (each QP backend) and the full SQP.
 
-Each step's time is split into the RTI's two phases: the preparation (linearize and assemble, before the
-measurement) and the feedback (the latency from the measurement to u_0: the QP solve and the step).
+Each step's time is split into the RTI's two phases: the preparation (linearize, assemble and, with HPIPM, solve the
+QP at the predicted state, before the measurement) and the feedback (the latency from the measurement to u_0: one
+sensitivity solve, or the QP solved when the active set changed).
 
 Every run flies the same scenario on the same plant. Per-step times count from the first MPC step (it is part of a
 real flight); building the solver (CasADi functions, code generation and compilation, the QP's pattern and the QP
@@ -63,7 +64,17 @@ def phase_statistics(traj: Trajectory) -> dict:
         "feedback_median_ms": float(np.median(feedback)), "feedback_p99_ms": float(np.percentile(feedback, 99)),
         "feedback_max_ms": float(np.max(feedback)),
         "feedback_share_of_step": float(np.mean(feedback) / max(np.mean(traj.solve_time) * 1e3, 1e-12)),
+        **feedback_paths(traj),
     }
+
+
+def feedback_paths(traj: Trajectory) -> dict:
+    """How many feedbacks took the sensitivity of the QP solved in the preparation, and how many solved the QP."""
+    if traj.feedback_sensitivity is None:
+        return {}
+    by_sensitivity = int(np.sum(traj.feedback_sensitivity))
+    return {"feedback_sensitivity_steps": by_sensitivity,
+            "feedback_solved_steps": int(traj.feedback_sensitivity.size - by_sensitivity)}
 
 
 def hpipm_build(kind: str = "generic") -> dict:
@@ -162,6 +173,11 @@ def format_table(report: dict) -> str:
 
     for backend, r in report["rti_by_backend"].items():
         lines.append(row(f"rti ({backend})", r))
+    for backend, r in report["rti_by_backend"].items():
+        if "feedback_sensitivity_steps" in r:
+            lines.append(f"rti ({backend}) feedback: {r['feedback_share_of_step']:.0%} of the step; "
+                         f"{r['feedback_sensitivity_steps']} steps by sensitivity, {r['feedback_solved_steps']} "
+                         f"solved the QP")
     if "full_sqp" in report:
         lines.append(row(f"full_sqp ({report['default_qp_backend']})", report["full_sqp"]))
         lines.append(f"full SQP / RTI mean: {report['full_sqp_over_rti_mean']:.1f}x (paper: "
@@ -169,8 +185,8 @@ def format_table(report: dict) -> str:
     lines.append(f"paper Table 3 (i7-1165G7, MATMPC + qpOASES): RTI {PAPER_TABLE_3['rti']['mean_ms']} / "
                  f"{PAPER_TABLE_3['rti']['max_ms']} ms, without RTI {PAPER_TABLE_3['full_sqp']['mean_ms']} / "
                  f"{PAPER_TABLE_3['full_sqp']['max_ms']} ms (mean / max)")
-    lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split; fb: the feedback phase, from the "
-                 f"measurement to u_0, mean and p99); build in s; peak memory {report['peak_memory_mb']:.0f} MB")
+    lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split, qp both "
+                 f"phases' QP work; fb: the feedback phase, from the measurement to u_0, mean and p99); build in s; peak memory {report['peak_memory_mb']:.0f} MB")
     build = report["hpipm_build"]
     lines.append(f"HPIPM: {build['build']} build (BLASFEO {build['blasfeo']})"
                  + (f"; note: {build['notice']}" if build["notice"] else ""))

@@ -130,6 +130,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         converged=col("converged").astype(bool), line_search_failed=col("line_search_failed").astype(bool),
         preparation_time=col("preparation"),
         feedback_time=col("feedback"),
+        feedback_sensitivity=np.array([s.feedback_path == "sensitivity" for s in stats_list[:n]], dtype=bool),
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages),

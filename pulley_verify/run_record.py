@@ -353,9 +353,13 @@ class Trajectory:
     converged: np.ndarray | None = None
     line_search_failed: np.ndarray | None = None
     #: (T - 1,) s: the RTI's preparation phase of each step (before its measurement) and its feedback phase (from the
-    #: measurement to u_0); solve_time is their sum (None in runs recorded before the two phases)
+    #: measurement to u_0); solve_time is their sum plus the step's rest once u_0 is known (the full step, the shift)
+    #: (None in runs recorded before the two phases)
     preparation_time: np.ndarray | None = None
     feedback_time: np.ndarray | None = None
+    #: (T - 1,) bool: the feedback took u_0 from the prepared QP solution plus one sensitivity solve (False: it solved
+    #: the QP, because the backend has no sensitivity or the active set changed; None in older runs)
+    feedback_sensitivity: np.ndarray | None = None
     #: (T - 1, 9) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu, nu] (the logs of the
     #: load-mass and pulley-inertia factors; zeros: no estimator)
     disturbance_estimate: np.ndarray | None = None

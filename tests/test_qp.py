@@ -16,6 +16,7 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
+from pulley_verify.ocp.backends.hpipm import HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, select_library
 from pulley_verify.ocp.linearization import SoftRowWeights
@@ -370,6 +371,8 @@ def _compiled_mode(scenario, mode):
 class _FailingEvery:
     """Fault injection: the wrapped backend's result is reported unsolved on every ``period``-th call."""
 
+    has_sensitivity = False  # every feedback solves the QP, so the injected failures reach the feedback
+
     def __init__(self, backend, period):
         self.backend, self.period, self.calls, self.name = backend, period, 0, backend.name
 
@@ -424,7 +427,7 @@ def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(
     reference = CvxpyReferenceQp(ocp.N, ocp.nr, NR_STATE, ocp.bounds)
     rng = np.random.default_rng(13)
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
-    checked = 0
+    checked, paths = 0, []
     for k in range(12):
         t = k * scenario.horizon.dt
         if k:
@@ -437,7 +440,8 @@ def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(
             one_shot = solver.qp.assemble(lin, it.xs, it.us, x_meas - it.xs[0])
             u, stats = solver.feedback(x_meas, t)
             assert not stats.fault and stats.preparation > 0 and stats.feedback > 0
-            assert stats.total == stats.preparation + stats.feedback
+            assert stats.total == stats.preparation + stats.feedback + stats.after_feedback
+            paths.append(stats.feedback_path)
             fed_back = solver.last_qp_data
             for name in fed_back.__dataclass_fields__:
                 assert np.array_equal(getattr(fed_back, name), getattr(one_shot, name)), name
@@ -450,6 +454,62 @@ def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(
         else:
             u, stats = solver.step(x, t)
     assert checked == 11
+    # HPIPM (the scenario's backend) takes the feedback by sensitivity where the active set stays, else solves
+    assert set(paths) <= {"sensitivity", "solve"} and "sensitivity" in paths
+
+
+@pytest.fixture(scope="module")
+def recorded_with_rows(params):
+    """The QPs of a short fig4a closed loop in its own (extended) mode, soft rows and row screening included."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").replace(duration=1.5)
+    scenario = _with_backend(scenario, "hpipm")
+    solver = RtiSolver(params, scenario)
+    recorded = solver.record_qps()
+    assert run_mpc(params, scenario, solver_object=solver).status == "completed"
+    assert solver.qp.ng > 0
+    return solver.qp.structure, recorded[1::4]
+
+
+def test_the_sensitivity_feedback_equals_a_one_shot_solve_at_the_measured_dx0(recorded_with_rows):
+    """Advanced-step feedback: the QP solved at the predicted state (dx_0 = 0) plus one sensitivity solve along
+    dx_0 equals HPIPM's one-shot solve of the same QP with that dx_0 (all rows imposed), primal and multipliers; for
+    a dx_0 that changes the active set the sensitivity is refused and the solve equals the one-shot one."""
+    structure, recorded = recorded_with_rows
+    tolerance = QP_TOLERANCE["hpipm"]
+    advanced = GaussNewtonQp.__new__(GaussNewtonQp)  # only its backend wrappers are exercised
+    advanced.backend = HpipmBackend(structure, tolerance=tolerance, max_iter=200)
+    advanced.fallback = None
+    one_shot = HpipmBackend(structure, tolerance=tolerance, max_iter=200, screen_rows=False)
+    assert advanced.has_sensitivity
+    rng = np.random.default_rng(4)
+    accepted = refused = 0
+    for record in recorded:
+        direction = rng.standard_normal(S.NX)
+        for scale in (1e-6, 1e-3, 1e-2):
+            x0 = scale * direction
+            advanced.load(record.data)
+            assert advanced.solve_prepared().solved
+            expected = one_shot.solve(dataclasses.replace(record.data, x0=x0))
+            assert expected.solved, (scale, expected.status, expected.iterations)
+            result = advanced.sensitivity_feedback(x0)
+            if result is None:  # refused: a (nearly) degenerate constraint's multiplier or slack changed sign
+                result = advanced.solve_loaded(x0)
+                refused += 1
+            else:
+                assert result.iterations == 0
+                accepted += scale == 1e-6
+            assert np.abs(result.dxs[0] - x0).max() < 1e-9  # the embedding, to the equality tolerance
+            _compare(result.solution, expected.solution, f"dx_0 of {scale:g}")
+    assert accepted >= 0.75 * len(recorded) and refused > len(recorded)  # small dx_0 mostly, large ones not
+
+
+def test_without_a_sensitivity_the_feedback_solves_the_qp(params, scenario):
+    """A backend without ``has_sensitivity`` (Clarabel) keeps the one-phase QP in the feedback."""
+    variant = _with_backend(scenario, "clarabel").replace(duration=0.6)
+    solver = RtiSolver(params, variant)
+    assert not solver.qp.has_sensitivity
+    traj = run_mpc(params, variant, solver_object=solver)
+    assert traj.status == "completed" and not traj.feedback_sensitivity.any()
 
 
 class _MeasurementEmbedded:

@@ -146,6 +146,26 @@ class GaussNewtonQp:
         whole."""
         return self._with_fallback(self.backend.solve_loaded(x0), lambda: self.with_initial_state(self._loaded, x0))
 
+    @property
+    def has_sensitivity(self) -> bool:
+        """The backend can take the feedback by one sensitivity solve (`QpBackend.sensitivity_feedback`)."""
+        return self.backend.has_sensitivity
+
+    def solve_prepared(self) -> QpResult:
+        """Solve the loaded QP at its own dx_0 with the backend (the preparation of a sensitivity feedback; a failure
+        leaves the feedback to `solve_loaded`)."""
+        result = self.backend.solve_prepared()
+        result.backend = self.backend.name
+        return result
+
+    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None:
+        """The loaded QP's solution with dx_0 = ``x0`` from the prepared one by one sensitivity solve; None when it
+        is not a solution (then `solve_loaded`)."""
+        result = self.backend.sensitivity_feedback(x0)
+        if result is not None:
+            result.backend = self.backend.name
+        return result
+
     def _with_fallback(self, result: QpResult, data) -> QpResult:
         result.backend = self.backend.name
         if result.solved or self.fallback is None:

@@ -35,9 +35,15 @@ class StepStats:
     linearize: float = 0.0
     assemble: float = 0.0
     qp: float = 0.0
-    total: float = 0.0  #: the whole step: preparation + feedback
-    preparation: float = 0.0  #: the preparation phase (linearize and assemble), before the measurement
+    total: float = 0.0  #: the whole step: preparation + feedback + after_feedback
+    #: the preparation phase, before the measurement: linearize, assemble and (with a sensitivity backend) solve the
+    #: QP at the predicted state
+    preparation: float = 0.0
     feedback: float = 0.0  #: the feedback phase: from the measurement to u_0
+    after_feedback: float = 0.0  #: the rest of the step once u_0 is known: the full step, the shift, the checks
+    #: how the feedback found u_0: "sensitivity" (the prepared solution plus one sensitivity solve), "solve" (the
+    #: QP solved), "" (no QP: a fault)
+    feedback_path: str = ""
     qp_iterations: int = 0
     sqp_iterations: int = 0
     qp_status: str = ""
@@ -92,6 +98,7 @@ class PreparedStep:
     data: StageQp | None  #: the QP assembled at it, dx_0 = 0 (None when the preparation failed)
     stats: StepStats  #: the preparation's timings
     fault: str = ""  #: why the preparation failed (empty when it did not)
+    sensitivity: bool = False  #: the QP was solved at the predicted state: the feedback may take its sensitivity
 
 
 class GaussNewtonSqp:
@@ -188,10 +195,12 @@ class GaussNewtonSqp:
         """Solve the QP the preparation handed over, with dx_0 = ``x0``, counting it into ``stats``."""
         return self._counted(lambda: self.qp.solve_loaded(x0), stats)
 
-    def _counted(self, solve, stats: StepStats) -> QpResult:
+    def _counted(self, solve, stats: StepStats) -> QpResult | None:
         t2 = time.perf_counter()
         result = solve()
         stats.qp += time.perf_counter() - t2
+        if result is None:  # a sensitivity feedback that was not a solution
+            return None
         stats.qp_iterations += result.iterations
         stats.sqp_iterations += 1
         stats.qp_status = result.status
@@ -358,7 +367,7 @@ class RtiSolver(GaussNewtonSqp):
             self.prepared = None
             return
         it = self.iterate
-        data, fault = None, ""
+        data, fault, sensitivity = None, "", False
         try:
             data, _, _ = self.linearize_and_assemble(it, self.ocp.node_parameters(t), stats)
             loading = time.perf_counter()
@@ -366,8 +375,14 @@ class RtiSolver(GaussNewtonSqp):
             stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
+        if not fault and self.qp.has_sensitivity:  # the QP at the predicted state, dx_0 = 0 (advanced step)
+            solving = time.perf_counter()
+            result = self.qp.solve_prepared()
+            stats.qp += time.perf_counter() - solving
+            stats.qp_iterations += result.iterations
+            sensitivity = result.solved
         stats.preparation = time.perf_counter() - start
-        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault)
+        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault, sensitivity=sensitivity)
 
     def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         """Feedback phase: input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's
@@ -379,22 +394,34 @@ class RtiSolver(GaussNewtonSqp):
         prepared, self.prepared = self.prepared, None
         start = time.perf_counter()
         stats = prepared.stats
-        u0 = self._feedback(prepared, x_hat, stats)
-        stats.feedback = time.perf_counter() - start
-        stats.total = stats.preparation + stats.feedback
+        u0 = self._feedback(prepared, x_hat, stats, start)
+        elapsed = time.perf_counter() - start
+        if not stats.feedback:  # no u_0 from the QP (a fault): all of it was latency
+            stats.feedback = elapsed
+        stats.after_feedback = elapsed - stats.feedback
+        stats.total = stats.preparation + stats.feedback + stats.after_feedback
         return u0, stats
 
-    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats) -> np.ndarray:
+    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats, start: float) -> np.ndarray:
+        """u_0 for ``x_hat``: the prepared solution plus its sensitivity when that solves the QP with the new dx_0,
+        else the QP solved; ``stats.feedback`` is set when u_0 is known, before the rest of the step."""
         if not self.check_measurement(x_hat, stats):
             return self.fallback(stats, stats.fault)
         if prepared.fault:
             return self.fallback(stats, prepared.fault)
         it = prepared.iterate
         x0 = x_hat - it.xs[0]
-        result = self.solve_loaded_qp(x0, stats)
-        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
+        result = self._counted(lambda: self.qp.sensitivity_feedback(x0), stats) if prepared.sensitivity else None
+        stats.feedback_path = "sensitivity"
+        if result is None:
+            result = self.solve_loaded_qp(x0, stats)
+            stats.feedback_path = "solve"
         if not result.solved:
             return self.fallback(stats, f"QP {result.status}")
+        u0 = it.us[0] + result.dus[0]
+        if np.all(np.isfinite(u0)):
+            stats.feedback = time.perf_counter() - start  # u_0 is known: the latency ends here
+        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
         new = self.apply(it, result)
         new.xs[0] = x_hat  # the plan starts at the measurement (the QP holds dx_0 to its feasibility tolerance)
         if not (np.all(np.isfinite(new.xs)) and np.all(np.isfinite(new.us))):

@@ -151,9 +151,15 @@ class QpBackend(Protocol):
     numerical failure: it returns a result with ``solved = False`` and the solver's status; data of the wrong shapes
     is a ValueError naming them. ``load`` then ``solve_loaded(x0)`` is ``solve`` in two phases (the two-phase RTI):
     everything is handed over first, and only the fixed dx_0 at the second call.
+
+    The advanced-step feedback (``has_sensitivity``): ``solve_prepared`` solves the loaded QP at its own dx_0 (the
+    preparation phase), then ``sensitivity_feedback(x0)`` returns the solution with dx_0 = ``x0`` from that one by a
+    single sensitivity solve, or None when the result is not a solution of the QP (the active set changed), and
+    ``solve_loaded(x0)`` must solve it. A backend without ``has_sensitivity`` returns None there.
     """
 
     name: str
+    has_sensitivity: bool
 
     def solve(self, data: StageQp) -> QpResult: ...
 
@@ -161,12 +167,17 @@ class QpBackend(Protocol):
 
     def solve_loaded(self, x0: np.ndarray) -> QpResult: ...
 
+    def solve_prepared(self) -> QpResult: ...
+
+    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None: ...
+
 
 class LoadThenSolve:
     """`QpBackend.load` and `QpBackend.solve_loaded` for a backend that has only ``solve``: the data is kept and
     solved whole, with the new dx_0, at the second call."""
 
     _loaded: StageQp | None = None
+    has_sensitivity = False  #: no sensitivity: the feedback solves the QP
 
     def load(self, data: StageQp) -> None:
         self.structure.check(data)
@@ -176,3 +187,11 @@ class LoadThenSolve:
         if self._loaded is None:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         return self.solve(replace(self._loaded, x0=np.ascontiguousarray(x0, dtype=float)))
+
+    def solve_prepared(self) -> QpResult:
+        if self._loaded is None:
+            raise RuntimeError(f"{self.name}: solve_prepared before load")
+        return self.solve(self._loaded)
+
+    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None:
+        return None

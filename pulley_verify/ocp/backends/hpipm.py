@@ -148,6 +148,13 @@ class HpipmBackend:
         lib.d_ocp_qp_ipm_ws_create(solver_dim, self.arg, ws_struct, ws_memory)
         self.ws = ws_struct
         self._status, self._iterations = ctypes.c_int(0), ctypes.c_int(0)
+        self.tolerance, self.max_iter = tolerance, max_iter
+        #: the feedback by one sensitivity solve (`sensitivity_feedback`): HPIPM's forward sensitivity on the QP as
+        #: HPIPM solves it, so not with partial condensing
+        self.has_sensitivity = lib.has_sensitivity and n_blocks == 0
+        self._prepared = False
+        if self.has_sensitivity:
+            self._create_sensitivity()
 
     # --- set-up ------------------------------------------------------------------------------------------------
     def _create_dim(self, n: int) -> int:
@@ -180,6 +187,19 @@ class HpipmBackend:
         # the multipliers of the shooting gaps (speed_abs skips them otherwise)
         lib.d_ocp_qp_ipm_arg_set_comp_dual_sol_eq(ctypes.byref(ctypes.c_int(1)), struct)
         return struct
+
+    def _create_sensitivity(self) -> None:
+        """The seed (only stage 0's state bounds ever nonzero), the sensitivity's solution struct and its buffers;
+        the interior point keeps the factorization of its final iterate (``update_fact_exit``)."""
+        lib = self.lib
+        self.seed, seed_memory = self._memory.struct(lib.d_ocp_qp_seed_strsize(), lib.d_ocp_qp_seed_memsize(self.dim))
+        lib.d_ocp_qp_seed_create(self.dim, self.seed, seed_memory)
+        lib.d_ocp_qp_seed_set_zero(self.seed)
+        lib.d_ocp_qp_ipm_arg_set_update_fact_exit(ctypes.byref(ctypes.c_int(1)), self.arg)
+        self.sens = self._create_sol(self.dim)
+        self._seed_x0 = np.zeros(self.structure.nx)
+        self._sens_out, self._sens_arguments = self._solution_buffers()
+        self._prepared_out = {name: array.copy() for name, array in self._out.items()}
 
     def _create_condensing(self, n_blocks: int) -> None:
         lib, N = self.lib, self.structure.N
@@ -239,21 +259,28 @@ class HpipmBackend:
         self._arguments = ([t[name].address for name in names[:23]] + idxs_rev
                            + [t[name].address for name in ("ls", "us")])
         # the solution, read into fixed buffers
-        nb_max = int(nb.max())
-        self._out = {"u": np.zeros((N + 1, nu)), "x": np.zeros((N + 1, nx)), "ls": np.zeros((N + 1, max(ng, 1))),
-                     "us": np.zeros((N + 1, max(ng, 1))), "pi": np.zeros((N, nx)),
-                     "lam_lb": np.zeros((N + 1, nb_max)), "lam_ub": np.zeros((N + 1, nb_max)),
-                     "lam_lg": np.zeros((N + 1, max(ng, 1))), "lam_ug": np.zeros((N + 1, max(ng, 1))),
-                     "lam_ls": np.zeros((N + 1, max(ng, 1))), "lam_us": np.zeros((N + 1, max(ng, 1)))}
-        self._out_tables = []
-        for name in ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug", "lam_ls", "lam_us"):
-            table = _PointerTable(N + 1)
-            table.point(self._out[name], slice(0, self._out[name].shape[0]))
-            self._out_tables.append(table)
-        self._out_arguments = [table.address for table in self._out_tables]
+        self._nb_max = int(nb.max())
+        self._out, self._out_arguments = self._solution_buffers()
         self._masks = np.zeros(max(ng, 1))  # lower sides of the soft rows: not constraints
         self._x0 = np.zeros(nx)
         self._data_set = False
+
+    def _solution_buffers(self) -> tuple[dict[str, np.ndarray], list[int]]:
+        """Fixed arrays for ``d_ocp_qp_sol_get_all_rowmaj`` by field, and its arguments (their pointer tables)."""
+        st = self.structure
+        N, nx, nu, ng = st.N, st.nx, st.nu, max(st.ng, 1)
+        out = {"u": np.zeros((N + 1, nu)), "x": np.zeros((N + 1, nx)), "ls": np.zeros((N + 1, ng)),
+               "us": np.zeros((N + 1, ng)), "pi": np.zeros((N, nx)),
+               "lam_lb": np.zeros((N + 1, self._nb_max)), "lam_ub": np.zeros((N + 1, self._nb_max)),
+               "lam_lg": np.zeros((N + 1, ng)), "lam_ug": np.zeros((N + 1, ng)),
+               "lam_ls": np.zeros((N + 1, ng)), "lam_us": np.zeros((N + 1, ng))}
+        tables = []
+        for name in ("u", "x", "ls", "us", "pi", "lam_lb", "lam_ub", "lam_lg", "lam_ug", "lam_ls", "lam_us"):
+            table = _PointerTable(N + 1)
+            table.point(out[name], slice(0, out[name].shape[0]))
+            tables.append(table)
+        self._keep_alive = getattr(self, "_keep_alive", []) + tables
+        return out, [table.address for table in tables]
 
     # --- solve -------------------------------------------------------------------------------------------------
     def _set_data(self, data: StageQp) -> None:
@@ -334,7 +361,9 @@ class HpipmBackend:
     def load(self, data: StageQp) -> None:
         """Copy every number of ``data`` into HPIPM's QP (the preparation phase's share of a solve)."""
         self.structure.check(data)
-        self._set_data(_contiguous(data))
+        self._prepared = False
+        self._loaded_data = data = _contiguous(data)
+        self._set_data(data)
 
     def solve_loaded(self, x0: np.ndarray) -> QpResult:
         """Solve the loaded QP with dx_0 fixed to ``x0`` instead: 2 x 20 numbers change (the feedback phase)."""
@@ -345,6 +374,101 @@ class HpipmBackend:
         self.lib.d_ocp_qp_set_lbx(0, self._x0.ctypes.data, self.qp)
         self.lib.d_ocp_qp_set_ubx(0, self._x0.ctypes.data, self.qp)
         return self._solve(start)
+
+    # --- the feedback by one sensitivity solve (advanced-step RTI) --------------------------------------------
+    def solve_prepared(self) -> QpResult:
+        """Solve the loaded QP at its own dx_0 (the preparation phase's, at the predicted state) and keep the
+        factorization of the final iterate for `sensitivity_feedback`."""
+        result = self._solve(time.perf_counter())
+        self._prepared = self.has_sensitivity and result.solved
+        if self._prepared:
+            self._factorize_final_iterate()
+            for name, array in self._out.items():
+                np.copyto(self._prepared_out[name], array)
+            slacks, multipliers = self._inequalities(self._out, self._loaded_data)
+            self._prepared_gap = float(np.max(slacks * multipliers, initial=0.0))
+        return result
+
+    def _factorize_final_iterate(self) -> None:
+        """Factorize the KKT system at the solution found (for ``d_ocp_qp_ipm_sens_frw``).
+
+        ``update_fact_exit`` does not do it: the HPIPM that CasADi 3.8 bundles (and its master, x_ocp_qp_ipm.c) sets
+        its ``updated_fact`` flag after every step, so the factorization kept on exit is that of the iterate before
+        the last step (its barrier parameter some ten times larger), and sensitivities from it were off by up to
+        half of the change they predict (measured on fig4a's QPs). A hot start from the solution (``warm_start``
+        3: the iterate as it is, multipliers and slacks clipped at lam0_min = t0_min = 1e-9) with no iteration
+        refactorizes at exactly that point on exit."""
+        lib = self.lib
+        lib.d_ocp_qp_ipm_arg_set_iter_max(ctypes.byref(ctypes.c_int(0)), self.arg)
+        lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(3)), self.arg)
+        lib.d_ocp_qp_ipm_solve(self._solver_qp, self._solver_sol, self.arg, self.ws)
+        lib.d_ocp_qp_ipm_arg_set_iter_max(ctypes.byref(ctypes.c_int(self.max_iter)), self.arg)
+        lib.d_ocp_qp_ipm_arg_set_warm_start(ctypes.byref(ctypes.c_int(1 if self.warm_start else 0)), self.arg)
+
+    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None:
+        """The loaded QP's solution with dx_0 = ``x0``: the prepared solution plus its forward sensitivity along the
+        change of dx_0 (one solve with the kept factorization, ``d_ocp_qp_ipm_sens_frw``); None when no prepared
+        solution exists or the result is not a solution of the QP (`_consistent`), and the QP must be solved."""
+        start = time.perf_counter()
+        if not self._prepared:
+            return None
+        if x0.shape != (self.structure.nx,):
+            raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
+        self._prepared = False  # one feedback per preparation
+        lib = self.lib
+        np.subtract(x0, self._loaded_data.x0, out=self._seed_x0)
+        lib.d_ocp_qp_seed_set_seed_lbx(0, self._seed_x0.ctypes.data, self.seed)
+        lib.d_ocp_qp_seed_set_seed_ubx(0, self._seed_x0.ctypes.data, self.seed)
+        lib.d_ocp_qp_ipm_sens_frw(self.qp, self.seed, self.sens, self.arg, self.ws)
+        lib.d_ocp_qp_sol_get_all_rowmaj(self.sens, *self._sens_arguments)
+        for name, array in self._out.items():
+            np.add(self._prepared_out[name], self._sens_out[name], out=array)
+        if not self._consistent():
+            return None
+        solution = self._solution()
+        if self.screen_rows:
+            self._step_reach = (np.abs(solution.dxs).max(axis=0), np.abs(solution.dus).max(axis=0))
+        return QpResult(solution=solution, status="Solved", solved=True, iterations=0,
+                        solve_time=time.perf_counter() - start)
+
+    def _consistent(self) -> bool:
+        """The prepared solution plus its sensitivity (in the output buffers) solves the QP with the new dx_0.
+
+        The sensitivity is the Newton step of the interior point's KKT system at its final iterate, linear in the
+        seed: stationarity and the equalities keep the residuals of that iterate (within HPIPM's tolerance), and the
+        linearized complementarity is exact up to the product of the steps. So the point is accepted, to HPIPM's own
+        exit test, when every imposed inequality and multiplier stays nonnegative to the tolerance (tol_ineq, and the
+        stationarity residual a multiplier of -tol adds), its largest complementarity product stays below
+        max(tol_comp, the final iterate's), and every row masked by the screening stays met (as `_solve` checks)."""
+        if not all(np.all(np.isfinite(array)) for array in self._out.values()):
+            return False
+        data = self._loaded_data
+        slacks, multipliers = self._inequalities(self._out, data)
+        tol = self.tolerance
+        if np.min(slacks, initial=0.0) < -tol or np.min(multipliers, initial=0.0) < -tol:
+            return False
+        if np.max(slacks * multipliers, initial=0.0) > max(tol, self._prepared_gap):
+            return False
+        return not (self.screen_rows and self._violated_masked_rows(data).any())
+
+    def _inequalities(self, out: dict[str, np.ndarray], data: StageQp) -> tuple[np.ndarray, np.ndarray]:
+        """Every inequality the interior point imposes, at the solution in ``out``: its slack (>= 0 when met) and
+        multiplier, in HPIPM's (row-scaled) units, flat; dx_0's equality box excluded."""
+        st = self.structure
+        N, nu, ng, nxb, xb = st.N, st.nu, st.ng, st.nxb, st.x_bounded
+        u, x, lam_lb, lam_ub = out["u"][:N], out["x"][1:, xb], out["lam_lb"], out["lam_ub"]
+        state_lb = np.vstack([lam_lb[1:N, nu:nu + nxb], lam_lb[N:, :nxb]])
+        state_ub = np.vstack([lam_ub[1:N, nu:nu + nxb], lam_ub[N:, :nxb]])
+        slacks = [u - data.u_low, data.u_high - u, x - data.x_low, data.x_high - x]
+        multipliers = [lam_lb[:N, :nu], lam_ub[:N, :nu], state_lb, state_ub]
+        if ng:
+            imposed = self._imposed == 1.0
+            value = data.g + np.einsum("kij,kj->ki", data.Gx, out["x"])
+            value[:-1] += np.einsum("kij,kj->ki", data.Gu, u)
+            slack = out["us"][:, :ng]
+            slacks += [(slack - self.row_scale * value)[imposed], slack[imposed]]
+            multipliers += [out["lam_ug"][:, :ng][imposed], out["lam_us"][:, :ng][imposed]]
+        return (np.concatenate([a.ravel() for a in slacks]), np.concatenate([a.ravel() for a in multipliers]))
 
     def _solve(self, start: float) -> QpResult:
         code, iterations = self._interior_point()

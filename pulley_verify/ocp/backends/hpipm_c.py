@@ -90,6 +90,18 @@ _PROTOTYPES = {
     "d_part_cond_qp_ws_create": (None, [_P, _P, _P, _P, _P, _P]),
     "d_part_cond_qp_cond": (None, [_P, _P, _P, _P]),
 }
+#: The forward sensitivity of the interior point's solution (``d_ocp_qp_ipm_sens_frw`` on a ``d_ocp_qp_seed``, with
+#: the factorization of the final iterate kept by ``update_fact_exit``): optional, None where a build lacks them.
+_SENSITIVITY_PROTOTYPES = {
+    "d_ocp_qp_seed_strsize": (c_size_t, []),
+    "d_ocp_qp_seed_memsize": (c_size_t, [_P]),
+    "d_ocp_qp_seed_create": (None, [_P, _P, _P]),
+    "d_ocp_qp_seed_set_zero": (None, [_P]),
+    "d_ocp_qp_seed_set_seed_lbx": (None, [c_int, _P, _P]),
+    "d_ocp_qp_seed_set_seed_ubx": (None, [c_int, _P, _P]),
+    "d_ocp_qp_ipm_arg_set_update_fact_exit": (None, [POINTER(c_int), _P]),
+    "d_ocp_qp_ipm_sens_frw": (None, [_P] * 5),
+}
 #: the functions whose signature differs between the two API versions
 _PROTOTYPES_BY_API = {
     "ns": {"d_ocp_qp_dim_set_all": (None, [_P] * 7), "d_ocp_qp_set_all_rowmaj": (None, [_P] * 27),
@@ -180,6 +192,12 @@ class HpipmLibrary:
             function = lookup(hpipm_handle, name, restype, argtypes)
             if function is None:
                 raise HpipmLibraryError(f"{path} has no function {name}")
+            setattr(self, name, function)
+        found = {name: lookup(hpipm_handle, name, restype, argtypes)
+                 for name, (restype, argtypes) in _SENSITIVITY_PROTOTYPES.items()}
+        #: the build has every function of the forward sensitivity (`_SENSITIVITY_PROTOTYPES`)
+        self.has_sensitivity = all(function is not None for function in found.values())
+        for name, function in found.items():
             setattr(self, name, function)
         features = lookup(blasfeo_handle, "blasfeo_processor_library_string", None, [ctypes.c_char_p])
         buffer = ctypes.create_string_buffer(256)
