@@ -348,10 +348,7 @@ class HpipmBackend:
 
     def _violated_masked_rows(self, data: StageQp) -> np.ndarray:
         """Boolean (N + 1, ng): masked rows that the current solution violates, g + Gx dx + Gu du > 0."""
-        out = self._out
-        value = data.g + np.einsum("kij,kj->ki", data.Gx, out["x"])
-        value[:-1] += np.einsum("kij,kj->ki", data.Gu, out["u"][:-1])
-        return (self._imposed == 0.0) & (value > 0.0)
+        return (self._imposed == 0.0) & (self._row_values(self._out, data) > 0.0)
 
     def solve(self, data: StageQp) -> QpResult:
         start = time.perf_counter()
@@ -385,8 +382,6 @@ class HpipmBackend:
             self._factorize_final_iterate()
             for name, array in self._out.items():
                 np.copyto(self._prepared_out[name], array)
-            slacks, multipliers = self._inequalities(self._out, self._loaded_data)
-            self._prepared_gap = float(np.max(slacks * multipliers, initial=0.0))
         return result
 
     def _factorize_final_iterate(self) -> None:
@@ -438,33 +433,39 @@ class HpipmBackend:
         seed: stationarity and the equalities keep the residuals of that iterate (within HPIPM's tolerance), and the
         linearized complementarity is exact up to the product of the steps. So the point is accepted, to HPIPM's own
         exit test, when every imposed inequality and multiplier stays nonnegative to the tolerance (tol_ineq, and the
-        stationarity residual a multiplier of -tol adds), its largest complementarity product stays below
-        max(tol_comp, the final iterate's), and every row masked by the screening stays met (as `_solve` checks)."""
+        stationarity residual a multiplier of -tol adds), its largest complementarity product stays below tol_comp
+        (HPIPM's exit bounds the largest product of the final iterate by it), and every row masked by the screening
+        stays met (as `_solve` checks)."""
         if not all(np.all(np.isfinite(array)) for array in self._out.values()):
             return False
-        data = self._loaded_data
-        slacks, multipliers = self._inequalities(self._out, data)
+        value = self._row_values(self._out, self._loaded_data)
+        slacks, multipliers = self._inequalities(self._out, self._loaded_data, value)
         tol = self.tolerance
         if np.min(slacks, initial=0.0) < -tol or np.min(multipliers, initial=0.0) < -tol:
             return False
-        if np.max(slacks * multipliers, initial=0.0) > max(tol, self._prepared_gap):
+        if np.max(slacks * multipliers, initial=0.0) > tol:
             return False
-        return not (self.screen_rows and self._violated_masked_rows(data).any())
+        return not (self.screen_rows and np.any((self._imposed == 0.0) & (value > 0.0)))
 
-    def _inequalities(self, out: dict[str, np.ndarray], data: StageQp) -> tuple[np.ndarray, np.ndarray]:
-        """Every inequality the interior point imposes, at the solution in ``out``: its slack (>= 0 when met) and
-        multiplier, in HPIPM's (row-scaled) units, flat; dx_0's equality box excluded."""
+    def _row_values(self, out: dict[str, np.ndarray], data: StageQp) -> np.ndarray:
+        """(N + 1, ng) g + Gx dx + Gu du of the soft rows at the solution in ``out`` (unscaled)."""
+        value = data.g + np.matmul(data.Gx, out["x"][:, :, None])[:, :, 0]
+        value[:-1] += np.matmul(data.Gu, out["u"][:-1, :, None])[:, :, 0]
+        return value
+
+    def _inequalities(self, out: dict[str, np.ndarray], data: StageQp,
+                      value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every inequality the interior point imposes, at the solution in ``out`` (``value``: its `_row_values`):
+        its slack (>= 0 when met) and multiplier, in HPIPM's (row-scaled) units, flat; dx_0's equality box
+        excluded."""
         st = self.structure
         N, nu, ng, nxb, xb = st.N, st.nu, st.ng, st.nxb, st.x_bounded
         u, x, lam_lb, lam_ub = out["u"][:N], out["x"][1:, xb], out["lam_lb"], out["lam_ub"]
-        state_lb = np.vstack([lam_lb[1:N, nu:nu + nxb], lam_lb[N:, :nxb]])
-        state_ub = np.vstack([lam_ub[1:N, nu:nu + nxb], lam_ub[N:, :nxb]])
         slacks = [u - data.u_low, data.u_high - u, x - data.x_low, data.x_high - x]
-        multipliers = [lam_lb[:N, :nu], lam_ub[:N, :nu], state_lb, state_ub]
+        multipliers = [lam_lb[:N, :nu], lam_ub[:N, :nu], lam_lb[1:N, nu:nu + nxb], lam_lb[N, :nxb],
+                       lam_ub[1:N, nu:nu + nxb], lam_ub[N, :nxb]]
         if ng:
             imposed = self._imposed == 1.0
-            value = data.g + np.einsum("kij,kj->ki", data.Gx, out["x"])
-            value[:-1] += np.einsum("kij,kj->ki", data.Gu, u)
             slack = out["us"][:, :ng]
             slacks += [(slack - self.row_scale * value)[imposed], slack[imposed]]
             multipliers += [out["lam_ug"][:, :ng][imposed], out["lam_us"][:, :ng][imposed]]
