@@ -2,9 +2,13 @@
 
 RTI (Diehl et al. 2002, the paper's Sec. 3.3) in its two phases, as acados runs it:
 - *preparation* (`RtiSolver.prepare`, before the measurement): linearize all intervals at once at the shifted plan,
-  whose node 0 is the predicted state, and assemble the QP;
-- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP),
-  solve it, take the full step and return u_0; then shift the plan by one interval for the next preparation.
+  whose node 0 is the predicted state, and assemble the QP; with a backend that has a sensitivity (HPIPM), solve it
+  there (dx_0 = 0);
+- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP);
+  take the QP's solution as the prepared one plus its sensitivity along dx_0 (one solve, the advanced step of
+  Zavala and Biegler's asNMPC, acados' AS-RTI), or solve the QP when that is not its solution (the active set
+  changed) or the backend has no sensitivity; u_0 is then known. The full step and the shift of the plan by one
+  interval for the next preparation follow (`StepStats.after_feedback`).
 `RtiSolver.step` is both phases at once. The closed loop (`pulley_verify.mpc.run_mpc`) calls ``feedback`` at each
 step and ``prepare`` for the next step right after it, so the latency from measurement to u_0 is the feedback phase.
 Full SQP ("without RTI"): the same QP iterated to convergence from the shifted iterate, globalized by a backtracking
@@ -353,6 +357,9 @@ class RtiSolver(GaussNewtonSqp):
     def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
         super().__init__(params, scenario, transcription)
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+        #: the next preparation solves the QP for a sensitivity feedback (`prepare`); False for one step after a
+        #: refused sensitivity
+        self.advanced_step = True
 
     def replan(self, x: np.ndarray, t: float) -> StepStats:
         self.prepared = None  # prepared for the old problem
@@ -375,7 +382,10 @@ class RtiSolver(GaussNewtonSqp):
             stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
-        if not fault and self.qp.has_sensitivity:  # the QP at the predicted state, dx_0 = 0 (advanced step)
+        # the QP at the predicted state, dx_0 = 0 (advanced step). After a refused sensitivity the active set is
+        # changing (in front of a tunnel, every step for a while): that step's prepared solve was work thrown away,
+        # so the next step solves only in its feedback, and the one after tries the sensitivity again
+        if not fault and self.qp.has_sensitivity and self.advanced_step:
             solving = time.perf_counter()
             result = self.qp.solve_prepared()
             stats.qp += time.perf_counter() - solving
@@ -413,6 +423,7 @@ class RtiSolver(GaussNewtonSqp):
         x0 = x_hat - it.xs[0]
         result = self._counted(lambda: self.qp.sensitivity_feedback(x0), stats) if prepared.sensitivity else None
         stats.feedback_path = "sensitivity"
+        self.advanced_step = result is not None or not prepared.sensitivity
         if result is None:
             result = self.solve_loaded_qp(x0, stats)
             stats.feedback_path = "solve"
