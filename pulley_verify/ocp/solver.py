@@ -428,6 +428,7 @@ class RtiSolver(GaussNewtonSqp):
             result = self.solve_loaded_qp(x0, stats)
             stats.feedback_path = "solve"
         if not result.solved:
+            self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
             return self.fallback(stats, f"QP {result.status}")
         u0 = it.us[0] + result.dus[0]
         if np.all(np.isfinite(u0)):

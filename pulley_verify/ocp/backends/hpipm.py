@@ -28,6 +28,12 @@ first iterations take short steps while the slacks' stationarity residual (of th
 Optionally the QP is partially condensed (``d_part_cond_qp``) to ``n_blocks`` stages before the interior point, and the
 solution expanded back; multipliers included.
 
+The advanced-step feedback (`solve_prepared`, then `sensitivity_feedback`): the QP solved at the predicted state,
+its KKT system refactorized at the solution (`_factorize_final_iterate`), then, for the measured dx_0, one forward
+sensitivity solve (``d_ocp_qp_ipm_sens_frw``, the seed on stage 0's lbx and ubx) added to that solution, accepted
+when it is a solution of the QP with the new dx_0 (`_consistent`: the active set did not change), else None and the
+QP is solved (`solve_loaded`). Not with partial condensing (the sensitivity would be the condensed QP's).
+
 Every struct is created once in preallocated memory; a solve writes the pointer tables of the data it is given (one
 vectorized numpy assignment per field), calls HPIPM, and reads the solution into fixed buffers with
 ``d_ocp_qp_sol_get_all_rowmaj``.
@@ -190,7 +196,7 @@ class HpipmBackend:
 
     def _create_sensitivity(self) -> None:
         """The seed (only stage 0's state bounds ever nonzero), the sensitivity's solution struct and its buffers;
-        the interior point keeps the factorization of its final iterate (``update_fact_exit``)."""
+        ``update_fact_exit`` on, which `_factorize_final_iterate` needs to refactorize on exit."""
         lib = self.lib
         self.seed, seed_memory = self._memory.struct(lib.d_ocp_qp_seed_strsize(), lib.d_ocp_qp_seed_memsize(self.dim))
         lib.d_ocp_qp_seed_create(self.dim, self.seed, seed_memory)
@@ -260,6 +266,7 @@ class HpipmBackend:
                            + [t[name].address for name in ("ls", "us")])
         # the solution, read into fixed buffers
         self._nb_max = int(nb.max())
+        self._buffer_tables: list[_PointerTable] = []
         self._out, self._out_arguments = self._solution_buffers()
         self._masks = np.zeros(max(ng, 1))  # lower sides of the soft rows: not constraints
         self._x0 = np.zeros(nx)
@@ -279,7 +286,7 @@ class HpipmBackend:
             table = _PointerTable(N + 1)
             table.point(out[name], slice(0, out[name].shape[0]))
             tables.append(table)
-        self._keep_alive = getattr(self, "_keep_alive", []) + tables
+        self._buffer_tables.extend(tables)  # HPIPM reads their addresses: kept alive with the backend
         return out, [table.address for table in tables]
 
     # --- solve -------------------------------------------------------------------------------------------------
