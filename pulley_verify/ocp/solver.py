@@ -2,9 +2,13 @@
 
 RTI (Diehl et al. 2002, the paper's Sec. 3.3) in its two phases, as acados runs it:
 - *preparation* (`RtiSolver.prepare`, before the measurement): linearize all intervals at once at the shifted plan,
-  whose node 0 is the predicted state, and assemble the QP;
-- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP),
-  solve it, take the full step and return u_0; then shift the plan by one interval for the next preparation.
+  whose node 0 is the predicted state, and assemble the QP; with a backend that has a sensitivity (HPIPM), solve it
+  there (dx_0 = 0);
+- *feedback* (`RtiSolver.feedback`, when the measurement arrives): fix dx_0 = x_meas - x_0 (20 numbers of the QP);
+  take the QP's solution as the prepared one plus its sensitivity along dx_0 (one solve, the advanced step of
+  Zavala and Biegler's asNMPC, acados' AS-RTI), or solve the QP when that is not its solution (the active set
+  changed) or the backend has no sensitivity; u_0 is then known. The full step and the shift of the plan by one
+  interval for the next preparation follow (`StepStats.after_feedback`).
 `RtiSolver.step` is both phases at once. The closed loop (`pulley_verify.mpc.run_mpc`) calls ``feedback`` at each
 step and ``prepare`` for the next step right after it, so the latency from measurement to u_0 is the feedback phase.
 Full SQP ("without RTI"): the same QP iterated to convergence from the shifted iterate, globalized by a backtracking
@@ -35,9 +39,15 @@ class StepStats:
     linearize: float = 0.0
     assemble: float = 0.0
     qp: float = 0.0
-    total: float = 0.0  #: the whole step: preparation + feedback
-    preparation: float = 0.0  #: the preparation phase (linearize and assemble), before the measurement
+    total: float = 0.0  #: the whole step: preparation + feedback + after_feedback
+    #: the preparation phase, before the measurement: linearize, assemble and (with a sensitivity backend) solve the
+    #: QP at the predicted state
+    preparation: float = 0.0
     feedback: float = 0.0  #: the feedback phase: from the measurement to u_0
+    after_feedback: float = 0.0  #: the rest of the step once u_0 is known: the full step, the shift, the checks
+    #: how the feedback found u_0: "sensitivity" (the prepared solution plus one sensitivity solve), "solve" (the
+    #: QP solved), "" (no QP: a fault)
+    feedback_path: str = ""
     qp_iterations: int = 0
     sqp_iterations: int = 0
     qp_status: str = ""
@@ -92,6 +102,7 @@ class PreparedStep:
     data: StageQp | None  #: the QP assembled at it, dx_0 = 0 (None when the preparation failed)
     stats: StepStats  #: the preparation's timings
     fault: str = ""  #: why the preparation failed (empty when it did not)
+    sensitivity: bool = False  #: the QP was solved at the predicted state: the feedback may take its sensitivity
 
 
 class GaussNewtonSqp:
@@ -188,10 +199,12 @@ class GaussNewtonSqp:
         """Solve the QP the preparation handed over, with dx_0 = ``x0``, counting it into ``stats``."""
         return self._counted(lambda: self.qp.solve_loaded(x0), stats)
 
-    def _counted(self, solve, stats: StepStats) -> QpResult:
+    def _counted(self, solve, stats: StepStats) -> QpResult | None:
         t2 = time.perf_counter()
         result = solve()
         stats.qp += time.perf_counter() - t2
+        if result is None:  # a sensitivity feedback that was not a solution
+            return None
         stats.qp_iterations += result.iterations
         stats.sqp_iterations += 1
         stats.qp_status = result.status
@@ -344,6 +357,9 @@ class RtiSolver(GaussNewtonSqp):
     def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
         super().__init__(params, scenario, transcription)
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
+        #: the next preparation solves the QP for a sensitivity feedback (`prepare`); False for one step after a
+        #: refused sensitivity
+        self.advanced_step = True
 
     def replan(self, x: np.ndarray, t: float) -> StepStats:
         self.prepared = None  # prepared for the old problem
@@ -358,7 +374,7 @@ class RtiSolver(GaussNewtonSqp):
             self.prepared = None
             return
         it = self.iterate
-        data, fault = None, ""
+        data, fault, sensitivity = None, "", False
         try:
             data, _, _ = self.linearize_and_assemble(it, self.ocp.node_parameters(t), stats)
             loading = time.perf_counter()
@@ -366,8 +382,17 @@ class RtiSolver(GaussNewtonSqp):
             stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
+        # the QP at the predicted state, dx_0 = 0 (advanced step). After a refused sensitivity the active set is
+        # changing (in front of a tunnel, every step for a while): that step's prepared solve was work thrown away,
+        # so the next step solves only in its feedback, and the one after tries the sensitivity again
+        if not fault and self.qp.has_sensitivity and self.advanced_step:
+            solving = time.perf_counter()
+            result = self.qp.solve_prepared()
+            stats.qp += time.perf_counter() - solving
+            stats.qp_iterations += result.iterations
+            sensitivity = result.solved
         stats.preparation = time.perf_counter() - start
-        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault)
+        self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault, sensitivity=sensitivity)
 
     def feedback(self, x_hat: np.ndarray, t: float) -> tuple[np.ndarray, StepStats]:
         """Feedback phase: input u_0 (5,) for the measured state ``x_hat`` at time ``t`` (s), and the step's
@@ -379,22 +404,36 @@ class RtiSolver(GaussNewtonSqp):
         prepared, self.prepared = self.prepared, None
         start = time.perf_counter()
         stats = prepared.stats
-        u0 = self._feedback(prepared, x_hat, stats)
-        stats.feedback = time.perf_counter() - start
-        stats.total = stats.preparation + stats.feedback
+        u0 = self._feedback(prepared, x_hat, stats, start)
+        elapsed = time.perf_counter() - start
+        if not stats.feedback:  # no u_0 from the QP (a fault): all of it was latency
+            stats.feedback = elapsed
+        stats.after_feedback = elapsed - stats.feedback
+        stats.total = stats.preparation + stats.feedback + stats.after_feedback
         return u0, stats
 
-    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats) -> np.ndarray:
+    def _feedback(self, prepared: PreparedStep, x_hat: np.ndarray, stats: StepStats, start: float) -> np.ndarray:
+        """u_0 for ``x_hat``: the prepared solution plus its sensitivity when that solves the QP with the new dx_0,
+        else the QP solved; ``stats.feedback`` is set when u_0 is known, before the rest of the step."""
         if not self.check_measurement(x_hat, stats):
             return self.fallback(stats, stats.fault)
         if prepared.fault:
             return self.fallback(stats, prepared.fault)
         it = prepared.iterate
         x0 = x_hat - it.xs[0]
-        result = self.solve_loaded_qp(x0, stats)
-        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
+        result = self._counted(lambda: self.qp.sensitivity_feedback(x0), stats) if prepared.sensitivity else None
+        stats.feedback_path = "sensitivity"
+        self.advanced_step = result is not None or not prepared.sensitivity
+        if result is None:
+            result = self.solve_loaded_qp(x0, stats)
+            stats.feedback_path = "solve"
         if not result.solved:
+            self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
             return self.fallback(stats, f"QP {result.status}")
+        u0 = it.us[0] + result.dus[0]
+        if np.all(np.isfinite(u0)):
+            stats.feedback = time.perf_counter() - start  # u_0 is known: the latency ends here
+        self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
         new = self.apply(it, result)
         new.xs[0] = x_hat  # the plan starts at the measurement (the QP holds dx_0 to its feasibility tolerance)
         if not (np.all(np.isfinite(new.xs)) and np.all(np.isfinite(new.us))):

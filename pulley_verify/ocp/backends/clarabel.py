@@ -261,6 +261,7 @@ class ClarabelBackend:
     """
 
     name = "clarabel"
+    has_sensitivity = False  #: no sensitivity (`QpBackend`): the feedback solves the QP
 
     def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
                  screen_rows: bool = True, settings: dict | None = None) -> None:
@@ -326,6 +327,16 @@ class ClarabelBackend:
         self._loaded = (data, p_data, q, a_data, b)
         self._solver.update(b=b[self._subset.rows])
         return self._solve(data)
+
+    def solve_prepared(self) -> QpResult:
+        """Solve the loaded QP at its own dx_0."""
+        if self._loaded is None:
+            raise RuntimeError(f"{self.name}: solve_prepared before load")
+        return self._solve(self._loaded[0])
+
+    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None:
+        """None: this backend has no sensitivity step (`QpBackend`)."""
+        return None
 
     # --- screening -------------------------------------------------------------------------------------------
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
