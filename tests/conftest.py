@@ -80,8 +80,34 @@ def random_state():
     return _random_state
 
 
-#: Clearance (m) every body must keep from every plate in Drake's signed distance, at every posed sample.
-CLEARANCE_MARGIN = 0.005
+def _row_margin() -> float:
+    """The rows' default margin (m), `[constraints] margin` of ocp/defaults.toml."""
+    from pulley_verify.resources import data_dir
+    from pulley_verify.scenario import load_scenario
+
+    return load_scenario(data_dir("ocp") / "fig4a.toml").constraints.margin
+
+
+def _cover_tolerance() -> float:
+    """m: the most Drake's capsule cover of the rotor disc exceeds the disc by (proven when the cover is built)."""
+    from pulley_verify.multibody.scene import QUADROTOR_TOLERANCE
+
+    return QUADROTOR_TOLERANCE
+
+
+#: m: what the clearance may lose between the rows' samples (nodes and interval midpoints, dt/2 apart): ten times
+#: the largest loss measured at the 1 ms samples, 0.05 mm (docs/obstacles.md, "Margins and where they come from").
+BETWEEN_ROW_SAMPLES = 5e-4
+
+
+def clearance_margin() -> float:
+    """Clearance (m) every body must keep from every plate in Drake's signed distance, at every posed sample, in a
+    flight without measurement noise whose rows are met: the rows keep the exact geometry `[constraints] margin`
+    (1 cm) from each plate at their samples; Drake's rotor disc (a capsule cover) reads at most
+    `multibody.scene.QUADROTOR_TOLERANCE` (5 mm, measured up to 4.3 mm) less than the disc, and the clearance loses at
+    most `BETWEEN_ROW_SAMPLES` between the samples: 1 cm - 5 mm - 0.5 mm = 4.5 mm. Derived from the design, not
+    fitted to a run."""
+    return _row_margin() - _cover_tolerance() - BETWEEN_ROW_SAMPLES
 
 
 @pytest.fixture(scope="session")
@@ -89,8 +115,8 @@ def drake_clearance():
     """``drake_clearance(traj, scenario, params)``: the smallest signed distance (m) of any body to any plate in
     Drake's geometry (`pulley_verify.verify.collisions.check_collisions`, as `verify` samples and refines it) along
     a `Trajectory`'s fine samples, and the per-body minima (None without tunnels); ``drake_clearance.margin`` is the
-    clearance (m) a passed flight keeps. Tests judge collisions with this,
-    never with `pulley_verify.geometry.clearances`, whose sampled rotor disc can read about 1 cm too large."""
+    clearance (m) a passed flight without measurement noise keeps (`clearance_margin`). Tests judge collisions with
+    this, never with `pulley_verify.geometry.clearances`, whose sampled rotor disc can read about 1 cm too large."""
     from pulley_verify.verify.collisions import SUBSAMPLES, check_collisions, sample_indices
 
     def judge(traj, scenario, params) -> tuple[float | None, dict]:
@@ -99,5 +125,5 @@ def drake_clearance():
         report = check_collisions(traj.t_fine, traj.x_fine, indices, scenario, params)
         return report.min_clearance, report.min_per_body()
 
-    judge.margin = CLEARANCE_MARGIN
+    judge.margin = clearance_margin()
     return judge

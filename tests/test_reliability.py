@@ -294,6 +294,10 @@ def test_the_sensor_adds_seeded_noise_keeps_p_unit_and_delays_whole_steps():
 
 
 def test_fig4a_is_passed_with_measurement_noise(params, drake_clearance):
+    """Under measurement noise the rows are met at the estimated state, not the true one: the true clearance can be
+    less than without noise by the estimate's error, whose std the filter keeps below the measured position's
+    (sigma_p = 5 mm). So the flight must keep `drake_clearance.margin` less one sigma_p by Drake (4.5 - 5 mm: the
+    requirement is then Drake's verdict itself, collision-free, > 0), and reach the goal."""
     from pulley_verify.scenario import Measurement
 
     base = load_scenario(data_dir("ocp") / "fig4a.toml")
@@ -304,4 +308,5 @@ def test_fig4a_is_passed_with_measurement_noise(params, drake_clearance):
     traj = run_mpc(params, scenario)
     summary = summarize(traj, params, scenario)
     clearance, per_body = drake_clearance(traj, scenario, params)
-    assert summary.reached and clearance > drake_clearance.margin, per_body
+    required = max(drake_clearance.margin - noise.position_noise, 0.0)
+    assert summary.reached and clearance > required, per_body

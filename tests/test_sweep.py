@@ -419,8 +419,11 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
     from pulley_verify.sweep.plots import write_report
     from pulley_verify.sweep.summary import FEASIBLE_MARGIN, gap_margin
 
+    # a margin above the class's 1 cm per plate, so that the planner's rule blocks a gap the class calls feasible
     spec = load_sweep(_write(tmp_path, """
         base = "fig4a.toml"
+        [overrides]
+        "constraints.margin" = 0.012
         [grid]
         "tunnels[0].gap" = [0.25, 0.279, 0.281, 0.4, 0.6]
         "course.direction" = ["+x", "-y"]
@@ -446,7 +449,7 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
     assert infeasible["outcomes"]["blocked"] == 2 and infeasible["outcomes"]["collided"] == 2
     assert feasible["passed_through"] == 3 and feasible["pass_through_rate"] == pytest.approx(0.5)
     assert feasible["passed_through_in_the_way"] == 4
-    # 0.281 m is feasible by the 2 cm class but below the planner's threshold, extent + 2 x 1.2 cm margin
+    # 0.281 m is feasible by the 2 cm class but below the planner's threshold here, extent + 2 x 1.2 cm margin
     assert feasible["blocked_by_passage_rule"] == 2 and infeasible["blocked_by_passage_rule"] == 4
     assert feasible["pass_through_in_the_way_rate"] == pytest.approx(2 / 3)
     assert (tmp_path / "out" / "feasible_classes.png").read_bytes().startswith(b"\x89PNG")

@@ -67,6 +67,12 @@ class Iterate:
 
 #: SQP iterations allowed for the converged plan the run starts from (`GaussNewtonSqp.start_plan`).
 PREPARE_MAX_ITER = 200
+#: The converged SQP's QP is solved to this fraction of ``[solver] kkt_tolerance`` (or to ``qp_tolerance`` when that
+#: is finer): its KKT residual is read off the QP's step, so the QP's own error must lie well below the SQP's
+#: stopping test (docs/obstacles.md, "Full SQP convergence").
+NLP_QP_TOLERANCE_FRACTION = 1e-3
+#: ... but never finer than this, which HPIPM's interior point reaches in double precision on these QPs.
+NLP_QP_TOLERANCE_FLOOR = 1e-10
 
 
 #: s: a preparation serves the feedback at a time this close to its own
@@ -127,23 +133,33 @@ class GaussNewtonSqp:
     @property
     def nlp_qp(self) -> GaussNewtonQp:
         """The QP of the converged SQP (`solve_nlp`): the Gauss-Newton Hessian plus the convex part of the rows'
-        curvature, sum y_i d2 g_i with the multipliers of the last QP. Built once, on first use; without rows it is
-        the RTI's QP.
+        curvature, sum y_i d2 g_i with the multipliers of the last QP, solved to `NLP_QP_TOLERANCE_FRACTION` of the
+        KKT tolerance. Built once, on first use.
+
+        The QP's tolerance: the KKT residual max(|H dz|, |gaps|) is read off the QP's step, so an error of the QP's
+        solution is an error of the residual. At ``qp_tolerance`` = 1e-7 with HPIPM's row screening (the masked QP
+        stops nearer its tolerance) fig4a's second step (margin 1.2 cm) cycled between three iterates 3.3e-5 apart,
+        KKT 1.3e-6 to 6.0e-5, and stopped at the iteration limit; solved to 1e-8 or finer it converged in 37.
 
         Gauss-Newton leaves the rows' curvature out. Where a curved row is active, the steps can then alternate
         between two points: with the first disc row (the smoothed norm R sqrt(R31^2 + R32^2 + eps^2), since replaced)
         fig4d's converged start plan did, 2.5e-4 KKT after 200 iterations; with the curvature it converged in 41."""
-        if not self.ocp.ng:
-            return self.qp
         if self._nlp_qp is None:
-            self._nlp_qp = self._new_qp(self.ocp.row_curvature_patterns())
+            sv = self.scenario.solver
+            tolerance = min(sv.qp_tolerance, max(NLP_QP_TOLERANCE_FRACTION * sv.kkt_tolerance,
+                                                 NLP_QP_TOLERANCE_FLOOR))
+            patterns = self.ocp.row_curvature_patterns() if self.ocp.ng else None
+            self._nlp_qp = self._new_qp(patterns, tolerance=tolerance)
         return self._nlp_qp
 
-    def _new_qp(self, curvature_patterns: dict[str, np.ndarray] | None = None) -> GaussNewtonQp:
-        """A QP of this transcription's structure with the scenario's backend settings."""
+    def _new_qp(self, curvature_patterns: dict[str, np.ndarray] | None = None, *,
+                tolerance: float | None = None) -> GaussNewtonQp:
+        """A QP of this transcription's structure with the scenario's backend settings (its tolerance
+        ``qp_tolerance`` unless ``tolerance`` is given)."""
         sv = self.scenario.solver
         return GaussNewtonQp(self.N, self.ocp.patterns, self.ocp.bounds, soft=self.ocp.soft_rows,
-                             backend=sv.qp_backend, fallback=sv.qp_fallback, tolerance=sv.qp_tolerance,
+                             backend=sv.qp_backend, fallback=sv.qp_fallback,
+                             tolerance=sv.qp_tolerance if tolerance is None else tolerance,
                              max_iter=sv.qp_max_iter, curvature_patterns=curvature_patterns,
                              backend_options={"build": sv.hpipm_build} if sv.qp_backend == "hpipm" else None)
 
