@@ -59,6 +59,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
     stats_list: list[StepStats] = []
     predicted = []
     consecutive, stuck, worst, status, messages = 0, 0, -1, "completed", []
+    retry, retried = None, set()  # (tunnel, passages before its block during the run): tried again once, from rest
     if prepared is not None and (prepared.fault or not prepared.converged):
         messages.append(f"start plan: {prepared.fault or 'not converged'} (KKT residual "
                         f"{prepared.kkt_residual:.1e} after {prepared.sqp_iterations} SQP iterations)")
@@ -88,9 +89,17 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 worst = stats.worst_tunnel
             stuck = stuck + 1 if high or (stuck and stats.fault) else 0
             if stuck >= scenario.constraints.stuck_steps:  # the rows cannot be met: stop in front if that is safe
-                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} " + block_if_stop_is_clear(
-                    mpc, scenario, params, worst, x, t, stuck))
+                before = mpc.ocp.passages
+                done = block_if_stop_is_clear(mpc, scenario, params, worst, x, t, stuck)
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {worst} {done}")
+                if done.startswith("blocked") and worst not in retried:
+                    retry = (worst, before)
                 stuck = 0
+            elif retry is not None and at_rest_at_stop_point(mpc, scenario, x):
+                messages.append(f"step {k} (t = {t:.2f} s): tunnel {retry[0]} " + retry_passage_from_rest(
+                    mpc, scenario, retry[1], x, t))
+                retried.add(retry[0])
+                retry = None
             if stats.fault:
                 consecutive += 1
                 messages.append(f"step {k} (t = {t:.2f} s): {stats.fault}")
@@ -161,6 +170,34 @@ def block_if_stop_is_clear(mpc, scenario: Scenario, params: PhysicalParams, inde
     mpc.restore_plan(plan)
     return (f"kept as a passage: {why}, but the plan to stop in front of it comes {clearance * 100:.1f} cm from a "
             f"plate (inside it, or too fast to stop short)")
+
+
+def at_rest_at_stop_point(mpc, scenario: Scenario, x: np.ndarray) -> bool:
+    """The load within ``[solver] goal_tolerance`` of the goal the OCP aims at (a blocked tunnel's stop point), and
+    so slow that it would not leave that ball within a horizon (|v_L| N dt <= goal_tolerance)."""
+    tolerance, h = scenario.solver.goal_tolerance, scenario.horizon
+    return bool(np.linalg.norm(x[S.X_L] - mpc.ocp.goal_position) <= tolerance
+                and np.linalg.norm(x[S.V_L]) * h.N * h.dt <= tolerance)
+
+
+def retry_passage_from_rest(mpc, scenario: Scenario, passages: tuple, x: np.ndarray, t: float) -> str:
+    """Try once more a tunnel blocked during the run, now that the vehicle has come to rest at its stop point: the
+    slacks that blocked it can come from the approach rather than from the geometry (campaign case 29: at 4 m/s
+    through a first tunnel, the plan could not climb 0.34 m in the 1.9 m before the second in time, and the rows of
+    the second kept 1-2.7 cm of slack for 10 steps; with the block lifted the same flight passes, 0.49 cm from the
+    plates by Drake). The passage (``passages``, as before the block) is kept only when the plan converged from rest
+    (the solver's ``replan`` from ``x`` at ``t`` s) meets its rows, geometry slack within ``stuck_slack``; otherwise
+    the block and its plan are restored, for good. Returns what was done, for the run's messages."""
+    c, dt = scenario.constraints, scenario.horizon.dt
+    blocked, plan = mpc.ocp.passages, None if mpc.iterate is None else mpc.iterate.copy()
+    mpc.ocp.set_passages(passages)
+    stats = mpc.replan(x, t + dt)
+    if mpc.iterate is not None and not stats.fault and stats.max_geometry_slack <= c.stuck_slack:
+        return "retried from rest at its stop point: a passage again (the plan from rest meets its rows)"
+    mpc.ocp.set_passages(blocked)
+    mpc.restore_plan(plan)
+    return (f"retried from rest at its stop point: still blocked (the plan from rest keeps "
+            f"{stats.max_geometry_slack * 100:.1f} cm of geometry slack)")
 
 
 def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> RunSummary:

@@ -61,6 +61,20 @@ def test_scenario_is_passed_with_the_default_weights(params, path, tmp_path, dra
 
 
 @pytest.mark.slow
+def test_the_lowest_gap_is_passed_with_its_goal_further_out(params, tmp_path, drake_clearance):
+    """The result does not depend on where the goal is (issue 12): fig4d, the lowest gap the method passes, with its
+    goal moved from x = 6 m to 9 m and 15 s, reached through its tunnel between the plates, judged by `verify`.
+    (The other six paper scenarios at 9 m are measured in docs/obstacles.md; one run keeps the suite's time.)"""
+    base = load_scenario(data_dir("ocp") / "fig4d.toml")
+    goal = base.goal_load_position.copy()
+    goal[0] = 9.0
+    scenario = base.replace(goal_load_position=goal, duration=15.0)
+    traj, summary = plan(scenario, tmp_path / "run", params)
+    assert summary.status == "completed" and summary.reached and summary.taut, summary.final_error_m
+    judge(tmp_path / "run", traj, scenario, drake_clearance.margin)
+
+
+@pytest.mark.slow
 def test_locked_pulley_cannot_pass_the_lowest_tunnel(params, tmp_path):
     scenario = load_scenario(data_dir("ocp") / "fig4d.toml")
     locked = scenario.replace(plant=scenario.plant.__class__(model="closed_form", step=scenario.plant.step,

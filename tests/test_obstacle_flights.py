@@ -1,8 +1,8 @@
 """Closed loops with obstacles as constraints, judged by `verify` (Drake geometry, step replay, tension at every
 1 ms sample): tunnels approached against +x and along y are passed through; a tunnel whose gap is below the
 system's smallest vertical extent is not entered: the vehicle stops clear of it and `plan` says "blocked" (exit 1);
-rows that cannot be met block their tunnel during the run. (Two tunnels at different heights and a moving tunnel:
-`test_closed_loop.py`, ``two_tunnels`` and ``moving_tunnel``.)
+rows that cannot be met block their tunnel during the run, tried once more from rest at the stop point. (Two
+tunnels at different heights and a moving tunnel: `test_closed_loop.py`, ``two_tunnels`` and ``moving_tunnel``.)
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pytest
 
 from pulley_verify import state as S
 from pulley_verify.geometry import smallest_vertical_extent
-from pulley_verify.mpc import block_if_stop_is_clear, plan
+from pulley_verify.mpc import at_rest_at_stop_point, block_if_stop_is_clear, plan, retry_passage_from_rest
 from pulley_verify.ocp.solver import RtiSolver
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario
@@ -99,6 +99,32 @@ def test_a_tunnel_is_blocked_during_the_run_only_when_the_stop_in_front_is_clear
     mpc.replan(in_front, 1.0)
     said = block_if_stop_is_clear(mpc, scenario, params, 0, in_front, 1.0, scenario.constraints.stuck_steps)
     assert said.startswith("blocked: constraints not met") and mpc.ocp.passages[0].blocked, said
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, passable", [("fig4a", True), ("overlapping_tunnels", False)])
+def test_a_tunnel_blocked_during_the_run_is_tried_again_from_rest(params, name, passable):
+    """A block during the run can come from the approach, not the geometry (too fast to change height before the
+    tunnel): at rest at its stop point the tunnel is tried once more, and is a passage again when the plan converged
+    from rest meets its rows (fig4a's 0.6 m gap); where it cannot (two overlapping tunnels leaving 0.15 m), the block
+    stays."""
+    path = data_dir("ocp") / "fig4a.toml" if name == "fig4a" else TESTS / f"{name}.toml"
+    scenario = load_scenario(path)
+    mpc = RtiSolver(params, scenario)
+    passage = mpc.ocp.passages
+    mpc.ocp.block(0, scenario.start_load_position, 0.0, "constraints not met (a test)")
+    stop = S.hanging_state(mpc.ocp.goal_position, scenario.goal_cable_length)
+    assert at_rest_at_stop_point(mpc, scenario, stop)
+    moving = stop.copy()
+    moving[S.V_L] = (0.5, 0.0, 0.0)
+    assert not at_rest_at_stop_point(mpc, scenario, moving)
+    said = retry_passage_from_rest(mpc, scenario, passage, stop, 1.0)
+    if passable:
+        assert said.endswith("a passage again (the plan from rest meets its rows)"), said
+        assert not mpc.ocp.blocked and mpc.ocp.passages == passage
+    else:
+        assert "still blocked" in said and mpc.ocp.passages[0].blocked, said
+        assert mpc.ocp.blocked[0].why == "constraints not met (a test)"
 
 
 @pytest.mark.slow
