@@ -95,6 +95,22 @@ def test_a_full_sqp_step_that_hits_its_iteration_limit_is_flagged(params, scenar
     assert summary.max_kkt_residual == pytest.approx(traj.kkt_residual.max())
 
 
+def test_full_sqp_steps_converge_where_the_qps_accuracy_made_them_cycle(params):
+    """fig4a at the default horizon with the rows' margin at 1.2 cm: its second full-SQP step (t = 0.06 s) cycled
+    between three iterates (KKT 1.3e-6 to 6.0e-5) while its QPs were solved to qp_tolerance = 1e-7, and stopped at
+    the iteration limit; the converged SQP's QP is solved to 1e-3 of the KKT tolerance, and every step converges."""
+    from pulley_verify.mpc import run_mpc
+
+    base = load_scenario(data_dir("ocp") / "fig4a.toml")
+    scenario = base.replace(duration=3 * base.horizon.dt,
+                            constraints=dataclasses.replace(base.constraints, margin=0.012))
+    sqp = FullSqpSolver(params, scenario)
+    assert sqp.nlp_qp.tolerance == pytest.approx(1e-3 * scenario.solver.kkt_tolerance)
+    traj = run_mpc(params, scenario, solver_object=sqp)
+    assert traj.converged.all() and traj.kkt_residual.max() < scenario.solver.kkt_tolerance, traj.kkt_residual
+    assert not traj.line_search_failed.any() and traj.sqp_iterations.max() < sqp.max_iter
+
+
 def test_rti_iterated_to_convergence_equals_full_sqp(params):
     """Free flight (a unique solution): both reach the same point from the same start."""
     scenario = load_scenario(TESTS / "free_flight.toml").with_horizon(N=20, dt=0.12)
