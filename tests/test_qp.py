@@ -490,6 +490,9 @@ def test_the_sensitivity_feedback_equals_a_one_shot_solve_at_the_measured_dx0(re
     advanced.backend = HpipmBackend(structure, tolerance=tolerance, max_iter=200)
     advanced.fallback = None
     one_shot = HpipmBackend(structure, tolerance=tolerance, max_iter=200, screen_rows=False)
+    # "speed" can stall on an unscreened QP with dx_0 of 1e-2 (MaxIterations on one QP of this loop at the 1 cm
+    # margin): that QP's reference is then solved in HPIPM's "robust" mode (the comparison is of the QP's solution)
+    robust = HpipmBackend(structure, tolerance=tolerance, max_iter=200, screen_rows=False, mode="robust")
     assert advanced.has_sensitivity
     rng = np.random.default_rng(4)
     accepted = refused = 0
@@ -500,6 +503,8 @@ def test_the_sensitivity_feedback_equals_a_one_shot_solve_at_the_measured_dx0(re
             advanced.load(record.data)
             assert advanced.solve_prepared().solved
             expected = one_shot.solve(dataclasses.replace(record.data, x0=x0))
+            if not expected.solved:
+                expected = robust.solve(dataclasses.replace(record.data, x0=x0))
             assert expected.solved, (scale, expected.status, expected.iterations)
             result = advanced.sensitivity_feedback(x0)
             if result is None:  # refused: a (nearly) degenerate constraint's multiplier or slack changed sign
