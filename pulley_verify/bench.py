@@ -186,7 +186,8 @@ def format_table(report: dict) -> str:
                  f"{PAPER_TABLE_3['rti']['max_ms']} ms, without RTI {PAPER_TABLE_3['full_sqp']['mean_ms']} / "
                  f"{PAPER_TABLE_3['full_sqp']['max_ms']} ms (mean / max)")
     lines.append(f"columns: ms per MPC step (lin / asm / qp: mean of the RTI split, qp both "
-                 f"phases' QP work; fb: the feedback phase, from the measurement to u_0, mean and p99); build in s; peak memory {report['peak_memory_mb']:.0f} MB")
+                 f"phases' QP work; fb: the feedback phase, from the measurement to u_0, mean and p99); build in s; "
+                 f"peak memory {report['peak_memory_mb']:.0f} MB")
     build = report["hpipm_build"]
     lines.append(f"HPIPM: {build['build']} build (BLASFEO {build['blasfeo']})"
                  + (f"; note: {build['notice']}" if build["notice"] else ""))
