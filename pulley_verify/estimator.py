@@ -68,12 +68,39 @@ def disturbance_std(blocks: tuple[float, ...], parameters: tuple[float, ...]) ->
     return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2], parameters]
 
 
+def height_std(x: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations (m, (2,)) of the load's height z_L and of the quadrotor's z_Q = z_L - L p_z at the state
+    ``x`` (20,) whose covariance is ``cov`` (20, 20), to first order."""
+    z = S.X_L.start + 2
+    j_load = np.zeros(S.NX)
+    j_load[z] = 1.0
+    j_quad = j_load.copy()
+    j_quad[S.L] = -x[S.P][2]
+    j_quad[S.P.start + 2] = -x[S.L]
+    jac = np.vstack([j_load, j_quad])
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", jac, cov, jac), 0.0))
+
+
+def height_backoff(sigmas: float, x: np.ndarray, cov: np.ndarray, measurement: Measurement,
+                   limit: float) -> np.ndarray:
+    """The plate rows' back-off (m, (2,)) of the load and the quadrotor: ``sigmas`` standard deviations of their
+    estimated heights (`height_std`), the chance-constraint tightening of a Gaussian estimate (3 sigmas: a plate row
+    met by the estimate is met by the truth with about 99.9 % probability, one-sided), at most ``limit`` (m; the
+    rows' margin: the tightening at most doubles it, so a tunnel the planner can pass keeps rows it can meet). Zero
+    when the sensor has no noise: the uncertainty is then the filter's assumption (``measurement_std``), not the
+    sensor's."""
+    if measurement.noiseless:
+        return np.zeros(2)
+    return np.minimum(sigmas * height_std(x, cov), limit)
+
+
 @dataclass(frozen=True)
 class EstimateStep:
     """What `StateEstimator.estimate` gives the MPC at one step."""
 
     x0: np.ndarray  #: (20,) the state to embed: the estimate predicted to t_k + input_latency
-    disturbance: np.ndarray  #: (7,) the disturbance estimate
+    disturbance: np.ndarray  #: (9,) the disturbance estimate
+    backoff: np.ndarray  #: (2,) m: the plate rows' back-off of the load and the quadrotor (`height_backoff`)
 
 
 class DisturbanceEkf:
@@ -103,14 +130,18 @@ class DisturbanceEkf:
         self.cov[:S.NX, :S.NX] = self.r
         self.cov[S.NX:, S.NX:] = self.p0_d
 
-    def predict(self, inputs: np.ndarray) -> None:
-        """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
-        x, d = self.z[:S.NX], self.z[S.NX:]
+    def propagate(self, z: np.ndarray, cov: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mean (29,) and covariance (29, 29) of ``z``, ``cov`` one MPC interval on, with per-plant-step
+        ``inputs`` (substeps, 5)."""
+        x, d = z[:S.NX], z[S.NX:]
         a, b_d = (np.asarray(m) for m in self._jacobians(x, inputs[-1], d))
         phi = np.eye(NZ)
         phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
-        self.z = np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d]
-        self.cov = phi @ self.cov @ phi.T + self.q
+        return np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d], phi @ cov @ phi.T + self.q
+
+    def predict(self, inputs: np.ndarray) -> None:
+        """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
+        self.z, self.cov = self.propagate(self.z, self.cov, inputs)
 
     def update(self, y: np.ndarray) -> None:
         """With the measured state ``y`` (20,)."""
@@ -144,6 +175,8 @@ class StateEstimator:
         self.delay_steps = m.delay_steps
         self.compensate = settings.compensate_delay and (self.delay_steps > 0 or self.latency_steps > 0)
         self.enabled = settings.enabled
+        self.measurement, self.backoff_sigmas = m, scenario.constraints.backoff_sigmas
+        self.backoff_limit = scenario.constraints.margin
         needed = self.enabled or self.compensate
         self.integrator = ModelIntegrator(params, scenario.model.dynamics, self.step,
                                           locked_pulley=scenario.plant.lock_pulley) if needed else None
@@ -171,14 +204,20 @@ class StateEstimator:
                     self.ekf.predict(self.interval_inputs(i))
                 self.ekf.update(y)
             self._measured = j
+            z, cov = self.ekf.z.copy(), self.ekf.cov.copy()
+            if self.compensate:  # the covariance through the delay, as the mean below
+                for i in range(j, k):
+                    z, cov = self.ekf.propagate(z, cov, self.interval_inputs(i))
             x, d = self.ekf.x, self.ekf.d
+            backoff = height_backoff(self.backoff_sigmas, z[:S.NX], cov[:S.NX, :S.NX], self.measurement,
+                                     self.backoff_limit)
         else:
-            x, d = np.array(y, dtype=float), np.zeros(S.ND)
+            x, d, backoff = np.array(y, dtype=float), np.zeros(S.ND), np.zeros(2)
         if self.compensate:
             for i in range(j, k):
                 x = S.project_cable(self.integrator.advance(x, self.interval_inputs(i), d))
             x = self.integrator.advance(x, np.repeat(self.sent_inputs[k][None, :], self.latency_steps, axis=0), d)
-        return EstimateStep(x0=x, disturbance=d)
+        return EstimateStep(x0=x, disturbance=d, backoff=backoff)
 
     def sent(self, u: np.ndarray) -> None:
         """The input the MPC sent at this step (the plant applies it ``input_latency`` late)."""

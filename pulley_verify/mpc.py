@@ -73,6 +73,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
             estimate = estimator.estimate(sensor(x))
             if estimator.enabled:  # the new estimate reaches the nodes' parameters before this step's feedback
                 mpc.ocp.set_disturbance(estimate.disturbance)
+                mpc.ocp.set_backoff(estimate.backoff)  # the plate rows' tightening for the estimate's spread
             u, stats = mpc.feedback(estimate.x0, t + latency)
             estimator.sent(u)
             disturbances.append(estimate.disturbance)

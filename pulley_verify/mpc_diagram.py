@@ -82,6 +82,7 @@ class MpcController(LeafSystem):
             estimate = self._estimator.estimate(x0)
             if self._estimator.enabled:
                 self._solver.ocp.set_disturbance(estimate.disturbance)
+                self._solver.ocp.set_backoff(estimate.backoff)  # the plate rows' tightening for the estimate's spread
             x0 = estimate.x0
         # the horizon starts when the input reaches the plant, as in `pulley_verify.mpc.run_mpc`
         u, stats = self._solver.step(x0, context.get_time() + self._latency)

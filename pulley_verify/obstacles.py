@@ -140,15 +140,18 @@ def disc_rim_heights_sym(phi_theta_psi, radius: float, height: float):
 
 
 def slab_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, quadrotor_height: float,
-                  margin: float):
-    """The slab rows (m, <= 0 when met) at state ``x``: z1 + m - (z_L - r_L), (z_L + r_L) - (z2 - m), then four
-    disc-top rows z_Q + rim_i - (z2 - m) and four disc-bottom rows z1 + m - (z_Q - rim_i) (`disc_rim_heights_sym`)."""
+                  margin: float, backoff=(0.0, 0.0)):
+    """The slab rows (m, <= 0 when met) at state ``x``: z1 + m_L - (z_L - r_L), (z_L + r_L) - (z2 - m_L), then four
+    disc-top rows z_Q + rim_i - (z2 - m_Q) and four disc-bottom rows z1 + m_Q - (z_Q - rim_i)
+    (`disc_rim_heights_sym`), where m_L and m_Q are ``margin`` plus the load's and the quadrotor's ``backoff`` (m,
+    numbers or symbols: the tightening for the uncertainty of the estimated heights)."""
     z_load = x[S.X_L][2]
     z_quad = quadrotor_position_sym(x)[2]
     rims = disc_rim_heights_sym(x[S.PHI], quadrotor_radius, quadrotor_height)
-    low, high = tunnel[Z1] + margin, tunnel[Z2] - margin
-    return ca.vertcat(low - (z_load - load_radius), (z_load + load_radius) - high,
-                      (z_quad + rims) - high, low - (z_quad - rims))
+    load_margin, quad_margin = margin + backoff[0], margin + backoff[1]
+    return ca.vertcat(tunnel[Z1] + load_margin - (z_load - load_radius),
+                      (z_load + load_radius) - (tunnel[Z2] - load_margin),
+                      (z_quad + rims) - (tunnel[Z2] - quad_margin), tunnel[Z1] + quad_margin - (z_quad - rims))
 
 
 def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, stop_distance: float):
@@ -164,12 +167,13 @@ def keep_out_rows_sym(x, tunnel, load_radius: float, quadrotor_radius: float, st
     return ca.vertcat(*rows, -stop_distance * ca.DM.ones(ROWS_PER_TUNNEL - len(rows)))
 
 
-def tunnel_rows_sym(x, tunnel, weight, params: PhysicalParams, margin: float, stop_distance: float):
-    """The `ROWS_PER_TUNNEL` rows of one tunnel at ``x``: for a passable tunnel the slab rows blended by the frozen
-    footprint ``weight`` w with a strictly met constant, w slab - (1 - w) `INACTIVE_ROW`; for a blocked one
-    (``blocked`` is 0 or 1) the keep-out rows."""
+def tunnel_rows_sym(x, tunnel, weight, params: PhysicalParams, margin: float, stop_distance: float,
+                    backoff=(0.0, 0.0)):
+    """The `ROWS_PER_TUNNEL` rows of one tunnel at ``x``: for a passable tunnel the slab rows (`slab_rows_sym`, with
+    the load's and the quadrotor's ``backoff``) blended by the frozen footprint ``weight`` w with a strictly met
+    constant, w slab - (1 - w) `INACTIVE_ROW`; for a blocked one (``blocked`` is 0 or 1) the keep-out rows."""
     g = params.geometry
-    slab = slab_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, g.quadrotor_height, margin)
+    slab = slab_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, g.quadrotor_height, margin, backoff)
     keep_out = keep_out_rows_sym(x, tunnel, g.load_radius, g.quadrotor_radius, stop_distance)
     blocked = tunnel[BLOCKED]
     passable = weight * slab - (1.0 - weight) * INACTIVE_ROW

@@ -69,6 +69,8 @@ class ConstraintSettings:
     stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its footprint
     stuck_slack: float  #: m: a geometry slack above this ...
     stuck_steps: int  #: ... for this many MPC steps in a row blocks that tunnel during the run
+    backoff_sigmas: float  #: the plate rows keep this many standard deviations of the estimated heights more than
+    #: the margin, with a noisy sensor (`pulley_verify.estimator.height_backoff`)
 
 
 @dataclass(frozen=True)
@@ -143,9 +145,14 @@ class Measurement:
     input_latency: float = 0.0  #: s, the plant applies each input this much after the MPC step that computed it
 
     @property
+    def noiseless(self) -> bool:
+        """No noise on any block (a delay may remain)."""
+        return not any((self.position_noise, self.velocity_noise, self.angle_noise, self.rate_noise,
+                        self.length_noise, self.length_rate_noise))
+
+    @property
     def exact(self) -> bool:
-        return self.delay_steps == 0 and not any((self.position_noise, self.velocity_noise, self.angle_noise,
-                                                  self.rate_noise, self.length_noise, self.length_rate_noise))
+        return self.delay_steps == 0 and self.noiseless
 
 
 #: No noise, no delay.

@@ -2,10 +2,11 @@
 inequality rows, bounds.
 
 Every function is built once per (parameters, scenario structure) and evaluated for all shooting intervals at once
-(`casadi.Function.map`). Goal, hover input, tunnel geometry and the estimated disturbance d (the last `S.ND`
-entries, `Transcription.d_slice`) are per-node *parameters*, so a changed goal, a moving tunnel or a new estimate
-needs no rebuild. The dynamics are the ``[model] dynamics`` model's, ``f(x, u, d)``. The cost's terms are the named
-functions of `pulley_verify.ocp.cost`, the rows those of `pulley_verify.obstacles`; this module only assembles them.
+(`casadi.Function.map`). Goal, hover input, tunnel geometry, the plate rows' back-off (`Transcription.set_backoff`)
+and the estimated disturbance d (the last `S.ND` entries, `Transcription.d_slice`) are per-node *parameters*, so a
+changed goal, a moving tunnel or a new estimate needs no rebuild. The dynamics are the ``[model] dynamics`` model's,
+``f(x, u, d)``. The cost's terms are the named functions of `pulley_verify.ocp.cost`, the rows those of
+`pulley_verify.obstacles`; this module only assembles them.
 
 Stage residual r_k: load position (3), the rest of the state (17), input (5) and, in "strict" mode with tunnels, the
 potential (11); the terminal residual has the 20 state entries. J = sum_k 1/2 |r_k|^2 + 1/2 |r_N|^2.
@@ -41,6 +42,7 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Scenario
 
 NR_STATE = 20  #: residual entries on the state (the terminal residual has these only)
+BACKOFFS = 2  #: node parameters of the plate rows' back-off: the load's and the quadrotor's (m)
 
 
 def stage_residual_size(n_tunnels: int, mode: str) -> int:
@@ -74,10 +76,13 @@ class Transcription:
         h = scenario.horizon
         self.N, self.dt = h.N, h.dt
         self.n_tunnels = len(scenario.tunnels)
-        self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS + S.ND
+        self.n_p = S.NX + S.NU + self.n_tunnels * ob.TUNNEL_PARAMS + BACKOFFS + S.ND
         self.d_slice = slice(self.n_p - S.ND, self.n_p)  #: the disturbance's rows of the node parameters
+        #: the plate rows' back-off of the load and of the quadrotor (m), before the disturbance
+        self.backoff_slice = slice(self.d_slice.start - BACKOFFS, self.d_slice.start)
         self.dynamics = scenario.model.dynamics
         self.disturbance = np.zeros(S.ND)
+        self.backoff = np.zeros(BACKOFFS)
         mode = scenario.cost.mode
         self.extended = mode == "extended"
         self.nr = stage_residual_size(self.n_tunnels, mode)
@@ -108,7 +113,8 @@ class Transcription:
     def _set_parameters(self) -> None:
         """The node parameters at t = 0 (goal or stop point, u_des, tunnels) of the current passages."""
         tunnels = ob.tunnel_parameters(self.scenario, self.params, 0.0, passages=self.passages)
-        self._static_parameters = np.concatenate([self.x_des(), self.u_des(), tunnels, self.disturbance])
+        self._static_parameters = np.concatenate([self.x_des(), self.u_des(), tunnels, self.backoff,
+                                                  self.disturbance])
         self._static_columns = np.repeat(self._static_parameters[:, None], self.N + 1, axis=1)
         self._static_columns.setflags(write=False)
 
@@ -148,6 +154,17 @@ class Transcription:
         if np.array_equal(d, self.disturbance):
             return
         self.disturbance = d.copy()
+        self._set_parameters()
+
+    def set_backoff(self, backoff: np.ndarray) -> None:
+        """The plate rows' back-off (2,) of the load's and the quadrotor's heights (m, >= 0) at every node from now
+        on (`pulley_verify.estimator.height_backoff`): each keeps that much more than the margin from a plate."""
+        backoff = np.asarray(backoff, dtype=float)
+        if backoff.shape != (BACKOFFS,) or not np.all(np.isfinite(backoff)) or np.any(backoff < 0.0):
+            raise ValueError(f"a back-off must be {BACKOFFS} finite numbers >= 0 (m), got {backoff}")
+        if np.array_equal(backoff, self.backoff):
+            return
+        self.backoff = backoff.copy()
         self._set_parameters()
 
     @property
@@ -191,7 +208,8 @@ class Transcription:
     def _rows_at(self, x, p, w):
         """The geometry rows of every tunnel at one state (4 n_tunnels,)."""
         c = self.scenario.constraints
-        rows = [ob.tunnel_rows_sym(x, t, w[j], self.params, c.margin, c.stop_distance)
+        backoff = p[self.backoff_slice]
+        rows = [ob.tunnel_rows_sym(x, t, w[j], self.params, c.margin, c.stop_distance, (backoff[0], backoff[1]))
                 for j, t in enumerate(self._tunnels(p))]
         return ca.vertcat(*rows, ca.SX.zeros(0))
 
