@@ -120,6 +120,7 @@ class DisturbanceEkf:
                                disturbance_std(settings.disturbance_rate_std, settings.parameter_rate_std) ** 2
                                * dt])
         self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std, settings.initial_parameter_std) ** 2)
+        self.iterations = settings.update_iterations
         self.z: np.ndarray | None = None
         self.cov: np.ndarray | None = None
 
@@ -142,6 +143,33 @@ class DisturbanceEkf:
     def predict(self, inputs: np.ndarray) -> None:
         """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
         self.z, self.cov = self.propagate(self.z, self.cov, inputs)
+
+    def predict_update(self, inputs: np.ndarray, y: np.ndarray) -> None:
+        """Through one MPC interval with ``inputs`` (substeps, 5), then the update with the measured state ``y`` (20,)
+        at its end, as an iterated EKF (Bell and Cathey 1993, here with the prediction relinearized): each of the
+        ``update_iterations`` passes linearizes the interval at the start that the previous pass's update implies (a
+        one-step Rauch-Tung-Striebel smoothing), so the result is Gauss-Newton's on the most probable start and end
+        of the interval. One pass is `predict` then `update`. At the first measurements the parameters [mu, nu] are
+        far from their prior's mean and the interval is far from linear in them; one pass then put nu at 6 sigmas
+        of its own posterior (docs/real-vehicle.md)."""
+        m, p = self.z.copy(), self.cov.copy()
+        linearized_at = m
+        for i in range(self.iterations):
+            x, d = linearized_at[:S.NX], linearized_at[S.NX:]
+            a, b_d = (np.asarray(v) for v in self._jacobians(x, inputs[-1], d))
+            phi = np.eye(NZ)
+            phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
+            offset = m - linearized_at
+            offset[:S.NX] = S.state_difference(m[:S.NX], x)
+            prior = np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d] + phi @ offset
+            prior[:S.NX] = S.project_cable(prior[:S.NX])
+            prior_cov = phi @ p @ phi.T + self.q
+            self.z, self.cov = prior, prior_cov
+            self.update(y)
+            if i + 1 < self.iterations:  # the start smoothed by the measurement: the next linearization point
+                change = np.r_[S.state_difference(self.z[:S.NX], prior[:S.NX]), self.z[S.NX:] - prior[S.NX:]]
+                linearized_at = m + np.linalg.solve(prior_cov, phi @ p).T @ change
+                linearized_at[:S.NX] = S.project_cable(linearized_at[:S.NX])
 
     def update(self, y: np.ndarray) -> None:
         """With the measured state ``y`` (20,)."""
@@ -200,9 +228,9 @@ class StateEstimator:
             if self._measured < 0:
                 self.ekf.start(y)
             elif j > self._measured:
-                for i in range(self._measured, j):
+                for i in range(self._measured, j - 1):
                     self.ekf.predict(self.interval_inputs(i))
-                self.ekf.update(y)
+                self.ekf.predict_update(self.interval_inputs(j - 1), y)
             self._measured = j
             z, cov = self.ekf.z.copy(), self.ekf.cov.copy()
             if self.compensate:  # the covariance through the delay, as the mean below

@@ -186,13 +186,14 @@ class EstimatorSettings:
     #: random walk of the log parameter factors [mu (load mass), nu (pulley inertia)], 1/s^0.5
     parameter_rate_std: tuple[float, ...]
     initial_parameter_std: tuple[float, ...]  #: std of [mu, nu] at the start
+    update_iterations: int  #: linearizations per measurement (iterated EKF, `DisturbanceEkf.predict_update`)
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
 ESTIMATOR_OFF = EstimatorSettings(enabled=False, compensate_delay=True, measurement_std=(1e-3,) * 6,
                                   process_std=(1e-3,) * 6, disturbance_rate_std=(1.0,) * 3,
                                   initial_disturbance_std=(1.0,) * 3, parameter_rate_std=(1.0,) * 2,
-                                  initial_parameter_std=(1.0,) * 2)
+                                  initial_parameter_std=(1.0,) * 2, update_iterations=1)
 
 
 @dataclass(frozen=True)
@@ -511,7 +512,8 @@ def _read_estimator(estimator: Table) -> EstimatorSettings:
         disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
         initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()),
         parameter_rate_std=tuple(estimator.vector("parameter_rate_std", 2, positive=True).tolist()),
-        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()))
+        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()),
+        update_iterations=estimator.integer("update_iterations", minimum=1))
     estimator.finish()
     return values
 

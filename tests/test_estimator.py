@@ -10,7 +10,7 @@ import pytest
 from pulley_verify import state as S
 from pulley_verify.dynamics import ModelIntegrator, hover_input
 from pulley_verify.errors import ConfigError
-from pulley_verify.estimator import StateEstimator
+from pulley_verify.estimator import DisturbanceEkf, StateEstimator, height_backoff, height_std
 from pulley_verify.plant import ClosedFormPlant
 from pulley_verify.scenario import load_scenario, load_scenario_data
 from pulley_verify.sensor import Sensor
@@ -139,3 +139,96 @@ def test_the_ekf_never_assumes_a_better_sensor_than_the_measurements(params):
     expected = list(noisy.estimator.measurement_std)
     expected[0] = 0.015
     assert measurement_std(noisy.estimator, noisy.measurement) == tuple(expected)
+
+
+def test_the_height_std_is_that_of_sampled_states(params, random_state):
+    """`height_std` (first order) against the sample standard deviation of z_L and of the quadrotor's height
+    z_L - L p_z over 200 000 states drawn from a small seeded covariance."""
+    rng = np.random.default_rng(5)
+    x = random_state(rng)
+    root = 1e-3 * rng.standard_normal((S.NX, S.NX))
+    cov = root @ root.T
+    samples = rng.multivariate_normal(x, cov, size=200_000)
+    heights = np.c_[samples[:, S.X_L][:, 2], S.quadrotor_position(samples)[:, 2]]
+    np.testing.assert_allclose(height_std(x, cov), heights.std(axis=0), rtol=0.01)
+
+
+def test_the_back_off_is_three_sigmas_of_a_noisy_sensor_at_most_the_margin_and_zero_without_noise(params):
+    """The plate rows' back-off the estimator gives the MPC: zero with a noise-free sensor (a delay alone included),
+    3 `height_std` of the embedded state's covariance with a noisy one, and never above the rows' margin."""
+    def backoffs(measurement):
+        scenario = scenario_with(measurement)
+        estimator = StateEstimator(params, scenario, hover_input(params))
+        sensor, x, out = Sensor(scenario.measurement), S.hanging_state([0.0, 0.0, 1.0], 1.0), []
+        for _ in range(6):
+            out.append(estimator.estimate(sensor(x)).backoff)
+            estimator.sent(hover_input(params))
+        return np.array(out), scenario
+
+    quiet, _ = backoffs({"delay_steps": 2})
+    np.testing.assert_array_equal(quiet, 0.0)
+    noisy, scenario = backoffs({"position_noise": 0.002, "seed": 3})
+    assert np.all(noisy > 0.0) and np.all(noisy <= scenario.constraints.margin)
+    estimator = StateEstimator(params, scenario, hover_input(params))
+    sensor = Sensor(scenario.measurement)
+    for _ in range(20):  # without a delay the embedded covariance is the filter's
+        backoff = estimator.estimate(sensor(S.hanging_state([0.0, 0.0, 1.0], 1.0))).backoff
+        estimator.sent(hover_input(params))
+    expected = 3.0 * height_std(estimator.ekf.x, estimator.ekf.cov[:S.NX, :S.NX])
+    assert np.all(expected < scenario.constraints.margin)
+    np.testing.assert_allclose(backoff, expected, rtol=1e-12)
+    np.testing.assert_array_equal(height_backoff(3.0, estimator.ekf.x, estimator.ekf.cov[:S.NX, :S.NX],
+                                                 scenario.measurement, 0.5 * expected.min()), 0.5 * expected.min())
+    large, scenario = backoffs({"position_noise": 0.05, "seed": 3})
+    np.testing.assert_array_equal(large, scenario.constraints.margin)
+
+
+def test_one_pass_of_the_iterated_update_is_the_ekfs_predict_and_update(params):
+    """`DisturbanceEkf.predict_update` with one linearization equals `predict` then `update`."""
+    scenario = scenario_with(estimator={"update_iterations": 1})
+    rng = np.random.default_rng(9)
+    integrator = ModelIntegrator(params, "paper", scenario.plant.step)
+    filters = [DisturbanceEkf(params, scenario, integrator) for _ in range(2)]
+    x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
+    inputs = np.repeat((hover_input(params) + 0.05 * rng.standard_normal(S.NU))[None, :], 60, axis=0)
+    y = S.project_cable(integrator.advance(x, inputs) + 1e-3 * rng.standard_normal(S.NX))
+    for ekf in filters:
+        ekf.start(x)
+    filters[0].predict(inputs)
+    filters[0].update(y)
+    filters[1].predict_update(inputs, y)
+    np.testing.assert_allclose(filters[1].z, filters[0].z, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(filters[1].cov, filters[0].cov, rtol=1e-10, atol=1e-14)
+
+
+def reel_in_estimates(params, iterations, mass=0.55, inertia=5.7, steps=5):
+    """The [mu, nu] estimates and their standard deviations after each of the first updates, on the model with a
+    load of ``mass`` and a pulley of ``inertia`` times the model's as the true system, reeled in hard from rest
+    under the model's hover thrust (the start of a light-load flight: its first measurements carry the whole
+    parameter error)."""
+    scenario = scenario_with(estimator={"update_iterations": iterations})
+    dt, step = scenario.horizon.dt, scenario.plant.step
+    d_true = np.zeros(S.ND)
+    d_true[S.D_PARAMETERS] = np.log(mass), np.log(inertia)
+    truth = ModelIntegrator(params, "paper", step)
+    u = hover_input(params)
+    u[S.TAU] -= 0.15  # reel in
+    estimator = StateEstimator(params, scenario, u)
+    x = S.hanging_state([0.0, 0.0, 1.0], 1.0)
+    out = []
+    for _ in range(steps):
+        estimate = estimator.estimate(x)
+        std = np.sqrt(np.diag(estimator.ekf.cov)[S.NX + S.D_LOAD_MASS:])
+        out.append((estimate.disturbance[S.D_PARAMETERS] - d_true[S.D_PARAMETERS]) / std)
+        estimator.sent(u)
+        x = S.project_cable(truth.advance(x, np.repeat(u[None, :], round(dt / step), axis=0), d_true))
+    return np.array(out[1:])  # after each update (the first step only starts the filter)
+
+
+def test_the_iterated_update_keeps_the_parameters_within_their_own_uncertainty(params):
+    """At the start of a light-load flight (0.55x load, 5.7x pulley: both parameters far out in their prior), the
+    iterated EKF's [mu, nu] stay within 3 of their own standard deviations of the truth after every update; the
+    plain EKF (one linearization) puts them further out (the slack cables of the robustness sweep's cases 16 and
+    48, docs/real-vehicle.md)."""
+    assert np.max(np.abs(reel_in_estimates(params, 3))) < 3.0
+    assert np.max(np.abs(reel_in_estimates(params, 1))) > 3.0

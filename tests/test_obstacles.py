@@ -288,3 +288,35 @@ def test_a_gap_below_the_systems_extent_is_blocked_on_the_vehicles_side(params):
     strict = scenario.replace(cost=dataclasses.replace(scenario.cost, mode="strict"))
     assert not any(p.blocked for p in ob.decide_passages(strict, params))
     assert Transcription(params, strict).ng == 0
+
+
+def test_the_back_off_moves_each_bodys_plate_rows_by_its_own_amount(params, random_state):
+    """`Transcription.set_backoff`: with a back-off (b_L, b_Q) the load's two slab rows grow by w b_L and the
+    quadrotor's eight by w b_Q (w the footprint weight), at the node and the midpoint; the tension rows do not move.
+    Only parameters change (the same compiled functions)."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_horizon(N=6, dt=0.06)
+    ocp = Transcription(params, scenario)
+    rng = np.random.default_rng(RNG_SEED + 7)
+    xs = np.array([random_state(rng) for _ in range(ocp.N + 1)])
+    xs[:, 0] = rng.uniform(1.9, 4.1, ocp.N + 1)  # about the footprint: weights between 0 and 1
+    us = hover_input(params) + 0.3 * rng.standard_normal((ocp.N, S.NU))
+    ps0 = ocp.node_parameters(0.0).copy()
+    ws = ocp.windows(xs, ps0)
+    g0 = ocp.row_values(xs, us, ps0, ws)
+    backoff = np.array([0.004, 0.007])
+    ocp.set_backoff(backoff)
+    ps = ocp.node_parameters(0.0)
+    np.testing.assert_array_equal(ps[ocp.backoff_slice], np.repeat(backoff[:, None], ocp.N + 1, axis=1))
+    g = ocp.row_values(xs, us, ps, ws)
+    per_body = np.r_[[backoff[0]] * 2, [backoff[1]] * (ob.ROWS_PER_TUNNEL - 2)]
+    n = ob.ROWS_PER_TUNNEL
+    for k in range(ocp.N + 1):
+        node = ws[k, 0] * per_body
+        np.testing.assert_allclose(g[k, :n] - g0[k, :n], node, rtol=1e-9, atol=1e-12)
+        if k < ocp.N:  # the midpoint's rows with the midpoint's own weight; the tension rows unchanged
+            moved = (g[k, n:2 * n] - g0[k, n:2 * n]) / per_body
+            np.testing.assert_allclose(moved, moved[0], rtol=1e-9, atol=1e-12)
+            assert 0.0 <= moved[0] <= 1.0
+            np.testing.assert_array_equal(g[k, -2:], g0[k, -2:])
+    with pytest.raises(ValueError, match="back-off"):
+        ocp.set_backoff(np.array([-0.001, 0.0]))
