@@ -311,12 +311,11 @@ def test_the_back_off_moves_each_bodys_plate_rows_by_its_own_amount(params, rand
     per_body = np.r_[[backoff[0]] * 2, [backoff[1]] * (ob.ROWS_PER_TUNNEL - 2)]
     n = ob.ROWS_PER_TUNNEL
     for k in range(ocp.N + 1):
-        node = ws[k, 0] * per_body
+        node = ws[0, k] * per_body
         np.testing.assert_allclose(g[k, :n] - g0[k, :n], node, rtol=1e-9, atol=1e-12)
-        if k < ocp.N:  # the midpoint's rows with the midpoint's own weight; the tension rows unchanged
-            moved = (g[k, n:2 * n] - g0[k, n:2 * n]) / per_body
-            np.testing.assert_allclose(moved, moved[0], rtol=1e-9, atol=1e-12)
-            assert 0.0 <= moved[0] <= 1.0
+        if k < ocp.N:  # the midpoint's rows with the midpoint's weight (the larger node's); tension rows unchanged
+            middle = max(ws[0, k], ws[0, k + 1]) * per_body
+            np.testing.assert_allclose(g[k, n:2 * n] - g0[k, n:2 * n], middle, rtol=1e-9, atol=1e-12)
             np.testing.assert_array_equal(g[k, -2:], g0[k, -2:])
     with pytest.raises(ValueError, match="back-off"):
         ocp.set_backoff(np.array([-0.001, 0.0]))
