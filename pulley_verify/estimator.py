@@ -131,14 +131,20 @@ class DisturbanceEkf:
         self.cov[:S.NX, :S.NX] = self.r
         self.cov[S.NX:, S.NX:] = self.p0_d
 
-    def propagate(self, z: np.ndarray, cov: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The mean (29,) and covariance (29, 29) of ``z``, ``cov`` one MPC interval on, with per-plant-step
-        ``inputs`` (substeps, 5)."""
+    def _transition(self, z: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``z`` (29,) one MPC interval on with per-plant-step ``inputs`` (substeps, 5), and the transition's Jacobian
+        [[A, B_d], [0, I]] (29, 29) there."""
         x, d = z[:S.NX], z[S.NX:]
         a, b_d = (np.asarray(m) for m in self._jacobians(x, inputs[-1], d))
         phi = np.eye(NZ)
         phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
-        return np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d], phi @ cov @ phi.T + self.q
+        return np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d], phi
+
+    def propagate(self, z: np.ndarray, cov: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mean (29,) and covariance (29, 29) of ``z``, ``cov`` one MPC interval on, with per-plant-step
+        ``inputs`` (substeps, 5)."""
+        z_next, phi = self._transition(z, inputs)
+        return z_next, phi @ cov @ phi.T + self.q
 
     def predict(self, inputs: np.ndarray) -> None:
         """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
@@ -155,13 +161,10 @@ class DisturbanceEkf:
         m, p = self.z.copy(), self.cov.copy()
         linearized_at = m
         for i in range(self.iterations):
-            x, d = linearized_at[:S.NX], linearized_at[S.NX:]
-            a, b_d = (np.asarray(v) for v in self._jacobians(x, inputs[-1], d))
-            phi = np.eye(NZ)
-            phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
+            z_next, phi = self._transition(linearized_at, inputs)
             offset = m - linearized_at
-            offset[:S.NX] = S.state_difference(m[:S.NX], x)
-            prior = np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d] + phi @ offset
+            offset[:S.NX] = S.state_difference(m[:S.NX], linearized_at[:S.NX])
+            prior = z_next + phi @ offset
             prior[:S.NX] = S.project_cable(prior[:S.NX])
             prior_cov = phi @ p @ phi.T + self.q
             self.z, self.cov = prior, prior_cov
