@@ -235,18 +235,21 @@ class StateEstimator:
                     self.ekf.predict(self.interval_inputs(i))
                 self.ekf.predict_update(self.interval_inputs(j - 1), y)
             self._measured = j
-            z, cov = self.ekf.z.copy(), self.ekf.cov.copy()
-            if self.compensate:  # the covariance through the delay, as the mean below
-                for i in range(j, k):
-                    z, cov = self.ekf.propagate(z, cov, self.interval_inputs(i))
             x, d = self.ekf.x, self.ekf.d
-            backoff = height_backoff(self.backoff_sigmas, z[:S.NX], cov[:S.NX, :S.NX], self.measurement,
-                                     self.backoff_limit)
         else:
-            x, d, backoff = np.array(y, dtype=float), np.zeros(S.ND), np.zeros(2)
-        if self.compensate:
-            for i in range(j, k):
+            x, d = np.array(y, dtype=float), np.zeros(S.ND)
+        backoff = np.zeros(2)
+        with_covariance = self.ekf is not None and not self.measurement.noiseless  # the back-off needs it
+        cov = self.ekf.cov.copy() if with_covariance else None
+        for i in range(j, k) if self.compensate else ():
+            if with_covariance:  # the mean and the covariance through the delay
+                z, cov = self.ekf.propagate(np.r_[x, d], cov, self.interval_inputs(i))
+                x = z[:S.NX]
+            else:
                 x = S.project_cable(self.integrator.advance(x, self.interval_inputs(i), d))
+        if with_covariance:
+            backoff = height_backoff(self.backoff_sigmas, x, cov[:S.NX, :S.NX], self.measurement, self.backoff_limit)
+        if self.compensate:
             x = self.integrator.advance(x, np.repeat(self.sent_inputs[k][None, :], self.latency_steps, axis=0), d)
         return EstimateStep(x0=x, disturbance=d, backoff=backoff)
 
