@@ -273,7 +273,7 @@ def test_a_moving_tunnel_is_passed_by_the_same_built_solver(params, drake_cleara
     columns = ocp.node_parameters(t)
     for k in (0, 7, ocp.N):
         expected = ob.tunnel_parameters(scenario, params, t + k * ocp.dt)
-        np.testing.assert_allclose(columns[S.NX + S.NU:ocp.d_slice.start, k], expected, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(columns[S.NX + S.NU:ocp.backoff_slice.start, k], expected, rtol=0, atol=1e-12)
 
 
 # --- disturbances ----------------------------------------------------------------------------------------------

@@ -446,11 +446,11 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
     assert infeasible["outcomes"]["blocked"] == 2 and infeasible["outcomes"]["collided"] == 2
     assert feasible["passed_through"] == 3 and feasible["pass_through_rate"] == pytest.approx(0.5)
     assert feasible["passed_through_in_the_way"] == 4
-    # 0.281 m is feasible by the 2 cm class but below the planner's threshold, extent + 2 x 1.2 cm margin
-    assert feasible["blocked_by_passage_rule"] == 2 and infeasible["blocked_by_passage_rule"] == 4
+    # at the 1.0 cm margin the planner's threshold, extent + 2 x margin, is the 2 cm class's: 0.281 m is passable
+    assert feasible["blocked_by_passage_rule"] == 0 and infeasible["blocked_by_passage_rule"] == 4
     assert feasible["pass_through_in_the_way_rate"] == pytest.approx(2 / 3)
     assert (tmp_path / "out" / "feasible_classes.png").read_bytes().startswith(b"\x89PNG")
     assert "feasible_classes.png" in summary["figures"]
     text = (tmp_path / "out" / "summary.md").read_text(encoding="utf-8")
     assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% | 4 | 66.7% |" in text
-    assert "2 feasible case(s) have a gap below the planner's own blocked threshold" in text
+    assert "below the planner's own blocked threshold" not in text  # none at this margin
