@@ -68,12 +68,39 @@ def disturbance_std(blocks: tuple[float, ...], parameters: tuple[float, ...]) ->
     return np.r_[[blocks[0]] * 3, [blocks[1]] * 3, blocks[2], parameters]
 
 
+def height_std(x: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Standard deviations (m, (2,)) of the load's height z_L and of the quadrotor's z_Q = z_L - L p_z at the state
+    ``x`` (20,) whose covariance is ``cov`` (20, 20), to first order."""
+    z = S.X_L.start + 2
+    j_load = np.zeros(S.NX)
+    j_load[z] = 1.0
+    j_quad = j_load.copy()
+    j_quad[S.L] = -x[S.P][2]
+    j_quad[S.P.start + 2] = -x[S.L]
+    jac = np.vstack([j_load, j_quad])
+    return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", jac, cov, jac), 0.0))
+
+
+def height_backoff(sigmas: float, x: np.ndarray, cov: np.ndarray, measurement: Measurement,
+                   limit: float) -> np.ndarray:
+    """The plate rows' back-off (m, (2,)) of the load and the quadrotor: ``sigmas`` standard deviations of their
+    estimated heights (`height_std`), the chance-constraint tightening of a Gaussian estimate (3 sigmas: a plate row
+    met by the estimate is met by the truth with about 99.9 % probability, one-sided), at most ``limit`` (m; the
+    rows' margin: the tightening at most doubles it, so a tunnel the planner can pass keeps rows it can meet). Zero
+    when the sensor has no noise: the uncertainty is then the filter's assumption (``measurement_std``), not the
+    sensor's."""
+    if measurement.noiseless:
+        return np.zeros(2)
+    return np.minimum(sigmas * height_std(x, cov), limit)
+
+
 @dataclass(frozen=True)
 class EstimateStep:
     """What `StateEstimator.estimate` gives the MPC at one step."""
 
     x0: np.ndarray  #: (20,) the state to embed: the estimate predicted to t_k + input_latency
-    disturbance: np.ndarray  #: (7,) the disturbance estimate
+    disturbance: np.ndarray  #: (9,) the disturbance estimate
+    backoff: np.ndarray  #: (2,) m: the plate rows' back-off of the load and the quadrotor (`height_backoff`)
 
 
 class DisturbanceEkf:
@@ -93,6 +120,7 @@ class DisturbanceEkf:
                                disturbance_std(settings.disturbance_rate_std, settings.parameter_rate_std) ** 2
                                * dt])
         self.p0_d = np.diag(disturbance_std(settings.initial_disturbance_std, settings.initial_parameter_std) ** 2)
+        self.iterations = settings.update_iterations
         self.z: np.ndarray | None = None
         self.cov: np.ndarray | None = None
 
@@ -103,14 +131,48 @@ class DisturbanceEkf:
         self.cov[:S.NX, :S.NX] = self.r
         self.cov[S.NX:, S.NX:] = self.p0_d
 
-    def predict(self, inputs: np.ndarray) -> None:
-        """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
-        x, d = self.z[:S.NX], self.z[S.NX:]
+    def _transition(self, z: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``z`` (29,) one MPC interval on with per-plant-step ``inputs`` (substeps, 5), and the transition's Jacobian
+        [[A, B_d], [0, I]] (29, 29) there."""
+        x, d = z[:S.NX], z[S.NX:]
         a, b_d = (np.asarray(m) for m in self._jacobians(x, inputs[-1], d))
         phi = np.eye(NZ)
         phi[:S.NX, :S.NX], phi[:S.NX, S.NX:] = a, b_d
-        self.z = np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d]
-        self.cov = phi @ self.cov @ phi.T + self.q
+        return np.r_[S.project_cable(self.integrator.advance(x, inputs, d)), d], phi
+
+    def propagate(self, z: np.ndarray, cov: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mean (29,) and covariance (29, 29) of ``z``, ``cov`` one MPC interval on, with per-plant-step
+        ``inputs`` (substeps, 5)."""
+        z_next, phi = self._transition(z, inputs)
+        return z_next, phi @ cov @ phi.T + self.q
+
+    def predict(self, inputs: np.ndarray) -> None:
+        """Through one MPC interval with per-plant-step ``inputs`` (substeps, 5)."""
+        self.z, self.cov = self.propagate(self.z, self.cov, inputs)
+
+    def predict_update(self, inputs: np.ndarray, y: np.ndarray) -> None:
+        """Through one MPC interval with ``inputs`` (substeps, 5), then the update with the measured state ``y`` (20,)
+        at its end, as an iterated EKF (Bell and Cathey 1993, here with the prediction relinearized): each of the
+        ``update_iterations`` passes linearizes the interval at the start that the previous pass's update implies (a
+        one-step Rauch-Tung-Striebel smoothing), so the result is Gauss-Newton's on the most probable start and end
+        of the interval. One pass is `predict` then `update`. At the first measurements the parameters [mu, nu] are
+        far from their prior's mean and the interval is far from linear in them; one pass then put nu at 6 sigmas
+        of its own posterior (docs/real-vehicle.md)."""
+        m, p = self.z.copy(), self.cov.copy()
+        linearized_at = m
+        for i in range(self.iterations):
+            z_next, phi = self._transition(linearized_at, inputs)
+            offset = m - linearized_at
+            offset[:S.NX] = S.state_difference(m[:S.NX], linearized_at[:S.NX])
+            prior = z_next + phi @ offset
+            prior[:S.NX] = S.project_cable(prior[:S.NX])
+            prior_cov = phi @ p @ phi.T + self.q
+            self.z, self.cov = prior, prior_cov
+            self.update(y)
+            if i + 1 < self.iterations:  # the start smoothed by the measurement: the next linearization point
+                change = np.r_[S.state_difference(self.z[:S.NX], prior[:S.NX]), self.z[S.NX:] - prior[S.NX:]]
+                linearized_at = m + np.linalg.solve(prior_cov, phi @ p).T @ change
+                linearized_at[:S.NX] = S.project_cable(linearized_at[:S.NX])
 
     def update(self, y: np.ndarray) -> None:
         """With the measured state ``y`` (20,)."""
@@ -144,6 +206,8 @@ class StateEstimator:
         self.delay_steps = m.delay_steps
         self.compensate = settings.compensate_delay and (self.delay_steps > 0 or self.latency_steps > 0)
         self.enabled = settings.enabled
+        self.measurement, self.backoff_sigmas = m, scenario.constraints.backoff_sigmas
+        self.backoff_limit = scenario.constraints.margin
         needed = self.enabled or self.compensate
         self.integrator = ModelIntegrator(params, scenario.model.dynamics, self.step,
                                           locked_pulley=scenario.plant.lock_pulley) if needed else None
@@ -167,18 +231,27 @@ class StateEstimator:
             if self._measured < 0:
                 self.ekf.start(y)
             elif j > self._measured:
-                for i in range(self._measured, j):
+                for i in range(self._measured, j - 1):
                     self.ekf.predict(self.interval_inputs(i))
-                self.ekf.update(y)
+                self.ekf.predict_update(self.interval_inputs(j - 1), y)
             self._measured = j
             x, d = self.ekf.x, self.ekf.d
         else:
             x, d = np.array(y, dtype=float), np.zeros(S.ND)
-        if self.compensate:
-            for i in range(j, k):
+        backoff = np.zeros(2)
+        with_covariance = self.ekf is not None and not self.measurement.noiseless  # the back-off needs it
+        cov = self.ekf.cov.copy() if with_covariance else None
+        for i in range(j, k) if self.compensate else ():
+            if with_covariance:  # the mean and the covariance through the delay
+                z, cov = self.ekf.propagate(np.r_[x, d], cov, self.interval_inputs(i))
+                x = z[:S.NX]
+            else:
                 x = S.project_cable(self.integrator.advance(x, self.interval_inputs(i), d))
+        if with_covariance:
+            backoff = height_backoff(self.backoff_sigmas, x, cov[:S.NX, :S.NX], self.measurement, self.backoff_limit)
+        if self.compensate:
             x = self.integrator.advance(x, np.repeat(self.sent_inputs[k][None, :], self.latency_steps, axis=0), d)
-        return EstimateStep(x0=x, disturbance=d)
+        return EstimateStep(x0=x, disturbance=d, backoff=backoff)
 
     def sent(self, u: np.ndarray) -> None:
         """The input the MPC sent at this step (the plant applies it ``input_latency`` late)."""

@@ -69,6 +69,8 @@ class ConstraintSettings:
     stop_distance: float  #: m: a blocked tunnel's stop point and keep-out lie this far beyond its footprint
     stuck_slack: float  #: m: a geometry slack above this ...
     stuck_steps: int  #: ... for this many MPC steps in a row blocks that tunnel during the run
+    backoff_sigmas: float  #: the plate rows keep this many standard deviations of the estimated heights more than
+    #: the margin, with a noisy sensor (`pulley_verify.estimator.height_backoff`)
 
 
 @dataclass(frozen=True)
@@ -143,9 +145,14 @@ class Measurement:
     input_latency: float = 0.0  #: s, the plant applies each input this much after the MPC step that computed it
 
     @property
+    def noiseless(self) -> bool:
+        """No noise on any block (a delay may remain)."""
+        return not any((self.position_noise, self.velocity_noise, self.angle_noise, self.rate_noise,
+                        self.length_noise, self.length_rate_noise))
+
+    @property
     def exact(self) -> bool:
-        return self.delay_steps == 0 and not any((self.position_noise, self.velocity_noise, self.angle_noise,
-                                                  self.rate_noise, self.length_noise, self.length_rate_noise))
+        return self.delay_steps == 0 and self.noiseless
 
 
 #: No noise, no delay.
@@ -179,13 +186,14 @@ class EstimatorSettings:
     #: random walk of the log parameter factors [mu (load mass), nu (pulley inertia)], 1/s^0.5
     parameter_rate_std: tuple[float, ...]
     initial_parameter_std: tuple[float, ...]  #: std of [mu, nu] at the start
+    update_iterations: int  #: linearizations per measurement (iterated EKF, `DisturbanceEkf.predict_update`)
 
 
 #: Estimator off, delay compensated (a scenario built in Python without ``[estimator]``).
 ESTIMATOR_OFF = EstimatorSettings(enabled=False, compensate_delay=True, measurement_std=(1e-3,) * 6,
                                   process_std=(1e-3,) * 6, disturbance_rate_std=(1.0,) * 3,
                                   initial_disturbance_std=(1.0,) * 3, parameter_rate_std=(1.0,) * 2,
-                                  initial_parameter_std=(1.0,) * 2)
+                                  initial_parameter_std=(1.0,) * 2, update_iterations=1)
 
 
 @dataclass(frozen=True)
@@ -504,7 +512,8 @@ def _read_estimator(estimator: Table) -> EstimatorSettings:
         disturbance_rate_std=tuple(estimator.vector("disturbance_rate_std", 3, positive=True).tolist()),
         initial_disturbance_std=tuple(estimator.vector("initial_disturbance_std", 3, positive=True).tolist()),
         parameter_rate_std=tuple(estimator.vector("parameter_rate_std", 2, positive=True).tolist()),
-        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()))
+        initial_parameter_std=tuple(estimator.vector("initial_parameter_std", 2, positive=True).tolist()),
+        update_iterations=estimator.integer("update_iterations", minimum=1))
     estimator.finish()
     return values
 
