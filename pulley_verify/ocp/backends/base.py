@@ -25,7 +25,7 @@ meets every row left out, with their multipliers and slacks zero, is a KKT point
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -184,31 +184,6 @@ class QpBackend(Protocol):
     def solve_prepared(self) -> QpResult: ...
 
     def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None: ...
-
-
-class LoadThenSolve:
-    """`QpBackend.load` and `QpBackend.solve_loaded` for a backend that has only ``solve``: the data is kept and
-    solved whole, with the new dx_0, at the second call."""
-
-    _loaded: StageQp | None = None
-    has_sensitivity = False  #: no sensitivity: the feedback solves the QP
-
-    def load(self, data: StageQp) -> None:
-        self.structure.check(data)
-        self._loaded = data
-
-    def solve_loaded(self, x0: np.ndarray) -> QpResult:
-        if self._loaded is None:
-            raise RuntimeError(f"{self.name}: solve_loaded before load")
-        return self.solve(replace(self._loaded, x0=np.ascontiguousarray(x0, dtype=float)))
-
-    def solve_prepared(self) -> QpResult:
-        if self._loaded is None:
-            raise RuntimeError(f"{self.name}: solve_prepared before load")
-        return self.solve(self._loaded)
-
-    def sensitivity_feedback(self, x0: np.ndarray) -> QpResult | None:
-        return None
 
 
 # --- row screening (module docstring) ---------------------------------------------------------------------------
