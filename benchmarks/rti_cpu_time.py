@@ -59,7 +59,8 @@ def timed_flight(scenario_path: str, backend: str | None = None, hpipm_build: st
     trajectory = run_mpc(params, scenario, solver_object=mpc)
     ms = np.asarray(per_step) * 1e3
     return {"scenario": scenario.name, "qp_backend": scenario.solver.qp_backend,
-            "hpipm_build": scenario.solver.hpipm_build, "steps": int(ms.size),
+            # a tree older than the HPIPM builds (83b3ad4) has no such setting: it used CasADi's generic HPIPM
+            "hpipm_build": getattr(scenario.solver, "hpipm_build", "generic"), "steps": int(ms.size),
             "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
             "qp_iterations_mean": float(np.mean(trajectory.qp_iterations))}
