@@ -14,9 +14,10 @@ libhpipm.so is older and stops at MinStep or MaxIterations on some QPs with soft
 
     python -m pulley_verify.ocp.backends.optimized          # install (about 40 MB), then say what will be loaded
 
-The optimized build is opt-in (``[solver] hpipm_build = "optimized"``, or "auto"): `select_library` loads CasADi's
-generic build unless asked for "optimized" (an error when it is unavailable) or "auto" (optimized when the CPU has
-AVX2 and FMA and the folder exists); `library_choice` says which the "auto" choice would be and why, in one line.
+The install is optional; once it is there, the default ``[solver] hpipm_build = "auto"`` uses it. `select_library`
+loads CasADi's generic build for "generic", the optimized one for "optimized" (an error when it is unavailable), and
+for "auto" the optimized one when the CPU has AVX2 and FMA and the folder exists, else the generic one;
+`library_choice` says which the "auto" choice would be and why, in one line.
 """
 
 from __future__ import annotations
@@ -142,8 +143,8 @@ def build_notice(kind: str) -> str:
     folder, reason = library_choice()
     if folder is None:
         return reason
-    return ("generic HPIPM: the optimized (AVX2/FMA BLASFEO) build is installed but opt-in ([solver] hpipm_build = "
-            "\"optimized\" or \"auto\", docs/qp-backends.md)")
+    return ("generic HPIPM: the optimized (AVX2/FMA BLASFEO) build is installed but [solver] hpipm_build = "
+            "\"generic\" (\"auto\", the default, would use it: docs/qp-backends.md)")
 
 
 def main() -> int:
