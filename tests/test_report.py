@@ -61,11 +61,14 @@ def test_the_report_writes_its_pages_figures_replays_and_runs(report_dir):
 
 
 def test_the_report_flies_the_mismatched_plants_with_and_without_the_estimator(report_dir):
-    """fig4a (of the default mismatch scenarios) on the hifi plant and with a load 0.6x and 1.4x: with the estimator
-    every run reaches the goal and passes verify, and finds the load; without it the hifi plant settles short."""
+    """fig4a (of the default mismatch scenarios) on the hifi plant (paper's and exact model) and with a load 0.6x and
+    1.4x: with the estimator every run reaches the goal and passes verify, and finds the load; without it the hifi
+    plant settles short with the paper's model, and not with the exact one."""
     data = json.loads((report_dir / "report.json").read_text())
     rows = {(row["label"], row["estimator"]): row for row in data["mismatch"]}
-    assert {row["scenario"] for row in data["mismatch"]} == {"fig4a"} and len(rows) == 6
+    assert {row["scenario"] for row in data["mismatch"]} == {"fig4a"} and len(rows) == 8
+    assert rows[("drake-hifi, exact model", True)]["dynamics"] == "exact"
+    assert rows[("drake-hifi, exact model", False)]["final_error_m"] < 0.02
     for (label, estimator), row in rows.items():
         assert "error" not in row and (report_dir / row["run_dir"] / "verify.json").exists()
         if estimator:

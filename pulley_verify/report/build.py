@@ -9,7 +9,7 @@ Layout of ``out`` (default ``reports/``):
     <scenario>.png             the run in the style of the paper's Fig. 4 / 5
     <scenario>_replay.html     3-D replay (Drake Meshcat recording, self-contained)
     runs/<scenario>/           the `plan` run directory (`pulley_verify.run_record`), with its verify report
-    runs/<scenario>_<plant>_estimator_<on|off>/   the mismatch study's runs (`MISMATCH_PLANTS`)
+    runs/<scenario>_<plant>[_<model>]_estimator_<on|off>/   the mismatch study's runs (`MISMATCH_PLANTS`)
 
 Each scenario's files are written atomically as it completes; a Ctrl-C stops after the current scenario and still
 writes index.html and report.json for what is done. Runs are deterministic (no randomness but the seeded
@@ -58,23 +58,28 @@ REPORT_PLANTS = DRAKE_PLANTS
 
 @dataclass(frozen=True)
 class MismatchPlant:
-    """A plant the MPC's model does not describe: a Drake plant, its load mass a factor of the model's."""
+    """A plant the MPC's model does not describe: a Drake plant, its load mass a factor of the model's; ``dynamics``
+    the MPC's model (`pulley_verify.scenario.MODEL_DYNAMICS`; None: the scenario's, the paper's)."""
 
     plant: str  #: a name of `pulley_verify.scenario.DRAKE_PLANTS`
     load_mass_factor: float = 1.0
+    dynamics: str | None = None
 
     @property
     def label(self) -> str:
-        return self.plant + ("" if self.load_mass_factor == 1.0 else f", load {self.load_mass_factor:g}x")
+        return (self.plant + ("" if self.load_mass_factor == 1.0 else f", load {self.load_mass_factor:g}x")
+                + ("" if self.dynamics is None else f", {self.dynamics} model"))
 
     @property
     def slug(self) -> str:
-        return self.plant + ("" if self.load_mass_factor == 1.0 else f"_load{self.load_mass_factor:g}")
+        return (self.plant + ("" if self.load_mass_factor == 1.0 else f"_load{self.load_mass_factor:g}")
+                + ("" if self.dynamics is None else f"_{self.dynamics}"))
 
 
 #: The mismatch study: each plant flown with and without the estimator (issue 13's real-vehicle targets: the hifi
-#: plant, and a load 0.6x and 1.4x the model's).
-MISMATCH_PLANTS = (MismatchPlant("drake-hifi"), MismatchPlant("drake", 0.6), MismatchPlant("drake", 1.4))
+#: plant with the paper's model and with the exact one, and a load 0.6x and 1.4x the model's).
+MISMATCH_PLANTS = (MismatchPlant("drake-hifi"), MismatchPlant("drake-hifi", dynamics="exact"),
+                   MismatchPlant("drake", 0.6), MismatchPlant("drake", 1.4))
 #: The scenarios of the mismatch study, by name: the reference tunnel, the lowest gap and the longest tunnel.
 MISMATCH_SCENARIOS = ("fig4a", "fig4d", "fig5c")
 
@@ -169,10 +174,11 @@ def mismatch_runs(scenario, runs_dir: Path, params: PhysicalParams, plants: tupl
             if interrupt is not None and interrupt.requested:
                 return rows
             flown = scenario.with_plant(case.plant, load_mass_factor=case.load_mass_factor).with_mpc(
-                estimator=estimator)
+                dynamics=case.dynamics, estimator=estimator)
             run_dir = runs_dir / f"{scenario.name}_{case.slug}_estimator_{'on' if estimator else 'off'}"
             row = {"scenario": scenario.name, "plant": case.plant, "load_mass_factor": case.load_mass_factor,
-                   "label": case.label, "estimator": estimator, "run_dir": f"runs/{run_dir.name}"}
+                   "dynamics": flown.model.dynamics, "label": case.label, "estimator": estimator,
+                   "run_dir": f"runs/{run_dir.name}"}
             try:
                 traj, summary = plan(flown, run_dir, params)
                 verification = verify_and_write(run_dir, params)

@@ -103,8 +103,9 @@ def _mismatch_section(rows: list[dict]) -> list[str]:
                       "pass" if v["passed"] else "**FAIL** (" + ", ".join(v["failures"]) + ")",
                       _fixed(v["min_clearance_m"], 2, 100), _fixed(v["min_tension_N"], 2), estimate])
     return ["## Mismatched plants, with and without the estimator", "",
-            "Each scenario on the hifi plant and on Drake's plant with the load 0.6x and 1.4x the model's, the "
-            "offset-free MPC's estimator on and off; each run judged by `verify` on the plant that flew.", "",
+            "Each scenario on the hifi plant (the MPC with the paper's model, and with the exact model) and on "
+            "Drake's plant with the load 0.6x and 1.4x the model's, the offset-free MPC's estimator on and off; each "
+            "run judged by `verify` on the plant that flew.", "",
             *_table(["scenario", "plant", "estimator", "reached (final error m)", "verify", "min clearance (cm)",
                      "min tension (N)", "estimated load mass / pulley inertia factor"], table), ""]
 
