@@ -203,12 +203,17 @@ def rows_in_reach(data: StageQp, reach: tuple[np.ndarray, np.ndarray] | None) ->
     return data.g + SCREEN_REACH_FACTOR * value >= 0.0
 
 
+def row_values(data: StageQp, dxs: np.ndarray, dus: np.ndarray) -> np.ndarray:
+    """(N + 1, ng): g + Gx dx + Gu du of the soft rows at the step (dxs (N + 1, nx), dus (N, nu))."""
+    value = data.g + np.matmul(data.Gx, dxs[:, :, None])[:, :, 0]
+    value[:-1] += np.matmul(data.Gu, dus[:, :, None])[:, :, 0]
+    return value
+
+
 def violated_rows(data: StageQp, dxs: np.ndarray, dus: np.ndarray) -> np.ndarray:
-    """Boolean (N + 1, ng): the soft rows that the step (dxs (N + 1, nx), dus (N, nu)) violates, g + Gx dx + Gu du
-    > 0 (a violated row needs a positive slack, so it cannot be left out)."""
-    value = data.g + np.einsum("kij,kj->ki", data.Gx, dxs)
-    value[:-1] += np.einsum("kij,kj->ki", data.Gu, dus)
-    return value > 0.0
+    """Boolean (N + 1, ng): the soft rows that the step violates, `row_values` > 0 (a violated row needs a positive
+    slack, so it cannot be left out)."""
+    return row_values(data, dxs, dus) > 0.0
 
 
 def bounds_in_reach(data: StageQp, reach: tuple[np.ndarray, np.ndarray] | None,

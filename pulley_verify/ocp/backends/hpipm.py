@@ -57,6 +57,7 @@ from pulley_verify.ocp.backends.base import (
     StageQp,
     StagewiseSolution,
     failed_solution,
+    row_values,
     rows_in_reach,
     step_reach,
 )
@@ -335,7 +336,6 @@ class HpipmBackend:
 
     def _screen(self, data: StageQp) -> None:
         """Choose the imposed rows of ``data`` from the previous step's reach; price the masked rows' slacks at 0."""
-        self._loaded_data = data
         np.copyto(self._imposed, rows_in_reach(data, self._step_reach))
         np.multiply(self._l1, self._imposed, out=self._zu)
 
@@ -453,10 +453,8 @@ class HpipmBackend:
         return not (self.screen_rows and np.any((self._imposed == 0.0) & (value > 0.0)))
 
     def _row_values(self, out: dict[str, np.ndarray], data: StageQp) -> np.ndarray:
-        """(N + 1, ng) g + Gx dx + Gu du of the soft rows at the solution in ``out`` (unscaled)."""
-        value = data.g + np.matmul(data.Gx, out["x"][:, :, None])[:, :, 0]
-        value[:-1] += np.matmul(data.Gu, out["u"][:-1, :, None])[:, :, 0]
-        return value
+        """(N + 1, ng) `row_values` of the soft rows at the solution in ``out`` (unscaled)."""
+        return row_values(data, out["x"], out["u"][:-1])
 
     def _inequalities(self, out: dict[str, np.ndarray], data: StageQp,
                       value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
