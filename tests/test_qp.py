@@ -19,7 +19,7 @@ from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
 from pulley_verify.ocp.backends.hpipm import HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
-from pulley_verify.ocp.backends.optimized import library_builds, library_choice, select_library
+from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
 from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
@@ -570,3 +570,12 @@ def test_the_two_phase_loop_passes_like_the_one_phase_loop(params, path):
         assert summary.reached and summary.collision_free and summary.faults == 0, summary.status
     assert abs(two_phase.min_clearance_m - one_phase.min_clearance_m) < 0.005
 
+
+
+def test_the_linked_folder_names_a_missing_blasfeo(monkeypatch, tmp_path):
+    """The optimized build's link folder refuses a library folder without libblasfeo.so, naming it."""
+    monkeypatch.setenv("PULLEY_VERIFY_CACHE", str(tmp_path / "cache"))
+    empty = tmp_path / "no-blasfeo"
+    empty.mkdir()
+    with pytest.raises(HpipmLibraryError, match=f"no libblasfeo.so in {empty}"):
+        linked_folder(empty)

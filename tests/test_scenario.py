@@ -60,6 +60,8 @@ def test_written_copy_loads_back_identically(tmp_path):
     ("duration = 10.0", 'duration = "long"', "expected a number"),
     ("duration = 10.0", "duration = 10.0\n[cost]\nmode = \"paper\"", "must be one of extended, strict"),
     ("duration = 10.0", "duration = 10.0\n[weights]\nobstacel = 3.0", "did you mean 'obstacle'"),
+    ("duration = 10.0", "duration = 10.0\n[constraints]\nbackoff_sigmas = -1.0", "constraints.backoff_sigmas = -1.0"),
+    ("duration = 10.0", "duration = 10.0\n[estimator]\nupdate_iterations = 0", "estimator.update_iterations = 0"),
 ])
 def test_bad_scenarios_name_file_key_and_value(tmp_path, old, new, fragment):
     path = write(tmp_path, BASE.replace(old, new, 1))
