@@ -140,7 +140,7 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     ocp = solver.ocp
     rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 12, [10.0, 3.0, 30.0], [100.0, 20.0, 1.0])
     ng = soft.ng
-    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds)
+    plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend_options={"screen_rows": False})
     # with random rows, HPIPM's default "speed" mode stalls above 1e-11 on a few QPs of the strict-mode loop; its
     # "robust" mode reaches the tolerance, and the comparison is of the QP's solution, not of the mode's speed
     # "robust" mode reaches the tolerance

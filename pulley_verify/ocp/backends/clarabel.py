@@ -52,6 +52,11 @@ from pulley_verify.ocp.backends.base import (
 DEFAULT_SETTINGS: dict = {}
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
+#: An entry of A whose magnitude is at most this fraction of the largest in its row (at least 1: every row has a unit
+#: entry) is left out of a screened solve's matrices: its term is below the rounding of the row's largest one.
+NEGLIGIBLE_ENTRY = 1e-10
+#: A new solver keeps the entries above NEGLIGIBLE_ENTRY / this, so that the next QPs' entries fit it.
+NEGLIGIBLE_ENTRY_MARGIN = 100.0
 
 
 class SparsityMap:
@@ -75,20 +80,42 @@ class SparsityMap:
     def data(self, entry_values: np.ndarray) -> np.ndarray:
         return entry_values[self.to_csc]
 
-    def submatrix(self, keep_rows: np.ndarray, keep_cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def entries_in(self, keep_rows: np.ndarray, keep_cols: np.ndarray) -> np.ndarray:
+        """Boolean over the CSC data: the entries in the rows and columns where ``keep_rows`` and ``keep_cols`` are
+        True."""
+        return keep_rows[self.indices] & keep_cols[self.columns]
+
+    def submatrix(self, keep_rows: np.ndarray, keep_cols: np.ndarray, keep_entries: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(entries kept (boolean over the CSC data), indices, indptr) of the pattern restricted to the rows and
-        columns where ``keep_rows`` and ``keep_cols`` are True, renumbered; the kept data stays in CSC order."""
-        kept = keep_rows[self.indices] & keep_cols[self.columns]
+        columns where ``keep_rows`` and ``keep_cols`` are True (and to ``keep_entries``), renumbered; the kept data
+        stays in CSC order."""
+        kept = self.entries_in(keep_rows, keep_cols)
+        if keep_entries is not None:
+            kept &= keep_entries
         new_row = np.cumsum(keep_rows) - 1
         counts = np.bincount(self.columns[kept], minlength=self.shape[1])[keep_cols]
         return kept, new_row[self.indices[kept]].astype(np.int64), np.concatenate([[0], np.cumsum(counts)])
 
 
-class RowSubset:
-    """The stacked QP with only some of its inequality rows: which rows and variables Clarabel sees, the CSC
-    structure of its P and A, and the entries of the full pattern's data that they keep."""
+class CscLists:
+    """A CSC matrix as Python lists, in the attributes through which Clarabel's Python binding reads a scipy CSC
+    matrix (it converts each element: from lists about 1 ms faster per set-up at N = 40 than from numpy arrays)."""
 
-    def __init__(self, stacked: StackedQp, soft: np.ndarray, bounds: np.ndarray) -> None:
+    __slots__ = ("data", "indices", "indptr", "shape", "has_canonical_format")
+
+    def __init__(self, data: np.ndarray, indices: list, indptr: list, shape: tuple[int, int]) -> None:
+        self.data, self.indices, self.indptr, self.shape = data.tolist(), indices, indptr, shape
+        self.has_canonical_format = True  # sorted row indices, no duplicates (`SparsityMap`)
+
+
+class RowSubset:
+    """The stacked QP with only some of its inequality rows, and of the entries of A only ``entries`` (boolean over
+    A's CSC data; all when None): which rows and variables Clarabel sees, the CSC structure of its P and A, and the
+    entries of the full pattern's data that they keep."""
+
+    def __init__(self, stacked: StackedQp, soft: np.ndarray, bounds: np.ndarray,
+                 entries: np.ndarray | None = None) -> None:
         self.soft, self.bounds = soft, bounds  #: boolean, the kept soft rows (n_slack,) and bound rows (n_bound,)
         self.size = int(soft.sum() + bounds.sum())
         keep_cols = np.concatenate([np.ones(stacked.n_primal, dtype=bool), soft])
@@ -96,14 +123,20 @@ class RowSubset:
         self.cols, self.rows = np.flatnonzero(keep_cols), np.flatnonzero(keep_rows)
         self.n_eq, self.n_ineq = stacked.n_eq, self.rows.size - stacked.n_eq
         self.p_kept, p_indices, p_indptr = stacked.P_map.submatrix(keep_cols, keep_cols)
-        self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols)
+        self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
+        #: entries of A in this subset's rows and columns that it leaves out
+        self.a_left_out = stacked.A_map.entries_in(keep_rows, keep_cols) & ~self.a_kept
         n = self.cols.size
         self._p_structure = (p_indices, p_indptr, (n, n))
         self._a_structure = (a_indices, a_indptr, (self.rows.size, n))
+        self._p_lists = (p_indices.tolist(), p_indptr.tolist(), (n, n))
+        self._a_lists = (a_indices.tolist(), a_indptr.tolist(), (self.rows.size, n))
 
-    def equals(self, soft: np.ndarray, bounds: np.ndarray) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds)."""
-        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds))
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, entries: np.ndarray) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds) and every one of ``entries`` (boolean over A's
+        CSC data) in them."""
+        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
+                    and not np.any(entries & self.a_left_out))
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
@@ -115,6 +148,13 @@ class RowSubset:
         a_indices, a_indptr, a_shape = self._a_structure
         return (sp.csc_matrix((p_data[self.p_kept], p_indices, p_indptr), shape=p_shape),
                 sp.csc_matrix((a_data[self.a_kept], a_indices, a_indptr), shape=a_shape))
+
+    def solver(self, p_data: np.ndarray, q: np.ndarray, a_data: np.ndarray, b: np.ndarray,
+               settings: clarabel.DefaultSettings) -> clarabel.DefaultSolver:
+        """A Clarabel solver set up for this subset of the stacked data (handed over as lists, `CscLists`)."""
+        return clarabel.DefaultSolver(CscLists(p_data[self.p_kept], *self._p_lists), q[self.cols].tolist(),
+                                      CscLists(a_data[self.a_kept], *self._a_lists), b[self.rows].tolist(),
+                                      self.cones(), settings)
 
 
 class StackedQp:
@@ -225,6 +265,17 @@ class StackedQp:
                             self._slack_signs])
         return p_data, q, a_data, b
 
+    def entry_sizes(self, data: StageQp) -> np.ndarray:
+        """(A's CSC data size,) each entry of A's magnitude relative to the largest in its row, at least 1 (every
+        dynamics row and soft row has a unit entry: -dx_{k+1}, -s_k); 1 for the unit entries themselves."""
+        abs_a, abs_b, abs_gx, abs_gu = np.abs(data.A), np.abs(data.B), np.abs(data.Gx), np.abs(data.Gu)
+        dynamics = np.maximum(np.maximum(abs_a.max(axis=2), abs_b.max(axis=2)), 1.0)[:, :, None]
+        rows = np.maximum(abs_gx.max(axis=2, initial=0.0), 1.0)
+        rows[:-1] = np.maximum(rows[:-1], abs_gu.max(axis=2, initial=0.0))
+        rows = rows[:, :, None]
+        return np.concatenate([(abs_a / dynamics).ravel(), (abs_b / dynamics).ravel(), (abs_gx / rows).ravel(),
+                               (abs_gu / rows[:-1]).ravel(), (1.0, 1.0)])[self._a_source]
+
     def all_rows(self) -> RowSubset:
         """The subset of every row: the full stacked QP."""
         return RowSubset(self, np.ones(self.n_slack, dtype=bool), np.ones(self.n_bound, dtype=bool))
@@ -285,17 +336,17 @@ class ClarabelBackend:
         p_placeholder = stacked.diagonal_mask.astype(float)
         a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])[stacked._a_source]
         self._subset = self._all_rows
+        self._x0_rows = list(range(structure.nx))
         self._solver = self._set_up(self._subset, p_placeholder, np.zeros(stacked.nz), a_placeholder,
                                     np.zeros(stacked.n_eq + stacked.n_ineq))
-        self._loaded: tuple | None = None  # (data, P data, q, A data, b) of the loaded QP
+        self._loaded: tuple | None = None  # (data, P data, q, A data, b, A's entry sizes) of the loaded QP
         self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
         self.masked_rows = 0  #: soft rows and bounds left out of the last solve
 
     def _set_up(self, subset: RowSubset, p_data, q, a_data, b) -> clarabel.DefaultSolver:
-        P, A = subset.matrices(p_data, a_data)
-        return clarabel.DefaultSolver(P, q[subset.cols], A, b[subset.rows], subset.cones(), self.settings)
+        return subset.solver(p_data, q, a_data, b, self.settings)
 
     # --- the two phases --------------------------------------------------------------------------------------
     def solve(self, data: StageQp) -> QpResult:
@@ -306,7 +357,8 @@ class ClarabelBackend:
         """Stack ``data``, choose the rows it needs and hand every number to a solver for them."""
         self.structure.check(data)
         p_data, q, a_data, b = self.stacked.stack(data)
-        self._loaded = (data, p_data, q, a_data, b)
+        sizes = self.stacked.entry_sizes(data) if self.screen_rows else None
+        self._loaded = (data, p_data, q, a_data, b, sizes)
         if self.screen_rows:
             bounds_u, bounds_x = bounds_in_reach(data, self._step_reach, self.structure.x_bounded)
             self._use_rows(rows_in_reach(data, self._step_reach).ravel(),
@@ -320,11 +372,12 @@ class ClarabelBackend:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         if x0.shape != (self.structure.nx,):
             raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
-        data, p_data, q, a_data, b = self._loaded
+        data, p_data, q, a_data, b, sizes = self._loaded
         data = replace(data, x0=np.ascontiguousarray(x0, dtype=float))
         b = b.copy()
         b[:self.structure.nx] = x0
-        self._loaded = (data, p_data, q, a_data, b)
+        self._loaded = (data, p_data, q, a_data, b, sizes)
+        # the rows of dx_0 = x0 come first in every subset
         self._solver.update(b=b[self._subset.rows])
         return self._solve(data)
 
@@ -340,14 +393,21 @@ class ClarabelBackend:
 
     # --- screening -------------------------------------------------------------------------------------------
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
-        """Solve with exactly the rows (soft, bounds): the current solver if it has them, else a new one."""
+        """Solve with exactly the rows (soft, bounds): the current solver if it has them and every entry of A that
+        is not negligible, else a new one."""
+        needed = self._loaded[5] > NEGLIGIBLE_ENTRY
         subset = self._subset
-        if not subset.equals(soft, bounds):
-            subset = self._all_rows if self._all_rows.equals(soft, bounds) else RowSubset(self.stacked, soft, bounds)
+        if not subset.fits(soft, bounds, needed):
+            subset = self._all_rows if self._all_rows.fits(soft, bounds, needed) else self._new_subset(soft, bounds)
         self._use_subset(subset)
 
+    def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
+        """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
+        `NEGLIGIBLE_ENTRY_MARGIN`, so that entries near the threshold do not call for a new solver each QP)."""
+        return RowSubset(self.stacked, soft, bounds, self._loaded[5] > NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN)
+
     def _use_subset(self, subset: RowSubset) -> None:
-        _, p_data, q, a_data, b = self._loaded
+        _, p_data, q, a_data, b, _ = self._loaded
         if subset is self._subset:
             # Python lists cross into Clarabel faster than numpy arrays (1.0 against 1.5 ms for P and A at N = 40)
             self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols],
@@ -373,7 +433,7 @@ class ClarabelBackend:
                 if not (soft.any() or bounds.any()):
                     break
                 if round_ < SCREEN_ROUNDS:
-                    self._use_subset(RowSubset(self.stacked, subset.soft | soft, subset.bounds | bounds))
+                    self._use_subset(self._new_subset(subset.soft | soft, subset.bounds | bounds))
                 else:
                     self._use_subset(self._all_rows)
                 self.screened_resolves += 1
