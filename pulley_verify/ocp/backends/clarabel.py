@@ -80,22 +80,18 @@ class SparsityMap:
     def data(self, entry_values: np.ndarray) -> np.ndarray:
         return entry_values[self.to_csc]
 
-    def entries_in(self, keep_rows: np.ndarray, keep_cols: np.ndarray) -> np.ndarray:
-        """Boolean over the CSC data: the entries in the rows and columns where ``keep_rows`` and ``keep_cols`` are
-        True."""
-        return keep_rows[self.indices] & keep_cols[self.columns]
-
     def submatrix(self, keep_rows: np.ndarray, keep_cols: np.ndarray, keep_entries: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(entries kept (boolean over the CSC data), indices, indptr) of the pattern restricted to the rows and
-        columns where ``keep_rows`` and ``keep_cols`` are True (and to ``keep_entries``), renumbered; the kept data
-        stays in CSC order."""
-        kept = self.entries_in(keep_rows, keep_cols)
-        if keep_entries is not None:
-            kept &= keep_entries
+                  ) -> tuple[np.ndarray, np.ndarray, list, list]:
+        """The pattern restricted to the rows and columns where ``keep_rows`` and ``keep_cols`` are True and to the
+        entries where ``keep_entries`` is (all when None), renumbered: (the entries in those rows and columns, the
+        entries kept (both boolean over the CSC data, the kept data in CSC order), indices, indptr (lists))."""
+        inside = keep_rows[self.indices] & keep_cols[self.columns]
+        kept = inside if keep_entries is None else inside & keep_entries
         new_row = np.cumsum(keep_rows) - 1
         counts = np.bincount(self.columns[kept], minlength=self.shape[1])[keep_cols]
-        return kept, new_row[self.indices[kept]].astype(np.int64), np.concatenate([[0], np.cumsum(counts)])
+        indptr = np.zeros(counts.size + 1, dtype=np.int64)
+        np.cumsum(counts, out=indptr[1:])
+        return inside, kept, new_row[self.indices[kept]].tolist(), indptr.tolist()
 
 
 class CscLists:
@@ -122,32 +118,25 @@ class RowSubset:
         keep_rows = np.concatenate([np.ones(stacked.n_eq, dtype=bool), bounds, soft, soft])
         self.cols, self.rows = np.flatnonzero(keep_cols), np.flatnonzero(keep_rows)
         self.n_eq, self.n_ineq = stacked.n_eq, self.rows.size - stacked.n_eq
-        self.p_kept, p_indices, p_indptr = stacked.P_map.submatrix(keep_cols, keep_cols)
-        self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
-        #: entries of A in this subset's rows and columns that it leaves out
-        self.a_left_out = stacked.A_map.entries_in(keep_rows, keep_cols) & ~self.a_kept
+        _, self.p_kept, p_indices, p_indptr = stacked.P_map.submatrix(keep_cols, keep_cols)
+        a_inside, self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
+        #: entries of A in this subset's rows and columns that it leaves out (CSC data positions), and their rows
+        self.a_left_out = np.flatnonzero(a_inside & ~self.a_kept)
+        self._a_left_out_rows = stacked.A_map.indices[self.a_left_out]
         n = self.cols.size
-        self._p_structure = (p_indices, p_indptr, (n, n))
-        self._a_structure = (a_indices, a_indptr, (self.rows.size, n))
-        self._p_lists = (p_indices.tolist(), p_indptr.tolist(), (n, n))
-        self._a_lists = (a_indices.tolist(), a_indptr.tolist(), (self.rows.size, n))
+        self._p_lists = (p_indices, p_indptr, (n, n))
+        self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
-    def fits(self, soft: np.ndarray, bounds: np.ndarray, entries: np.ndarray) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds) and every one of ``entries`` (boolean over A's
-        CSC data) in them."""
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, a_data: np.ndarray, row_scales: np.ndarray) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds) and every entry of A (data ``a_data``, rows'
+        scales ``row_scales``: `StackedQp.row_scales`) in them that is not negligible (NEGLIGIBLE_ENTRY)."""
         return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
-                    and not np.any(entries & self.a_left_out))
+                    and not np.any(np.abs(a_data[self.a_left_out])
+                                   > NEGLIGIBLE_ENTRY * row_scales[self._a_left_out_rows]))
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
         return [*cones, clarabel.NonnegativeConeT(self.n_ineq)] if self.n_ineq else cones
-
-    def matrices(self, p_data: np.ndarray, a_data: np.ndarray) -> tuple[sp.csc_matrix, sp.csc_matrix]:
-        """P (upper triangle) and A of this subset from the full pattern's CSC data."""
-        p_indices, p_indptr, p_shape = self._p_structure
-        a_indices, a_indptr, a_shape = self._a_structure
-        return (sp.csc_matrix((p_data[self.p_kept], p_indices, p_indptr), shape=p_shape),
-                sp.csc_matrix((a_data[self.a_kept], a_indices, a_indptr), shape=a_shape))
 
     def solver(self, p_data: np.ndarray, q: np.ndarray, a_data: np.ndarray, b: np.ndarray,
                settings: clarabel.DefaultSettings) -> clarabel.DefaultSolver:
@@ -265,16 +254,23 @@ class StackedQp:
                             self._slack_signs])
         return p_data, q, a_data, b
 
-    def entry_sizes(self, data: StageQp) -> np.ndarray:
-        """(A's CSC data size,) each entry of A's magnitude relative to the largest in its row, at least 1 (every
-        dynamics row and soft row has a unit entry: -dx_{k+1}, -s_k); 1 for the unit entries themselves."""
-        abs_a, abs_b, abs_gx, abs_gu = np.abs(data.A), np.abs(data.B), np.abs(data.Gx), np.abs(data.Gu)
-        dynamics = np.maximum(np.maximum(abs_a.max(axis=2), abs_b.max(axis=2)), 1.0)[:, :, None]
-        rows = np.maximum(abs_gx.max(axis=2, initial=0.0), 1.0)
-        rows[:-1] = np.maximum(rows[:-1], abs_gu.max(axis=2, initial=0.0))
-        rows = rows[:, :, None]
-        return np.concatenate([(abs_a / dynamics).ravel(), (abs_b / dynamics).ravel(), (abs_gx / rows).ravel(),
-                               (abs_gu / rows[:-1]).ravel(), (1.0, 1.0)])[self._a_source]
+    def row_scales(self, data: StageQp) -> np.ndarray:
+        """(rows of A,) the largest magnitude in each row of A, at least 1 (every dynamics and soft row has a unit
+        entry: -dx_{k+1}, -s_k; the other rows are +-1 entries)."""
+        st = self.structure
+        scales = np.ones(self.n_eq + self.n_ineq)
+        dynamics = scales[st.nx:self.n_eq].reshape(st.N, st.nx)
+        np.maximum(dynamics, np.abs(data.A).max(axis=2), out=dynamics)
+        np.maximum(dynamics, np.abs(data.B).max(axis=2), out=dynamics)
+        soft = scales[self.soft_row0:self.soft_row0 + self.n_slack].reshape(st.N + 1, st.ng)
+        np.maximum(soft, np.abs(data.Gx).max(axis=2, initial=0.0), out=soft)
+        np.maximum(soft[:-1], np.abs(data.Gu).max(axis=2, initial=0.0), out=soft[:-1])
+        return scales
+
+    def significant_entries(self, a_data: np.ndarray, row_scales: np.ndarray, threshold: float) -> np.ndarray:
+        """Boolean over A's CSC data (``a_data``): the entries whose magnitude is above ``threshold`` times their
+        row's scale (`row_scales`)."""
+        return np.abs(a_data) > threshold * row_scales[self.A_map.indices]
 
     def all_rows(self) -> RowSubset:
         """The subset of every row: the full stacked QP."""
@@ -339,7 +335,7 @@ class ClarabelBackend:
         self._x0_rows = list(range(structure.nx))
         self._solver = self._set_up(self._subset, p_placeholder, np.zeros(stacked.nz), a_placeholder,
                                     np.zeros(stacked.n_eq + stacked.n_ineq))
-        self._loaded: tuple | None = None  # (data, P data, q, A data, b, A's entry sizes) of the loaded QP
+        self._loaded: tuple | None = None  # (data, P data, q, A data, b, A's row scales) of the loaded QP
         self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
@@ -357,8 +353,7 @@ class ClarabelBackend:
         """Stack ``data``, choose the rows it needs and hand every number to a solver for them."""
         self.structure.check(data)
         p_data, q, a_data, b = self.stacked.stack(data)
-        sizes = self.stacked.entry_sizes(data) if self.screen_rows else None
-        self._loaded = (data, p_data, q, a_data, b, sizes)
+        self._loaded = (data, p_data, q, a_data, b, self.stacked.row_scales(data))
         if self.screen_rows:
             bounds_u, bounds_x = bounds_in_reach(data, self._step_reach, self.structure.x_bounded)
             self._use_rows(rows_in_reach(data, self._step_reach).ravel(),
@@ -372,13 +367,12 @@ class ClarabelBackend:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         if x0.shape != (self.structure.nx,):
             raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
-        data, p_data, q, a_data, b, sizes = self._loaded
+        data, p_data, q, a_data, b, row_scales = self._loaded
         data = replace(data, x0=np.ascontiguousarray(x0, dtype=float))
         b = b.copy()
         b[:self.structure.nx] = x0
-        self._loaded = (data, p_data, q, a_data, b, sizes)
-        # the rows of dx_0 = x0 come first in every subset
-        self._solver.update(b=b[self._subset.rows])
+        self._loaded = (data, p_data, q, a_data, b, row_scales)
+        self._solver.update(b=(self._x0_rows, b[:self.structure.nx].tolist()))  # the first rows of every subset
         return self._solve(data)
 
     def solve_prepared(self) -> QpResult:
@@ -395,23 +389,26 @@ class ClarabelBackend:
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
         """Solve with exactly the rows (soft, bounds): the current solver if it has them and every entry of A that
         is not negligible, else a new one."""
-        needed = self._loaded[5] > NEGLIGIBLE_ENTRY
+        _, _, _, a_data, _, row_scales = self._loaded
         subset = self._subset
-        if not subset.fits(soft, bounds, needed):
-            subset = self._all_rows if self._all_rows.fits(soft, bounds, needed) else self._new_subset(soft, bounds)
+        if not subset.fits(soft, bounds, a_data, row_scales):
+            subset = (self._all_rows if self._all_rows.fits(soft, bounds, a_data, row_scales)
+                      else self._new_subset(soft, bounds))
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         `NEGLIGIBLE_ENTRY_MARGIN`, so that entries near the threshold do not call for a new solver each QP)."""
-        return RowSubset(self.stacked, soft, bounds, self._loaded[5] > NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN)
+        _, _, _, a_data, _, row_scales = self._loaded
+        return RowSubset(self.stacked, soft, bounds, self.stacked.significant_entries(
+            a_data, row_scales, NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN))
 
     def _use_subset(self, subset: RowSubset) -> None:
         _, p_data, q, a_data, b, _ = self._loaded
         if subset is self._subset:
             # Python lists cross into Clarabel faster than numpy arrays (1.0 against 1.5 ms for P and A at N = 40)
-            self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols],
-                                A=a_data[subset.a_kept].tolist(), b=b[subset.rows])
+            self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols].tolist(),
+                                A=a_data[subset.a_kept].tolist(), b=b[subset.rows].tolist())
         else:
             self._solver = self._set_up(subset, p_data, q, a_data, b)
             self._subset = subset
