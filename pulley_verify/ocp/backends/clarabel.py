@@ -127,12 +127,16 @@ class RowSubset:
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
-    def fits(self, soft: np.ndarray, bounds: np.ndarray, a_data: np.ndarray, row_scales: np.ndarray) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds) and every entry of A (data ``a_data``, rows'
-        scales ``row_scales``: `StackedQp.row_scales`) in them that is not negligible (NEGLIGIBLE_ENTRY)."""
-        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
-                    and not np.any(np.abs(a_data[self.a_left_out])
-                                   > NEGLIGIBLE_ENTRY * row_scales[self._a_left_out_rows]))
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, stacked: StackedQp, data: StageQp,
+             a_data: np.ndarray) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A that is not
+        negligible (NEGLIGIBLE_ENTRY) in the QP ``data`` (A's CSC data ``a_data``)."""
+        if not (np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)):
+            return False
+        left_out = np.abs(a_data[self.a_left_out])
+        if not np.any(left_out > NEGLIGIBLE_ENTRY):  # every row's scale is at least 1
+            return True
+        return not np.any(left_out > NEGLIGIBLE_ENTRY * stacked.row_scales(data)[self._a_left_out_rows])
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
@@ -335,7 +339,7 @@ class ClarabelBackend:
         self._x0_rows = list(range(structure.nx))
         self._solver = self._set_up(self._subset, p_placeholder, np.zeros(stacked.nz), a_placeholder,
                                     np.zeros(stacked.n_eq + stacked.n_ineq))
-        self._loaded: tuple | None = None  # (data, P data, q, A data, b, A's row scales) of the loaded QP
+        self._loaded: tuple | None = None  # (data, P data, q, A data, b) of the loaded QP
         self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
@@ -353,7 +357,7 @@ class ClarabelBackend:
         """Stack ``data``, choose the rows it needs and hand every number to a solver for them."""
         self.structure.check(data)
         p_data, q, a_data, b = self.stacked.stack(data)
-        self._loaded = (data, p_data, q, a_data, b, self.stacked.row_scales(data))
+        self._loaded = (data, p_data, q, a_data, b)
         if self.screen_rows:
             bounds_u, bounds_x = bounds_in_reach(data, self._step_reach, self.structure.x_bounded)
             self._use_rows(rows_in_reach(data, self._step_reach).ravel(),
@@ -367,11 +371,11 @@ class ClarabelBackend:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         if x0.shape != (self.structure.nx,):
             raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
-        data, p_data, q, a_data, b, row_scales = self._loaded
+        data, p_data, q, a_data, b = self._loaded
         data = replace(data, x0=np.ascontiguousarray(x0, dtype=float))
         b = b.copy()
         b[:self.structure.nx] = x0
-        self._loaded = (data, p_data, q, a_data, b, row_scales)
+        self._loaded = (data, p_data, q, a_data, b)
         self._solver.update(b=(self._x0_rows, b[:self.structure.nx].tolist()))  # the first rows of every subset
         return self._solve(data)
 
@@ -389,22 +393,22 @@ class ClarabelBackend:
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
         """Solve with exactly the rows (soft, bounds): the current solver if it has them and every entry of A that
         is not negligible, else a new one."""
-        _, _, _, a_data, _, row_scales = self._loaded
+        data, _, _, a_data, _ = self._loaded
         subset = self._subset
-        if not subset.fits(soft, bounds, a_data, row_scales):
-            subset = (self._all_rows if self._all_rows.fits(soft, bounds, a_data, row_scales)
+        if not subset.fits(soft, bounds, self.stacked, data, a_data):
+            subset = (self._all_rows if self._all_rows.fits(soft, bounds, self.stacked, data, a_data)
                       else self._new_subset(soft, bounds))
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         `NEGLIGIBLE_ENTRY_MARGIN`, so that entries near the threshold do not call for a new solver each QP)."""
-        _, _, _, a_data, _, row_scales = self._loaded
+        data, _, _, a_data, _ = self._loaded
         return RowSubset(self.stacked, soft, bounds, self.stacked.significant_entries(
-            a_data, row_scales, NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN))
+            a_data, self.stacked.row_scales(data), NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN))
 
     def _use_subset(self, subset: RowSubset) -> None:
-        _, p_data, q, a_data, b, _ = self._loaded
+        _, p_data, q, a_data, b = self._loaded
         if subset is self._subset:
             # Python lists cross into Clarabel faster than numpy arrays (1.0 against 1.5 ms for P and A at N = 40)
             self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols].tolist(),
