@@ -17,6 +17,7 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
+from pulley_verify.ocp.backends.clarabel import NEGLIGIBLE_ENTRY
 from pulley_verify.ocp.backends.hpipm import HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
@@ -237,6 +238,33 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
         masked += screened.backend.masked_rows
     assert masked > 0, "no row was screened out: the comparison did not cover the masks"
     assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
+
+
+def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, recorded):
+    """A screened Clarabel solve leaves out of its matrices the entries of A at most NEGLIGIBLE_ENTRY of their row's
+    scale (the recorded planar flight's cross couplings, 1e-16 and below), with the unscreened solve's solution; an
+    entry grown above the threshold in the next QP is taken in (a new solver), again with the unscreened solution."""
+    solver, records = recorded
+    ocp = solver.ocp
+    tolerance = QP_TOLERANCE["clarabel"]
+    screened = _qp(ocp, "clarabel", tolerance=tolerance)
+    full = _qp(ocp, "clarabel", backend_options={"screen_rows": False}, tolerance=tolerance)
+    lin, xs, us = records[len(records) // 2]
+    data = screened.assemble(lin, xs, us)
+    backend = screened.backend
+    for what in ("the QP", "the QP again"):  # the second: the first solve had every row (no step to screen by)
+        _compare(screened.solve(data).solution, full.solve(data).solution, what)
+    assert backend.left_out_entries > 0 and backend.masked_rows > 0, (backend.left_out_entries, backend.masked_rows)
+    scale = np.maximum(np.maximum(np.abs(data.A).max(axis=2), np.abs(data.B).max(axis=2)), 1.0)
+    k, i, j = np.argwhere(ocp.patterns["A"] & (np.abs(data.A) <= NEGLIGIBLE_ENTRY * scale[:, :, None]))[0]
+    grown_a = data.A.copy()
+    grown_a[k, i, j] = 1e-3
+    grown = dataclasses.replace(data, A=grown_a)
+    position = np.flatnonzero(backend.stacked._a_source == (k * S.NX + i) * S.NX + j)  # its place in A's CSC data
+    assert position in backend._subset.a_left_out
+    setups = backend.setups
+    _compare(screened.solve(grown).solution, full.solve(grown).solution, "an entry grown above the threshold")
+    assert backend.setups == setups + 1 and position not in backend._subset.a_left_out
 
 
 def test_casadis_own_hpipm_plugin_still_works_after_every_build_is_loaded():

@@ -344,6 +344,7 @@ class ClarabelBackend:
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
         self.masked_rows = 0  #: soft rows and bounds left out of the last solve
+        self.left_out_entries = 0  #: negligible entries of A left out of the last solve (NEGLIGIBLE_ENTRY)
 
     def _set_up(self, subset: RowSubset, p_data, q, a_data, b) -> clarabel.DefaultSolver:
         return subset.solver(p_data, q, a_data, b, self.settings)
@@ -445,6 +446,7 @@ class ClarabelBackend:
         solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(z_subset)))
         subset, stacked = self._subset, self.stacked
         self.masked_rows = self._all_rows.size - subset.size
+        self.left_out_entries = int(subset.a_left_out.size)
         if not np.all(np.isfinite(z_subset)):
             return QpResult(solution=failed_solution(self.structure), status=status, solved=False,
                             iterations=iterations, solve_time=time.perf_counter() - start)
