@@ -235,6 +235,8 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
         else:
             _compare(ours.solution, theirs.solution, f"screened rows, steps scaled by {scale:g}")
         masked += screened.backend.masked_rows
+        if backend != "clarabel":  # HPIPM's problem holds the kept rows only, not every row masked
+            assert screened.backend.rows_per_stage.sum() == (ocp.N + 1) * ng - screened.backend.masked_rows
     assert masked > 0, "no row was screened out: the comparison did not cover the masks"
     assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
 
