@@ -43,8 +43,14 @@ class Linearization:
         return self.g.shape[1]
 
     def non_finite(self) -> list[str]:
-        """Names of the fields that hold a NaN or an infinity (empty when all are finite)."""
-        return [name for name in self.__dataclass_fields__ if not np.all(np.isfinite(getattr(self, name)))]
+        """Names of the fields that hold a NaN or an infinity (empty when all are finite). A field's sum is finite
+        when every entry is (a NaN or an infinity makes it NaN or infinite; finite entries overflow it only beyond
+        1e308): one pass per field, and the entries are looked at only when a sum is not finite."""
+        fields = [getattr(self, name) for name in self.__dataclass_fields__]
+        if all(np.isfinite(np.sum(field)) for field in fields):
+            return []
+        return [name for name, field in zip(self.__dataclass_fields__, fields, strict=True)
+                if not np.all(np.isfinite(field))]
 
 
 @dataclass(frozen=True)

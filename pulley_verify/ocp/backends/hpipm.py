@@ -16,7 +16,7 @@ component of the previous QP (all rows are kept at the first solve). The kept ro
 interior point does no work for the others (with every row masked instead, which HPIPM also allows, its iterations
 cost as much as with every row imposed: 1.6 against 0.7 ms per QP on fig4a after its tunnel, where no row is in
 reach). One HPIPM problem exists per layout (rows per stage); the last `LAYOUT_CACHE_SIZE` layouts' problems are
-kept, and a new layout costs a new set of structs (about 0.5 ms). After the solve every row left out is checked at
+kept, and a new layout costs a new set of structs (about 0.13 ms at N = 40). After the solve every row left out is checked at
 the step, g + G dz <= 0; the rows found violated are put back and the QP solved again (then all rows if that happens
 `SCREEN_ROUNDS` times). The answer is the full QP's: a step that meets every row left out strictly is, with their
 multipliers and slacks zero, a KKT point of the full QP (to the QP's tolerance: with fewer inequalities HPIPM stops

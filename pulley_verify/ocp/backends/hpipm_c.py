@@ -26,6 +26,8 @@ import ctypes
 from ctypes import POINTER, c_double, c_int, c_size_t, c_void_p
 from pathlib import Path
 
+import numpy as np
+
 #: HPIPM's solver modes (``enum hpipm_mode``, hpipm_common.h).
 HPIPM_MODES = {"speed_abs": 0, "speed": 1, "balance": 2, "robust": 3}
 #: HPIPM's return flags (``enum hpipm_status``).
@@ -229,15 +231,22 @@ def load_library(folder: Path | None = None, *, isolated: bool = False, kind: st
 
 class HpipmMemory:
     """Owner of the buffers behind HPIPM's structs: each `struct` call returns the address of a zeroed struct of
-    ``struct_size`` bytes and of ``memory_size`` bytes of memory for it, both kept alive with this object."""
+    ``struct_size`` bytes and of ``memory_size`` bytes of memory for it, both kept alive with this object.
+
+    The memory is not zeroed here: HPIPM's ``*_create`` functions zero (``hpipm_zero_memset``) and lay out the memory
+    they are given (checked for the dimensions, QP, solution and workspace of both builds: memory filled with 0xFF
+    before ``create`` keeps no such byte but HPIPM's own -1 index fill); zeroing it here as well made a new layout's
+    structs cost 0.45 instead of 0.13 ms (fig4a's N = 40)."""
 
     def __init__(self) -> None:
-        self._buffers: list[ctypes.Array] = []
+        self._buffers: list[ctypes.Array | np.ndarray] = []
 
-    def buffer(self, size: int) -> int:
-        block = ctypes.create_string_buffer(max(int(size), 1) + 64)  # 64: HPIPM aligns what it lays out itself
+    def buffer(self, size: int, *, zeroed: bool = True) -> int:
+        """The address of a buffer of ``size`` bytes (plus 64: HPIPM aligns what it lays out itself)."""
+        size = max(int(size), 1) + 64
+        block = ctypes.create_string_buffer(size) if zeroed else np.empty(size, dtype=np.uint8)
         self._buffers.append(block)
-        return ctypes.addressof(block)
+        return ctypes.addressof(block) if zeroed else block.ctypes.data
 
     def struct(self, struct_size: int, memory_size: int) -> tuple[int, int]:
-        return self.buffer(struct_size), self.buffer(memory_size)
+        return self.buffer(struct_size), self.buffer(memory_size, zeroed=False)
