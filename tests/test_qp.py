@@ -17,7 +17,6 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
-from pulley_verify.ocp.backends.clarabel import NEGLIGIBLE_ENTRY
 from pulley_verify.ocp.backends.hpipm import HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
@@ -243,9 +242,10 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
 
 
 def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, recorded):
-    """A screened Clarabel solve leaves out of its matrices the entries of A at most NEGLIGIBLE_ENTRY of their row's
-    scale (the recorded planar flight's cross couplings, 1e-16 and below), with the unscreened solve's solution; an
-    entry grown above the threshold in the next QP is taken in (a new solver), again with the unscreened solution."""
+    """A screened Clarabel solve leaves out of its matrices the negligible entries of A (at most 1e-3 of the
+    tolerance times their row's scale: the recorded planar flight's cross couplings, 1e-16 and below), with the
+    unscreened solve's solution; an entry grown above the threshold in the next QP is taken in (a new solver),
+    again with the unscreened solution."""
     solver, records = recorded
     ocp = solver.ocp
     tolerance = QP_TOLERANCE["clarabel"]
@@ -258,7 +258,7 @@ def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, reco
         _compare(screened.solve(data).solution, full.solve(data).solution, what)
     assert backend.left_out_entries > 0 and backend.masked_rows > 0, (backend.left_out_entries, backend.masked_rows)
     scale = np.maximum(np.maximum(np.abs(data.A).max(axis=2), np.abs(data.B).max(axis=2)), 1.0)
-    k, i, j = np.argwhere(ocp.patterns["A"] & (np.abs(data.A) <= NEGLIGIBLE_ENTRY * scale[:, :, None]))[0]
+    k, i, j = np.argwhere(ocp.patterns["A"] & (np.abs(data.A) <= backend.negligible * scale[:, :, None]))[0]
     grown_a = data.A.copy()
     grown_a[k, i, j] = 1e-3
     grown = dataclasses.replace(data, A=grown_a)

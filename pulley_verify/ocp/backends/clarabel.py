@@ -52,10 +52,11 @@ from pulley_verify.ocp.backends.base import (
 DEFAULT_SETTINGS: dict = {}
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
-#: An entry of A whose magnitude is at most this fraction of the largest in its row (at least 1: every row has a unit
-#: entry) is left out of a screened solve's matrices: its term is below the rounding of the row's largest one.
-NEGLIGIBLE_ENTRY = 1e-10
-#: A new solver keeps the entries above NEGLIGIBLE_ENTRY / this, so that the next QPs' entries fit it.
+#: An entry of A whose magnitude is at most this fraction of the solver's tolerance times the largest magnitude in
+#: its row (at least 1: every dynamics and soft row has a unit entry) is negligible, and left out of a screened
+#: solve's matrices: for steps of equal size its term is 1e-3 of the tolerance times the row's largest one.
+NEGLIGIBLE_ENTRY_FRACTION = 1e-3
+#: A new solver keeps the entries above the negligible threshold / this, so that the next QPs' entries fit it.
 NEGLIGIBLE_ENTRY_MARGIN = 100.0
 
 
@@ -127,16 +128,16 @@ class RowSubset:
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
-    def fits(self, soft: np.ndarray, bounds: np.ndarray, stacked: StackedQp, data: StageQp,
-             a_data: np.ndarray) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A that is not
-        negligible (NEGLIGIBLE_ENTRY) in the QP ``data`` (A's CSC data ``a_data``)."""
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, stacked: StackedQp, data: StageQp, a_data: np.ndarray,
+             negligible: float) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A of the QP ``data``
+        (A's CSC data ``a_data``) above ``negligible`` times its row's scale (`StackedQp.row_scales`)."""
         if not (np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)):
             return False
         left_out = np.abs(a_data[self.a_left_out])
-        if not np.any(left_out > NEGLIGIBLE_ENTRY):  # every row's scale is at least 1
+        if not np.any(left_out > negligible):  # every row's scale is at least 1
             return True
-        return not np.any(left_out > NEGLIGIBLE_ENTRY * stacked.row_scales(data)[self._a_left_out_rows])
+        return not np.any(left_out > negligible * stacked.row_scales(data)[self._a_left_out_rows])
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
@@ -344,7 +345,9 @@ class ClarabelBackend:
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
         self.masked_rows = 0  #: soft rows and bounds left out of the last solve
-        self.left_out_entries = 0  #: negligible entries of A left out of the last solve (NEGLIGIBLE_ENTRY)
+        #: entries of A below this times their row's scale are negligible (NEGLIGIBLE_ENTRY_FRACTION)
+        self.negligible = NEGLIGIBLE_ENTRY_FRACTION * tolerance
+        self.left_out_entries = 0  #: negligible entries of A left out of the last solve
 
     def _set_up(self, subset: RowSubset, p_data, q, a_data, b) -> clarabel.DefaultSolver:
         return subset.solver(p_data, q, a_data, b, self.settings)
@@ -396,17 +399,17 @@ class ClarabelBackend:
         is not negligible, else a new one."""
         data, _, _, a_data, _ = self._loaded
         subset = self._subset
-        if not subset.fits(soft, bounds, self.stacked, data, a_data):
-            subset = (self._all_rows if self._all_rows.fits(soft, bounds, self.stacked, data, a_data)
+        if not subset.fits(soft, bounds, self.stacked, data, a_data, self.negligible):
+            subset = (self._all_rows if self._all_rows.fits(soft, bounds, self.stacked, data, a_data, self.negligible)
                       else self._new_subset(soft, bounds))
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
-        `NEGLIGIBLE_ENTRY_MARGIN`, so that entries near the threshold do not call for a new solver each QP)."""
+        NEGLIGIBLE_ENTRY_MARGIN, so that entries near the threshold do not call for a new solver each QP)."""
         data, _, _, a_data, _ = self._loaded
         return RowSubset(self.stacked, soft, bounds, self.stacked.significant_entries(
-            a_data, self.stacked.row_scales(data), NEGLIGIBLE_ENTRY / NEGLIGIBLE_ENTRY_MARGIN))
+            a_data, self.stacked.row_scales(data), self.negligible / NEGLIGIBLE_ENTRY_MARGIN))
 
     def _use_subset(self, subset: RowSubset) -> None:
         _, p_data, q, a_data, b = self._loaded
