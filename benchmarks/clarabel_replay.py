@@ -68,6 +68,7 @@ def replay(structure, tolerance, max_iter, qps) -> dict:
 
 
 def main() -> int:
+    from pulley_verify.io import write_json
     from pulley_verify.resources import data_dir
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -87,10 +88,9 @@ def main() -> int:
               "approach_qps": int(approach.sum()), "approach_mean_ms": float(total[approach].mean()),
               "rest_mean_ms": float(total[~approach].mean()) if (~approach).any() else None,
               "iterations_mean": float(runs[0]["iterations"].mean()), "setups": int(runs[0]["setups"])}
-    text = json.dumps(report, indent=2)
     if args.json is not None:
-        args.json.write_text(text + "\n", encoding="utf-8")
-    print(text)
+        write_json(args.json, report)
+    print(json.dumps(report, indent=2))
     return 0
 
 
