@@ -243,7 +243,7 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
 
 def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, recorded):
     """A screened Clarabel solve leaves out of its matrices the negligible entries of A (at most 1e-3 of the
-    tolerance times their row's scale: the recorded planar flight's cross couplings, 1e-16 and below), with the
+    tolerance: the recorded planar flight's cross couplings, 1e-16 and below), with the
     unscreened solve's solution; an entry grown above the threshold in the next QP is taken in (a new solver),
     again with the unscreened solution."""
     solver, records = recorded
@@ -257,8 +257,7 @@ def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, reco
     for what in ("the QP", "the QP again"):  # the second: the first solve had every row (no step to screen by)
         _compare(screened.solve(data).solution, full.solve(data).solution, what)
     assert backend.left_out_entries > 0 and backend.masked_rows > 0, (backend.left_out_entries, backend.masked_rows)
-    scale = np.maximum(np.maximum(np.abs(data.A).max(axis=2), np.abs(data.B).max(axis=2)), 1.0)
-    k, i, j = np.argwhere(ocp.patterns["A"] & (np.abs(data.A) <= backend.negligible * scale[:, :, None]))[0]
+    k, i, j = np.argwhere(ocp.patterns["A"] & (np.abs(data.A) <= backend.negligible))[0]
     grown_a = data.A.copy()
     grown_a[k, i, j] = 1e-3
     grown = dataclasses.replace(data, A=grown_a)

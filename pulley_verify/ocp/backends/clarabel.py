@@ -52,9 +52,8 @@ from pulley_verify.ocp.backends.base import (
 DEFAULT_SETTINGS: dict = {}
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
-#: An entry of A whose magnitude is at most this fraction of the solver's tolerance times the largest magnitude in
-#: its row (at least 1: every dynamics and soft row has a unit entry) is negligible, and left out of a screened
-#: solve's matrices: for steps of equal size its term is 1e-3 of the tolerance times the row's largest one.
+#: An entry of A whose magnitude is at most this fraction of the solver's tolerance is negligible, and left out of a
+#: screened solve's matrices: its term changes its row by at most 1e-3 of the tolerance per unit of step.
 NEGLIGIBLE_ENTRY_FRACTION = 1e-3
 #: A new solver keeps the entries above the negligible threshold / this, so that the next QPs' entries fit it.
 NEGLIGIBLE_ENTRY_MARGIN = 100.0
@@ -121,23 +120,17 @@ class RowSubset:
         self.n_eq, self.n_ineq = stacked.n_eq, self.rows.size - stacked.n_eq
         _, self.p_kept, p_indices, p_indptr = stacked.P_map.submatrix(keep_cols, keep_cols)
         a_inside, self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
-        #: entries of A in this subset's rows and columns that it leaves out (CSC data positions), and their rows
+        #: entries of A in this subset's rows and columns that it leaves out (CSC data positions)
         self.a_left_out = np.flatnonzero(a_inside & ~self.a_kept)
-        self._a_left_out_rows = stacked.A_map.indices[self.a_left_out]
         n = self.cols.size
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
-    def fits(self, soft: np.ndarray, bounds: np.ndarray, stacked: StackedQp, data: StageQp, a_data: np.ndarray,
-             negligible: float) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A of the QP ``data``
-        (A's CSC data ``a_data``) above ``negligible`` times its row's scale (`StackedQp.row_scales`)."""
-        if not (np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)):
-            return False
-        left_out = np.abs(a_data[self.a_left_out])
-        if not np.any(left_out > negligible):  # every row's scale is at least 1
-            return True
-        return not np.any(left_out > negligible * stacked.row_scales(data)[self._a_left_out_rows])
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, a_data: np.ndarray, negligible: float) -> bool:
+        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A (CSC data
+        ``a_data``) of magnitude above ``negligible``."""
+        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
+                    and not np.any(np.abs(a_data[self.a_left_out]) > negligible))
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
@@ -259,24 +252,6 @@ class StackedQp:
                             self._slack_signs])
         return p_data, q, a_data, b
 
-    def row_scales(self, data: StageQp) -> np.ndarray:
-        """(rows of A,) the largest magnitude in each row of A, at least 1 (every dynamics and soft row has a unit
-        entry: -dx_{k+1}, -s_k; the other rows are +-1 entries)."""
-        st = self.structure
-        scales = np.ones(self.n_eq + self.n_ineq)
-        dynamics = scales[st.nx:self.n_eq].reshape(st.N, st.nx)
-        np.maximum(dynamics, np.abs(data.A).max(axis=2), out=dynamics)
-        np.maximum(dynamics, np.abs(data.B).max(axis=2), out=dynamics)
-        soft = scales[self.soft_row0:self.soft_row0 + self.n_slack].reshape(st.N + 1, st.ng)
-        np.maximum(soft, np.abs(data.Gx).max(axis=2, initial=0.0), out=soft)
-        np.maximum(soft[:-1], np.abs(data.Gu).max(axis=2, initial=0.0), out=soft[:-1])
-        return scales
-
-    def significant_entries(self, a_data: np.ndarray, row_scales: np.ndarray, threshold: float) -> np.ndarray:
-        """Boolean over A's CSC data (``a_data``): the entries whose magnitude is above ``threshold`` times their
-        row's scale (`row_scales`)."""
-        return np.abs(a_data) > threshold * row_scales[self.A_map.indices]
-
     def all_rows(self) -> RowSubset:
         """The subset of every row: the full stacked QP."""
         return RowSubset(self, np.ones(self.n_slack, dtype=bool), np.ones(self.n_bound, dtype=bool))
@@ -345,7 +320,7 @@ class ClarabelBackend:
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
         self.masked_rows = 0  #: soft rows and bounds left out of the last solve
-        #: entries of A below this times their row's scale are negligible (NEGLIGIBLE_ENTRY_FRACTION)
+        #: entries of A of magnitude at most this are negligible (NEGLIGIBLE_ENTRY_FRACTION)
         self.negligible = NEGLIGIBLE_ENTRY_FRACTION * tolerance
         self.left_out_entries = 0  #: negligible entries of A left out of the last solve
 
@@ -397,19 +372,18 @@ class ClarabelBackend:
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
         """Solve with exactly the rows (soft, bounds): the current solver if it has them and every entry of A that
         is not negligible, else a new one."""
-        data, _, _, a_data, _ = self._loaded
+        a_data = self._loaded[3]
         subset = self._subset
-        if not subset.fits(soft, bounds, self.stacked, data, a_data, self.negligible):
-            subset = (self._all_rows if self._all_rows.fits(soft, bounds, self.stacked, data, a_data, self.negligible)
+        if not subset.fits(soft, bounds, a_data, self.negligible):
+            subset = (self._all_rows if self._all_rows.fits(soft, bounds, a_data, self.negligible)
                       else self._new_subset(soft, bounds))
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         NEGLIGIBLE_ENTRY_MARGIN, so that entries near the threshold do not call for a new solver each QP)."""
-        data, _, _, a_data, _ = self._loaded
-        return RowSubset(self.stacked, soft, bounds, self.stacked.significant_entries(
-            a_data, self.stacked.row_scales(data), self.negligible / NEGLIGIBLE_ENTRY_MARGIN))
+        return RowSubset(self.stacked, soft, bounds,
+                         np.abs(self._loaded[3]) > self.negligible / NEGLIGIBLE_ENTRY_MARGIN)
 
     def _use_subset(self, subset: RowSubset) -> None:
         _, p_data, q, a_data, b = self._loaded
