@@ -87,6 +87,9 @@ NLP_QP_TOLERANCE_FLOOR = 1e-10
 
 #: s: a preparation serves the feedback at a time this close to its own
 PREPARED_TIME_TOLERANCE = 1e-9
+#: After n refused sensitivities in a row the next min(2^(n-1), this) preparations leave the QP to the feedback
+#: (`RtiSolver.prepare`). Only speed depends on it (the feedback's QP solution is the same either way).
+MAX_PREPARATIONS_SKIPPED = 8
 
 
 @dataclass(frozen=True)
@@ -373,9 +376,8 @@ class RtiSolver(GaussNewtonSqp):
     def __init__(self, params: PhysicalParams, scenario: Scenario, transcription: Transcription | None = None):
         super().__init__(params, scenario, transcription)
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
-        #: the next preparation solves the QP for a sensitivity feedback (`prepare`); False for one step after a
-        #: refused sensitivity
-        self.advanced_step = True
+        self.refused_in_a_row = 0  #: sensitivities refused in a row (`prepare`)
+        self.preparations_to_skip = 0  #: preparations left that leave the QP to the feedback
 
     def replan(self, x: np.ndarray, t: float) -> StepStats:
         self.prepared = None  # prepared for the old problem
@@ -398,10 +400,13 @@ class RtiSolver(GaussNewtonSqp):
             stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
-        # the QP at the predicted state, dx_0 = 0 (advanced step). After a refused sensitivity the active set is
-        # changing (in front of a tunnel, every step for a while): that step's prepared solve was work thrown away,
-        # so the next step solves only in its feedback, and the one after tries the sensitivity again
-        if not fault and self.qp.has_sensitivity and self.advanced_step:
+        # the QP at the predicted state, dx_0 = 0 (advanced step). A refused sensitivity means the active set is
+        # changing (in front of a tunnel, for up to a second): that step's prepared solve was work thrown away. So
+        # after n refusals in a row the next min(2^(n-1), MAX_PREPARATIONS_SKIPPED) steps solve only in their
+        # feedback (one after the first refusal, then two, four, ...), and the step after them tries again
+        skip = self.preparations_to_skip > 0
+        self.preparations_to_skip -= skip
+        if not fault and self.qp.has_sensitivity and not skip:
             solving = time.perf_counter()
             result = self.qp.solve_prepared()
             stats.qp += time.perf_counter() - solving
@@ -439,7 +444,10 @@ class RtiSolver(GaussNewtonSqp):
         x0 = x_hat - it.xs[0]
         result = self._counted(lambda: self.qp.sensitivity_feedback(x0), stats) if prepared.sensitivity else None
         stats.feedback_path = "sensitivity"
-        self.advanced_step = result is not None or not prepared.sensitivity
+        if prepared.sensitivity:
+            self.refused_in_a_row = 0 if result is not None else self.refused_in_a_row + 1
+            if result is None:
+                self.preparations_to_skip = min(2 ** (self.refused_in_a_row - 1), MAX_PREPARATIONS_SKIPPED)
         if result is None:
             result = self.solve_loaded_qp(x0, stats)
             stats.feedback_path = "solve"
