@@ -23,7 +23,7 @@ from pulley_verify.ocp.backends.optimized import library_builds, library_choice,
 from pulley_verify.ocp.linearization import SoftRowWeights
 from pulley_verify.ocp.qp import GaussNewtonQp
 from pulley_verify.ocp.reference import CvxpyReferenceQp
-from pulley_verify.ocp.solver import RtiSolver
+from pulley_verify.ocp.solver import CHEAP_QP_ITERATIONS, RtiSolver
 from pulley_verify.ocp.transcription import NR_STATE, Transcription
 from pulley_verify.resources import data_dir
 from pulley_verify.scenario import load_scenario, paper_scenarios
@@ -468,6 +468,27 @@ def test_the_feedback_qp_equals_a_one_shot_qp_linearized_at_the_predicted_state(
     assert checked == 11
     # HPIPM (the scenario's backend) takes the feedback by sensitivity where the active set stays, else solves
     assert set(paths) <= {"sensitivity", "solve"} and "sensitivity" in paths
+
+
+def test_a_cheap_qp_is_left_to_the_feedback_and_an_expensive_one_prepared(params):
+    """The preparation solves the QP at the predicted state only when the last QP took more than
+    `CHEAP_QP_ITERATIONS` (and no refusal asked it to wait): fig4a's QPs in front of its tunnel take 9-31 iterations
+    and are prepared, those of the free flight after it 2-3 and are solved in the feedback; both kinds occur."""
+    scenario = _with_backend(load_scenario(data_dir("ocp") / "fig4a.toml").replace(duration=4.0), "hpipm")
+    solver = RtiSolver(params, scenario)
+    original, decisions = solver.prepare, []
+
+    def prepare(t):
+        before, waiting = solver.last_qp_iterations, solver.preparations_to_skip
+        original(t)
+        decisions.append((before, waiting, solver.prepared.sensitivity))
+
+    solver.prepare = prepare
+    assert run_mpc(params, scenario, solver_object=solver).status == "completed"
+    decided = [(before, prepared) for before, waiting, prepared in decisions if before is not None and not waiting]
+    cheap = [prepared for before, prepared in decided if before <= CHEAP_QP_ITERATIONS]
+    costly = [prepared for before, prepared in decided if before > CHEAP_QP_ITERATIONS]
+    assert cheap and costly and not any(cheap) and all(costly), (len(cheap), len(costly))
 
 
 @pytest.fixture(scope="module")

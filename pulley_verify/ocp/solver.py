@@ -90,6 +90,12 @@ PREPARED_TIME_TOLERANCE = 1e-9
 #: After n refused sensitivities in a row the next min(2^(n-1), this) preparations leave the QP to the feedback
 #: (`RtiSolver.prepare`). Only speed depends on it (the feedback's QP solution is the same either way).
 MAX_PREPARATIONS_SKIPPED = 8
+#: A step whose last QP took at most this many interior-point iterations leaves the next QP to its feedback
+#: (`RtiSolver.prepare`): the advanced step's own cost, the refactorization at the solution, the sensitivity solve and
+#: its check (0.3 ms at N = 40, measured on fig4a's QPs after its tunnel, where they take 2-3 iterations), is that of
+#: about three such iterations, so preparing such a QP adds as much to the step as it takes from the feedback (docs/
+#: performance.md). Only speed and where the time is spent depend on it.
+CHEAP_QP_ITERATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -378,6 +384,7 @@ class RtiSolver(GaussNewtonSqp):
         self.prepared: PreparedStep | None = None  #: the output of the last preparation phase, until its feedback
         self.refused_in_a_row = 0  #: sensitivities refused in a row (`prepare`)
         self.preparations_to_skip = 0  #: preparations left that leave the QP to the feedback
+        self.last_qp_iterations: int | None = None  #: of the QP that gave the last step's solution (None: none yet)
 
     def replan(self, x: np.ndarray, t: float) -> StepStats:
         self.prepared = None  # prepared for the old problem
@@ -400,18 +407,22 @@ class RtiSolver(GaussNewtonSqp):
             stats.assemble += time.perf_counter() - loading
         except NumericalFault as exc:
             fault = f"linearization failed: {exc}"
-        # the QP at the predicted state, dx_0 = 0 (advanced step). A refused sensitivity means the active set is
-        # changing (in front of a tunnel, for up to a second): that step's prepared solve was work thrown away. So
-        # after n refusals in a row the next min(2^(n-1), MAX_PREPARATIONS_SKIPPED) steps solve only in their
-        # feedback (one after the first refusal, then two, four, ...), and the step after them tries again
+        # the QP at the predicted state, dx_0 = 0 (advanced step), unless it is cheap: when the last QP took at
+        # most CHEAP_QP_ITERATIONS, solving this one in the feedback costs the step less than preparing it. A
+        # refused sensitivity means the active set is changing (in front of a tunnel, for up to a second): that
+        # step's prepared solve was work thrown away. So after n refusals in a row the next
+        # min(2^(n-1), MAX_PREPARATIONS_SKIPPED) steps solve only in their feedback (one after the first refusal,
+        # then two, four, ...), and the step after them tries again
         skip = self.preparations_to_skip > 0
         self.preparations_to_skip -= skip
-        if not fault and self.qp.has_sensitivity and not skip:
+        cheap = self.last_qp_iterations is not None and self.last_qp_iterations <= CHEAP_QP_ITERATIONS
+        if not fault and self.qp.has_sensitivity and not skip and not cheap:
             solving = time.perf_counter()
             result = self.qp.solve_prepared()
             stats.qp += time.perf_counter() - solving
             stats.qp_iterations += result.iterations
             sensitivity = result.solved
+            self.last_qp_iterations = result.iterations
         stats.preparation = time.perf_counter() - start
         self.prepared = PreparedStep(t=t, iterate=it, data=data, stats=stats, fault=fault, sensitivity=sensitivity)
 
@@ -451,6 +462,7 @@ class RtiSolver(GaussNewtonSqp):
         if result is None:
             result = self.solve_loaded_qp(x0, stats)
             stats.feedback_path = "solve"
+            self.last_qp_iterations = result.iterations
         if not result.solved:
             self.last_qp_data = self.qp.with_initial_state(prepared.data, x0)
             return self.fallback(stats, f"QP {result.status}")
