@@ -14,12 +14,19 @@ Row screening (``screen_rows``, on by default; `base`'s rule, shared with HPIPM)
 cannot become active in this QP are left out of the problem Clarabel sees, a soft row together with its slack and
 the slack's sign row. Dropping rows changes the sparsity, so the problem solved is a `RowSubset` of the stacked
 pattern (its CSC structure and the entries it keeps, computed by masks); the solver of the last subset is updated in
-place while a QP needs exactly its rows, and a solver is set up for the new subset otherwise (about 3 ms at N = 40:
-AMD ordering, equilibration, the data crossing into Clarabel). A solver kept with rows the QP does not need was
+place while a QP needs exactly its rows, and a solver is set up for the new subset otherwise (about 2 ms at N = 40:
+AMD ordering, the symbolic factorization, equilibration, the data crossing into Clarabel, as Python lists:
+`CscLists`). A solver kept with rows the QP does not need was
 measured slower: each inactive row costs Clarabel's interior point iterations. After the solve every row left out is
 checked at the step and the QP solved again with the violated ones (`base`): the answer is the full QP's, the rows
 left out with zero slack and zero multiplier (the sign row of a left-out slack, whose multiplier is not reported,
 would carry l1).
+
+Negligible entries: the structural patterns hold entries that are zero or rounding noise in a given flight (a planar
+flight's cross couplings, 1e-16 and below; a tunnel's rows away from its footprint). A screened solve leaves out of
+A every entry of magnitude at most NEGLIGIBLE_ENTRY_FRACTION of the tolerance (its term changes its row by at most
+that per unit of step), which thins Clarabel's factor by a fifth to a quarter at N = 40. The entries kept are part
+of the `RowSubset`: a QP reuses the solver while none of the entries left out is above the threshold in it.
 
 Two phases: `load` stacks the QP, screens it and hands Clarabel every number (setting a solver up if the subset
 changed); `solve_loaded` changes the 20 numbers of dx_0 = x0 and solves.
