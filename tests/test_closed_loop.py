@@ -76,12 +76,21 @@ def test_the_lowest_gap_is_passed_with_its_goal_further_out(params, tmp_path, dr
 
 @pytest.mark.slow
 def test_locked_pulley_cannot_pass_the_lowest_tunnel(params, tmp_path):
+    """With the cable length locked the vehicle cannot pass between fig4d's plates (the lowest gap): its load never
+    enters the tunnel's footprint, and the flight stays collision-free. The plates are finite (1 m wide), so flying
+    around them is allowed: the MPC may find that detour in time and reach the goal, and did with some QP solutions
+    (Clarabel as the fallback backend, 2026-12-16)."""
     scenario = load_scenario(data_dir("ocp") / "fig4d.toml")
     locked = scenario.replace(plant=scenario.plant.__class__(model="closed_form", step=scenario.plant.step,
                                                                lock_pulley=True))
     traj, summary = plan(locked, tmp_path / "locked", params)
     assert np.ptp(traj.x_fine[:, S.L]) < 1e-9  # the cable length never changed
-    assert not (summary.reached and verify_run(tmp_path / "locked").passed)
+    (tunnel,) = scenario.tunnels
+    load = traj.x_fine[:, S.X_L]
+    between_plates = ((load[:, 0] > tunnel.x[0]) & (load[:, 0] < tunnel.x[1])
+                      & (load[:, 1] > tunnel.y[0]) & (load[:, 1] < tunnel.y[1]))
+    assert not between_plates.any()
+    assert summary.collision_free and verify_run(tmp_path / "locked").collisions.collision_free
 
 
 @pytest.mark.slow
