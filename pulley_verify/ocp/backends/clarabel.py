@@ -60,8 +60,10 @@ DEFAULT_SETTINGS: dict = {}
 #: Clarabel statuses whose solution is used.
 CLARABEL_SOLVED = ("Solved", "AlmostSolved")
 #: An entry of A whose magnitude is at most this fraction of the solver's tolerance is negligible, and left out of a
-#: screened solve's matrices: its term changes its row by at most 1e-3 of the tolerance per unit of step.
-NEGLIGIBLE_ENTRY_FRACTION = 1e-3
+#: screened solve's matrices: its term changes its row by at most 1e-5 of the tolerance per unit of step, and the
+#: stationarity of its column by that per unit of multiplier (1e-3 and 1e-4 moved the RTI fixed point of
+#: tests/test_ocp.py, whose QPs at 1e-9 must give steps below 1e-11: docs/qp-backends.md).
+NEGLIGIBLE_ENTRY_FRACTION = 1e-5
 #: A new solver keeps the entries above the negligible threshold / this, so that the next QPs' entries fit it.
 NEGLIGIBLE_ENTRY_MARGIN = 100.0
 
