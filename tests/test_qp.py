@@ -242,7 +242,7 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
 
 
 def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, recorded):
-    """A screened Clarabel solve leaves out of its matrices the negligible entries of A (at most 1e-3 of the
+    """A screened Clarabel solve leaves out of its matrices the negligible entries of A (at most 1e-5 of the
     tolerance: the recorded planar flight's cross couplings, 1e-16 and below), with the
     unscreened solve's solution; an entry grown above the threshold in the next QP is taken in (a new solver),
     again with the unscreened solution."""
