@@ -52,7 +52,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
     u_previous = mpc.ocp.u_des()  # held by the plant until the first input arrives (with an input latency)
     estimator = StateEstimator(params, scenario, u_previous)
     latency, latency_steps = scenario.measurement.input_latency, estimator.latency_steps
-    disturbances = []
+    disturbances, backoffs = [], []
     x = S.hanging_state(scenario.start_load_position, scenario.start_cable_length)
     prepared = mpc.start_plan(x)  # before the clock starts (docs/obstacles.md)
     ts, xs, us, fine_t, fine_x = [0.0], [x], [], [np.array([0.0])], [x[None, :]]
@@ -78,6 +78,7 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
             u, stats = mpc.feedback(estimate.x0, t + latency)
             estimator.sent(u)
             disturbances.append(estimate.disturbance)
+            backoffs.append(estimate.backoff)
             if k + 1 < steps:  # the next step's preparation, right after this feedback (same t), with this estimate
                 mpc.prepare((k + 1) * h.dt + latency)
             stats_list.append(stats)
@@ -148,7 +149,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
         qp_solved=np.array([not s.fault for s in stats_list[:n]], dtype=bool),
         fault=np.array([bool(s.fault) for s in stats_list[:n]], dtype=bool),
         predicted_x=np.array(predicted[:n]).reshape(n, h.N + 1, S.NX), status=status, fault_messages=tuple(messages),
-        disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND), u_before=estimator.sent_inputs[0].copy())
+        disturbance_estimate=np.array(disturbances[:n]).reshape(n, S.ND),
+        plate_backoff=np.array(backoffs[:n]).reshape(n, 2), u_before=estimator.sent_inputs[0].copy())
 
 
 def block_if_stop_is_clear(mpc, scenario: Scenario, params: PhysicalParams, index: int, x: np.ndarray, t: float,

@@ -363,6 +363,9 @@ class Trajectory:
     #: (T - 1, 9) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu, nu] (the logs of the
     #: load-mass and pulley-inertia factors; zeros: no estimator)
     disturbance_estimate: np.ndarray | None = None
+    #: (T - 1, 2) m: the plate rows' back-off the MPC used at each step, of the load's and of the quadrotor's height
+    #: (`pulley_verify.estimator.height_backoff`; zeros without measurement noise; None in older runs)
+    plate_backoff: np.ndarray | None = None
     #: (5,) the input the plant held before u[0] arrived (seen only with an input latency)
     u_before: np.ndarray | None = None
 
@@ -527,7 +530,9 @@ def _checked_trajectory(npz: Path) -> Trajectory:
             raise ConfigError(f"must have shape {expected}", file=npz, key=name, value=list(value.shape))
         if not np.all(np.isfinite(value)):
             raise ConfigError("contains non-finite values (a diverged run?)", file=npz, key=name)
-    for name, shape in (("disturbance_estimate", (len(t) - 1, S.ND)), ("u_before", (S.NU,))):  # optional arrays
+    optional = (("disturbance_estimate", (len(t) - 1, S.ND)), ("plate_backoff", (len(t) - 1, 2)),
+                ("u_before", (S.NU,)))
+    for name, shape in optional:
         value = getattr(traj, name)
         if value is not None and (value.shape != shape or not np.all(np.isfinite(value))):
             raise ConfigError(f"must be a finite array of shape {shape}", file=npz, key=name,

@@ -183,6 +183,25 @@ def test_the_back_off_is_three_sigmas_of_a_noisy_sensor_at_most_the_margin_and_z
     np.testing.assert_array_equal(large, scenario.constraints.margin)
 
 
+def test_a_run_records_the_back_off_it_flew_with(params, tmp_path):
+    """`trajectory.npz`'s ``plate_backoff``: each step's back-off as the estimator gave it to the MPC, through
+    `write_run` and `load_run`; zeros with a noise-free sensor."""
+    from pulley_verify.mpc import run_mpc, summarize
+    from pulley_verify.run_record import load_run, write_run
+
+    for noise in (0.0, 0.002):
+        scenario = scenario_with({"position_noise": noise, "seed": 3}).replace(duration=0.6)
+        traj = run_mpc(params, scenario)
+        loaded = load_run(write_run(tmp_path / f"noise_{noise}", scenario, traj, summarize(traj, params, scenario)))
+        backoff = loaded.trajectory.plate_backoff
+        assert backoff.shape == (len(traj.u), 2)
+        np.testing.assert_array_equal(backoff, traj.plate_backoff)
+        if noise:
+            assert np.all(backoff > 0.0) and np.all(backoff <= scenario.constraints.margin)
+        else:
+            np.testing.assert_array_equal(backoff, 0.0)
+
+
 def test_one_pass_of_the_iterated_update_is_the_ekfs_predict_and_update(params):
     """`DisturbanceEkf.predict_update` with one linearization equals `predict` then `update`."""
     scenario = scenario_with(estimator={"update_iterations": 1})
