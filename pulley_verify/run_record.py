@@ -358,7 +358,7 @@ class Trajectory:
     preparation_time: np.ndarray | None = None
     feedback_time: np.ndarray | None = None
     #: (T - 1,) bool: the feedback took u_0 from the prepared QP solution plus one sensitivity solve (False: it solved
-    #: the QP, because the backend has no sensitivity or the active set changed; None in older runs)
+    #: the QP, because the QP was cheap, the active set changed or the backend has no sensitivity; None in older runs)
     feedback_sensitivity: np.ndarray | None = None
     #: (T - 1, 9) the disturbance the MPC used at each step [F_L (N), M_d (N m), tau_d (N m), mu, nu] (the logs of the
     #: load-mass and pulley-inertia factors; zeros: no estimator)

@@ -157,7 +157,7 @@ class GaussNewtonSqp:
         KKT tolerance. Built once, on first use.
 
         The QP's tolerance: the KKT residual max(|H dz|, |gaps|) is read off the QP's step, so an error of the QP's
-        solution is an error of the residual. At ``qp_tolerance`` = 1e-7 with HPIPM's row screening (the masked QP
+        solution is an error of the residual. At ``qp_tolerance`` = 1e-7 with HPIPM's row screening (the screened QP
         stops nearer its tolerance) fig4a's second step (margin 1.2 cm) cycled between three iterates 3.3e-5 apart,
         KKT 1.3e-6 to 6.0e-5, and stopped at the iteration limit; solved to 1e-8 or finer it converged in 37.
 

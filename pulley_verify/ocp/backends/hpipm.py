@@ -313,7 +313,6 @@ class HpipmBackend:
         self._buffer_tables: list[_PointerTable] = []
         self._raw, self._out_arguments = self._solution_buffers()
         self._out = self._scattered(self._raw)
-        self._masks = np.zeros(width)  # lower sides of the soft rows: not constraints
 
     def _solution_buffers(self) -> tuple[dict[str, np.ndarray], list[int]]:
         """Fixed arrays for ``d_ocp_qp_sol_get_all_rowmaj`` by field, and its arguments (their pointer tables)."""
@@ -385,7 +384,7 @@ class HpipmBackend:
             self._packed_l1[stage, slot] = self._l1[row]
             self._packed_l2[stage, slot] = self._l2[row]
         self._problem = self._problem_for(self._rows)
-        self._problem.set_data(self._arguments, self._idxbx[0], self._masks)
+        self._problem.set_data(self._arguments, self._idxbx[0], self._zeros[0])  # lower sides: masked
 
     def _scatter(self, raw: dict[str, np.ndarray], out: dict[str, np.ndarray]) -> None:
         """The rows' fields of ``raw`` (as packed, `_pack`) into ``out`` by row; rows left out get zeros."""
