@@ -64,6 +64,25 @@ def test_a_run_directory_round_trips_and_records_its_schema(short_run):
     assert run.trajectory.fault_messages == traj.fault_messages and run.trajectory.status == traj.status
 
 
+@pytest.mark.parametrize("key", ["plate_backoff", "disturbance_estimate", "u_before"])
+def test_an_optional_array_of_the_wrong_shape_is_named(short_run, tmp_path, key):
+    """An optional array of trajectory.npz (the back-off, the disturbance estimate, the input held before u[0]) of
+    the wrong shape fails `load_run` with an error naming the file, the key and the shape found."""
+    out, _, _ = short_run
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for path in out.iterdir():
+        if path.is_file():
+            (broken / path.name).write_bytes(path.read_bytes())
+    with np.load(out / TRAJECTORY_FILE, allow_pickle=False) as npz:
+        arrays = dict(npz)
+    assert key in arrays
+    arrays[key] = np.zeros((3, 4))
+    np.savez(broken / TRAJECTORY_FILE, **arrays)
+    with pytest.raises(ConfigError, match=rf"{key} = \[3, 4\]: must be a finite array of shape"):
+        load_run(broken)
+
+
 def copy_with_summary(run: Path, destination: Path, change) -> Path:
     """A copy of a run directory whose summary.json is ``change(data)``."""
     destination.mkdir()
