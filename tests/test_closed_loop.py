@@ -83,7 +83,7 @@ def test_locked_pulley_cannot_pass_the_lowest_tunnel(params, tmp_path):
     scenario = load_scenario(data_dir("ocp") / "fig4d.toml")
     locked = scenario.replace(plant=scenario.plant.__class__(model="closed_form", step=scenario.plant.step,
                                                                lock_pulley=True))
-    traj, summary = plan(locked, tmp_path / "locked", params)
+    traj, _summary = plan(locked, tmp_path / "locked", params)
     assert np.ptp(traj.x_fine[:, S.L]) < 1e-9  # the cable length never changed
     (tunnel,) = scenario.tunnels
     load = traj.x_fine[:, S.X_L]

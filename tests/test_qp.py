@@ -17,6 +17,8 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
+from pulley_verify.ocp.backends.base import soft_row_scale
+from pulley_verify.ocp.backends.clarabel import LOOKAHEAD_NODES, ClarabelBackend, RowSubset
 from pulley_verify.ocp.backends.hpipm import HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
@@ -138,7 +140,10 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     feedback phase of the two-phase RTI), so Gx_0 acts too."""
     solver, records = recorded
     ocp = solver.ocp
-    rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 12, [10.0, 3.0, 30.0], [100.0, 20.0, 1.0])
+    # the fourth row's price is above ROW_PRICE: the backends solve it scaled (`soft_row_scale`)
+    rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 12, [10.0, 3.0, 30.0, 1000.0],
+                                                                  [100.0, 20.0, 1.0, 10.0])
+    assert soft_row_scale(soft.l1).max() > 1.0
     ng = soft.ng
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend_options={"screen_rows": False})
     # with random rows, HPIPM's default "speed" mode stalls above 1e-11 on a few QPs of the strict-mode loop; its
@@ -197,14 +202,25 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
     ones; Clarabel screens the bounds too) returns the solution of the QP with every row imposed (whose solution the
     tests above compare with the cvxpy reference): primal step, slacks and multipliers, on a sequence where the steps
     grow (residuals, shooting gaps and dx_0 about three times larger each QP), so rows left out are found violated and
-    the re-solve path runs."""
+    the re-solve path runs. Clarabel also without its look-ahead rows, which in this sequence hold every row
+    violated later (so the re-solve path runs only without them)."""
     solver, records = recorded
     ocp = solver.ocp
-    rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 5, [10.0, 3.0, 30.0, 5.0],
-                                                                  [100.0, 20.0, 1.0, 10.0])
-    ng = soft.ng
+    *_, patterns, soft = _random_row_setup(ocp, 5, [10.0, 3.0, 30.0, 5.0], [100.0, 20.0, 1.0, 10.0])
     options = {"tolerance": QP_TOLERANCE[backend.split("-")[0]], "soft": soft}
-    screened = _qp(ocp, backend, patterns, **options)
+    if backend == "clarabel":
+        without_lookahead = _qp(ocp, backend, patterns, backend_options={"lookahead": 0}, **options)
+        _check_screening(ocp, backend, patterns, options, soft, records, _qp(ocp, backend, patterns, **options))
+        _check_screening(ocp, backend, patterns, options, soft, records, without_lookahead)
+    else:
+        _check_screening(ocp, backend, patterns, options, soft, records, _qp(ocp, backend, patterns, **options))
+
+
+def _check_screening(ocp, backend, patterns, options, soft, records, screened):
+    """`test_screened_rows_give_the_full_qps_solution` with the screened QP ``screened``; the same random rows for
+    every ``screened`` (seed 5)."""
+    rng, pattern_x, pattern_u, _, _ = _random_row_setup(ocp, 5, soft.l1, soft.l2)
+    ng = soft.ng
     full = _qp(ocp, backend, patterns, backend_options={**_qp_options(backend), "screen_rows": False}, **options)
     assert screened.backend.screen_rows and not full.backend.screen_rows
     lin, xs, us = records[len(records) // 2]
@@ -238,7 +254,69 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
         if backend != "clarabel":  # HPIPM's problem holds the kept rows only, not every row masked
             assert screened.backend.rows_per_stage.sum() == (ocp.N + 1) * ng - screened.backend.masked_rows
     assert masked > 0, "no row was screened out: the comparison did not cover the masks"
-    assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
+    if getattr(screened.backend, "lookahead", 0) == 0:
+        assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
+
+
+def test_clarabel_gathers_a_subsets_numbers_as_the_stacked_qp_holds_them(recorded_with_rows):
+    """`RowSubset.values` (one gather from the stage blocks per matrix, rows scaled) equals the readable path: the
+    stacked QP's matrices (`StackedQp.stack`) restricted to the subset's entries, rows and columns, for random
+    subsets of a recorded QP whose rows are scaled (prices above ROW_PRICE)."""
+    structure, recorded = recorded_with_rows
+    backend = ClarabelBackend(structure)
+    stacked = backend.stacked
+    assert stacked.row_scale.max() > 1.0
+    rng = np.random.default_rng(3)
+    for record in recorded[::6]:
+        p, q, a, b = stacked.stack(record.data)
+        raw = stacked.raw(record.data)
+        for fraction in (0.0, 0.1, 0.5):
+            subset = RowSubset(stacked, rng.random(stacked.n_slack) < fraction, rng.random(stacked.n_bound) < fraction,
+                               rng.random(stacked.A_map.nnz) < 0.9)
+            values = subset.values(*raw)
+            expected = (p[subset.p_kept], q[subset.cols], a[subset.a_kept], b[subset.rows])
+            for name, ours, theirs in zip("PqAb", values, expected, strict=True):
+                assert np.array_equal(np.asarray(ours), theirs), name
+
+
+def test_clarabel_keeps_the_rows_of_the_next_nodes_and_gives_the_full_qps_solution(recorded_with_rows):
+    """Look-ahead (`LOOKAHEAD_NODES`): on the consecutive QPs of a fig4a loop, whose rows in reach move one node per
+    step, a solver set up with the rows of the next nodes is reused with rows to spare (fewer set-ups than without
+    the look-ahead), and each solution is a KKT point of the full QP with its optimal value. (The solutions themselves
+    are not compared: where several plate rows are active at once the multipliers, and in flat directions the step,
+    are not unique; the full and the screened solves differ there by up to 100 % and 1e-2, look-ahead or not.)"""
+    structure, recorded = recorded_with_rows
+    tolerance = 1e-9  # at 1e-12 Clarabel ends some of these QPs AlmostSolved, the full ones too
+    ahead = ClarabelBackend(structure, tolerance=tolerance, max_iter=200)
+    exact = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, lookahead=0)
+    full = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, screen_rows=False)
+    assert ahead.lookahead == LOOKAHEAD_NODES > 0
+    with_rows = spared = 0
+    for record in recorded:
+        setups = ahead.setups
+        ours, theirs = ahead.solve(record.data), full.solve(record.data)
+        exact.solve(record.data)
+        assert ours.solved and theirs.solved, (ours.status, theirs.status)
+        residuals = kkt_residuals(record.data, ours.solution, structure.soft, structure.x_bounded)
+        assert max(residuals[0], residuals[1], -residuals[2], residuals[3]) < 1e-7, residuals
+        value, optimum = (_qp_objective(record.data, result.solution, structure.soft) for result in (ours, theirs))
+        assert abs(value - optimum) < 1e-5 * (1.0 + abs(optimum)), (value, optimum)
+        kept, needed = ahead._subset.size, exact._subset.size
+        with_rows += needed > 0
+        if kept > needed and ahead.setups == setups:
+            spared += 1
+    assert with_rows > 5 and spared > 0, (with_rows, spared)
+    assert ahead.setups < exact.setups, (ahead.setups, exact.setups)
+
+
+def _qp_objective(data, solution, soft) -> float:
+    """The stage-wise QP's objective at ``solution`` (`pulley_verify.ocp.backends.base`), written out."""
+    dx, du, s = solution.dxs, solution.dus, solution.slacks
+    N = du.shape[0]
+    value = 0.5 * np.einsum("ki,kij,kj->", dx, data.Q, dx) + np.einsum("ki,ki->", data.q, dx)
+    value += (0.5 * np.einsum("ki,kij,kj->", du, data.R, du) + np.einsum("ki,ki->", data.r, du)
+              + np.einsum("ki,kij,kj->", du, data.S, dx[:N]))
+    return float(value + np.sum(soft.l1 * s) + 0.5 * np.sum(soft.l2 * s ** 2))
 
 
 def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, recorded):
@@ -527,7 +605,7 @@ def recorded_with_rows(params):
     recorded = solver.record_qps()
     assert run_mpc(params, scenario, solver_object=solver).status == "completed"
     assert solver.qp.ng > 0
-    return solver.qp.structure, recorded[1::4]
+    return solver.qp.structure, recorded
 
 
 def test_the_sensitivity_feedback_equals_a_one_shot_solve_at_the_measured_dx0(recorded_with_rows):
@@ -535,6 +613,7 @@ def test_the_sensitivity_feedback_equals_a_one_shot_solve_at_the_measured_dx0(re
     dx_0 equals HPIPM's one-shot solve of the same QP with that dx_0 (all rows imposed), primal and multipliers; for
     a dx_0 that changes the active set the sensitivity is refused and the solve equals the one-shot one."""
     structure, recorded = recorded_with_rows
+    recorded = recorded[1::4]
     tolerance = QP_TOLERANCE["hpipm"]
     advanced = GaussNewtonQp.__new__(GaussNewtonQp)  # only its backend wrappers are exercised
     advanced.backend = HpipmBackend(structure, tolerance=tolerance, max_iter=200)

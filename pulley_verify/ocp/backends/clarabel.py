@@ -11,16 +11,17 @@ signs ``-s_k <= 0`` (nonnegative cone). Clarabel's convention (P z + q + A' y = 
 is the backends' convention, so the multipliers need no sign change.
 
 Row screening (``screen_rows``, on by default; `base`'s rule, shared with HPIPM): the soft rows and the bounds that
-cannot become active in this QP are left out of the problem Clarabel sees, a soft row together with its slack and
-the slack's sign row. Dropping rows changes the sparsity, so the problem solved is a `RowSubset` of the stacked
-pattern (its CSC structure and the entries it keeps, computed by masks); the solver of the last subset is updated in
-place while a QP needs exactly its rows, and a solver is set up for the new subset otherwise (about 2 ms at N = 40:
-AMD ordering, the symbolic factorization, equilibration, the data crossing into Clarabel, as Python lists:
-`CscLists`). A solver kept with rows the QP does not need was
-measured slower: each inactive row costs Clarabel's interior point iterations. After the solve every row left out is
-checked at the step and the QP solved again with the violated ones (`base`): the answer is the full QP's, the rows
-left out with zero slack and zero multiplier (the sign row of a left-out slack, whose multiplier is not reported,
-would carry l1).
+cannot become active in this QP are left out of the problem Clarabel sees, a soft row together with its slack and the
+slack's sign row. Dropping rows changes the sparsity, so the problem solved is a `RowSubset` of the stacked pattern (its
+CSC structure and the entries it keeps, computed by masks); the solver of the last subset is updated in place while a QP
+needs its rows, and a solver is set up for the new subset otherwise (about 2 ms at N = 40: AMD ordering, the symbolic
+factorization, equilibration, the data crossing into Clarabel, as Python lists: `CscLists`). A new solver for a QP with
+rows also keeps the rows they become over the next LOOKAHEAD_NODES shifts of the horizon (`lookahead`), and is reused
+while it holds every row a QP needs and at most SPARE_FRACTION of them more: in front of a tunnel the rows in reach move
+one node per step, and without that every step needed a set-up. A QP with no row in reach gets a solver without rows
+(any inequality costs an equality-only QP iterations). After the solve every row left out is checked at the step and the
+QP solved again with the violated ones (`base`): the answer is the full QP's, the rows left out with zero slack and zero
+multiplier (the sign row of a left-out slack, whose multiplier is not reported, would carry l1).
 
 Negligible entries: the structural patterns hold entries that are zero or rounding noise in a given flight (a planar
 flight's cross couplings, 1e-16 and below; a tunnel's rows away from its footprint). A screened solve leaves out of
@@ -28,8 +29,13 @@ A every entry of magnitude at most NEGLIGIBLE_ENTRY_FRACTION of the tolerance (i
 that per unit of step), which thins Clarabel's factor by a fifth to a quarter at N = 40. The entries kept are part
 of the `RowSubset`: a QP reuses the solver while none of the entries left out is above the threshold in it.
 
-Two phases: `load` stacks the QP, screens it and hands Clarabel every number (setting a solver up if the subset
-changed); `solve_loaded` changes the 20 numbers of dx_0 = x0 and solves.
+Row scaling (`base.soft_row_scale`, as HPIPM's): each soft row whose slack costs more than `ROW_PRICE` per unit is
+multiplied by s = l1 / ROW_PRICE (its entries of Gx and Gu and its bound; the slack's prices l1 / s and l2 / s^2), and
+slacks are divided and multipliers multiplied by s on the way back.
+
+Two phases: `load` takes the QP's stage blocks (`StackedQp.raw`), screens it and hands Clarabel every number, each
+matrix gathered from the blocks in one step (`RowSubset.values`), setting a solver up if the subset changed;
+`solve_loaded` changes the 20 numbers of dx_0 = x0 and solves.
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ from pulley_verify.ocp.backends.base import (
     bounds_in_reach,
     failed_solution,
     rows_in_reach,
+    soft_row_scale,
     step_reach,
     violated_bounds,
     violated_rows,
@@ -66,6 +73,31 @@ CLARABEL_SOLVED = ("Solved", "AlmostSolved")
 NEGLIGIBLE_ENTRY_FRACTION = 1e-5
 #: A new solver keeps the entries above the negligible threshold / this, so that the next QPs' entries fit it.
 NEGLIGIBLE_ENTRY_MARGIN = 100.0
+#: A new solver for a QP with rows also keeps the rows those become over this many shifts of the horizon (a row of
+#: node j at nodes j - 1, ..., j - LOOKAHEAD_NODES: `lookahead`), so that the next QPs, whose rows in reach have moved
+#: one node per step, fit it without a set-up. Measured on the recorded fig4a and fig4d loops (docs/qp-backends.md):
+#: 1 to 3 nodes cut the set-ups by a third to a half with the same iterations; 4 and more, kept rows cost more.
+LOOKAHEAD_NODES = 2
+#: A solver is reused for a QP with rows while it holds every row the QP needs and at most this fraction of them
+#: more (the rows it keeps for the next QPs); a QP with no row in reach never reuses a solver with rows (any
+#: inequality costs an equality-only QP interior-point iterations).
+SPARE_FRACTION = 0.5
+
+
+def lookahead(soft: np.ndarray, bounds: np.ndarray, structure: QpStructure, nodes: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (soft (n_slack,), bounds (n_bound,)) together with the rows that they become over the next ``nodes``
+    shifts of the horizon: a row of node j is also kept at nodes j - 1, ..., j - nodes."""
+    st = structure
+    N, nu, ng, nxb = st.N, st.nu, st.ng, st.nxb
+    soft_nodes = soft.reshape(N + 1, ng).copy()
+    u_nodes = bounds[:N * nu * 2].reshape(N, nu * 2).copy()
+    x_nodes = bounds[N * nu * 2:].reshape(N, nxb * 2).copy()
+    for shift in range(1, nodes + 1):
+        soft_nodes[:-shift] |= soft.reshape(N + 1, ng)[shift:]
+        u_nodes[:-shift] |= bounds[:N * nu * 2].reshape(N, nu * 2)[shift:]
+        x_nodes[:-shift] |= bounds[N * nu * 2:].reshape(N, nxb * 2)[shift:]
+    return soft_nodes.ravel(), np.concatenate([u_nodes.ravel(), x_nodes.ravel()])
 
 
 class SparsityMap:
@@ -107,17 +139,18 @@ class CscLists:
     """A CSC matrix as Python lists, in the attributes through which Clarabel's Python binding reads a scipy CSC
     matrix (it converts each element: from lists about 1 ms faster per set-up at N = 40 than from numpy arrays)."""
 
-    __slots__ = ("data", "indices", "indptr", "shape", "has_canonical_format")
+    __slots__ = ("data", "has_canonical_format", "indices", "indptr", "shape")
 
-    def __init__(self, data: np.ndarray, indices: list, indptr: list, shape: tuple[int, int]) -> None:
-        self.data, self.indices, self.indptr, self.shape = data.tolist(), indices, indptr, shape
+    def __init__(self, data: list, indices: list, indptr: list, shape: tuple[int, int]) -> None:
+        self.data, self.indices, self.indptr, self.shape = data, indices, indptr, shape
         self.has_canonical_format = True  # sorted row indices, no duplicates (`SparsityMap`)
 
 
 class RowSubset:
     """The stacked QP with only some of its inequality rows, and of the entries of A only ``entries`` (boolean over
-    A's CSC data; all when None): which rows and variables Clarabel sees, the CSC structure of its P and A, and the
-    entries of the full pattern's data that they keep."""
+    A's CSC data; all when None): which rows and variables Clarabel sees, the CSC structure of its P and A, the
+    entries of the full pattern's data that they keep, and where each comes from in the stage blocks (`StackedQp.raw`),
+    so that a QP's numbers are gathered straight from its blocks (`values`)."""
 
     def __init__(self, stacked: StackedQp, soft: np.ndarray, bounds: np.ndarray,
                  entries: np.ndarray | None = None) -> None:
@@ -131,26 +164,44 @@ class RowSubset:
         a_inside, self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
         #: entries of A in this subset's rows and columns that it leaves out (CSC data positions)
         self.a_left_out = np.flatnonzero(a_inside & ~self.a_kept)
+        # the same, as positions in the raw block vectors and row scales (`StackedQp.raw`)
+        self._p_source = stacked._p_source[self.p_kept]
+        self._a_source, self._a_scale = stacked._a_source[self.a_kept], stacked._a_scale[self.a_kept]
+        self._left_out_source = stacked._a_source[self.a_left_out]
+        self._left_out_scale = stacked._a_scale[self.a_left_out]
         n = self.cols.size
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
-    def fits(self, soft: np.ndarray, bounds: np.ndarray, a_data: np.ndarray, negligible: float) -> bool:
-        """Whether this subset has exactly the rows (soft, bounds) and, in them, every entry of A (CSC data
-        ``a_data``) of magnitude above ``negligible``."""
-        return bool(np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
-                    and not np.any(np.abs(a_data[self.a_left_out]) > negligible))
+    def fits(self, soft: np.ndarray, bounds: np.ndarray, raw_a: np.ndarray, negligible: float,
+             spare: int = 0) -> bool:
+        """Whether this subset has the rows (soft, bounds) and at most ``spare`` rows more, and, in them, every entry
+        of A (from the raw block vector ``raw_a``, `StackedQp.raw`) of magnitude above ``negligible``."""
+        if spare == 0:
+            rows_fit = np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
+        else:
+            rows_fit = (not np.any(soft & ~self.soft) and not np.any(bounds & ~self.bounds)
+                        and self.size <= int(soft.sum() + bounds.sum()) + spare)
+        return bool(rows_fit and not np.any(np.abs(raw_a[self._left_out_source] * self._left_out_scale) > negligible))
+
+    def values(self, raw_p: np.ndarray, q: np.ndarray, raw_a: np.ndarray, b: np.ndarray
+               ) -> tuple[list, list, list, list]:
+        """This subset's P data, q, A data and b, as lists (`CscLists`), gathered from the raw block vectors
+        (`StackedQp.raw`): the same numbers as the subset's entries of `StackedQp.stack`, in one gather each."""
+        return (raw_p[self._p_source].tolist(), q[self.cols].tolist(),
+                (raw_a[self._a_source] * self._a_scale).tolist(), b[self.rows].tolist())
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
         return [*cones, clarabel.NonnegativeConeT(self.n_ineq)] if self.n_ineq else cones
 
-    def solver(self, p_data: np.ndarray, q: np.ndarray, a_data: np.ndarray, b: np.ndarray,
+    def solver(self, raw_p: np.ndarray, q: np.ndarray, raw_a: np.ndarray, b: np.ndarray,
                settings: clarabel.DefaultSettings) -> clarabel.DefaultSolver:
-        """A Clarabel solver set up for this subset of the stacked data (handed over as lists, `CscLists`)."""
-        return clarabel.DefaultSolver(CscLists(p_data[self.p_kept], *self._p_lists), q[self.cols].tolist(),
-                                      CscLists(a_data[self.a_kept], *self._a_lists), b[self.rows].tolist(),
-                                      self.cones(), settings)
+        """A Clarabel solver set up for this subset of a QP (its raw block vectors, `StackedQp.raw`), the data
+        handed over as lists (`CscLists`)."""
+        p_data, q_data, a_data, b_data = self.values(raw_p, q, raw_a, b)
+        return clarabel.DefaultSolver(CscLists(p_data, *self._p_lists), q_data, CscLists(a_data, *self._a_lists),
+                                      b_data, self.cones(), settings)
 
 
 class StackedQp:
@@ -190,12 +241,15 @@ class StackedQp:
         rows.append(slack)
         cols.append(slack)
         source.append(size_q + size_s + size_r + np.arange(self.n_slack))
+        self.raw_p_size = size_q + size_s + size_r + self.n_slack  #: length of `raw`'s P blocks
         rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
         self.P_map = SparsityMap(rows, cols, (self.nz, self.nz))
         self._p_source = self.P_map.data(source)
         self.diagonal_mask = (rows == cols)[self.P_map.to_csc]  #: diagonal entries of P in its CSC data
-        self._l2_tiled = np.tile(st.soft.l2, N + 1)
-        self._l1_tiled = np.tile(st.soft.l1, N + 1)
+        #: each soft row's scale (`soft_row_scale`, as HPIPM's), tiled over the nodes (n_slack,)
+        self.row_scale = np.tile(soft_row_scale(st.soft.l1), N + 1)
+        self._l2_tiled = np.tile(st.soft.l2, N + 1) / self.row_scale ** 2
+        self._l1_tiled = np.tile(st.soft.l1, N + 1) / self.row_scale
 
     def _build_constraints(self) -> None:
         """Entries of A, each with its flat index into [A, B, Gx, Gu, -1, +1]."""
@@ -243,23 +297,38 @@ class StackedQp:
         rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
         self.A_map = SparsityMap(rows, cols, (self.n_eq + self.n_ineq, self.nz))
         self._a_source = self.A_map.data(source)
+        # the soft rows' entries of Gx and Gu (not their slacks' -1) carry the row's scale
+        is_soft_entry = (rows >= self.soft_row0) & (rows < self.soft_row0 + self.n_slack) & (source < minus_one)
+        scale = np.ones(rows.size)
+        scale[is_soft_entry] = self.row_scale[rows[is_soft_entry] - self.soft_row0]
+        self._a_scale = self.A_map.data(scale)
+        self._b_scale = np.ones(self.n_eq + self.n_ineq)
+        self._b_scale[self.soft_row0:self.soft_row0 + self.n_slack] = self.row_scale
         self._slack_signs = np.zeros(self.n_slack)
 
     def stack(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``."""
-        p_data = np.concatenate([data.Q.ravel(), data.S.ravel(), data.R.ravel(), self._l2_tiled])[self._p_source]
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``, the soft rows scaled
+        (`soft_row_scale`): the readable reference of `raw` and `RowSubset.values`."""
+        raw_p, q, raw_a, b = self.raw(data)
+        return raw_p[self._p_source], q, raw_a[self._a_source] * self._a_scale, b
+
+    def raw(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(the blocks of P's entries, q, the blocks of A's entries, b) of ``data``: P's and A's entries are these
+        blocks' flat vectors, indexed by the patterns' sources (`stack`, `RowSubset.values`); q and b are the
+        stacked vectors, the soft rows' bounds and slack prices scaled."""
+        raw_p = np.concatenate([data.Q.ravel(), data.S.ravel(), data.R.ravel(), self._l2_tiled])
         q = np.empty(self.nz)
         primal = q[:self.n_primal]
         primal[:-self.structure.nx].reshape(self.structure.N, -1)[:, :self.structure.nx] = data.q[:-1]
         primal[:-self.structure.nx].reshape(self.structure.N, -1)[:, self.structure.nx:] = data.r
         primal[-self.structure.nx:] = data.q[-1]
         q[self.n_primal:] = self._l1_tiled
-        a_data = np.concatenate([data.A.ravel(), data.B.ravel(), data.Gx.ravel(), data.Gu.ravel(),
-                                 (-1.0, 1.0)])[self._a_source]
+        raw_a = np.concatenate([data.A.ravel(), data.B.ravel(), data.Gx.ravel(), data.Gu.ravel(), (-1.0, 1.0)])
         b = np.concatenate([data.x0, -data.b.ravel(), np.stack([data.u_high, -data.u_low], axis=-1).ravel(),
                             np.stack([data.x_high, -data.x_low], axis=-1).ravel(), -data.g.ravel(),
                             self._slack_signs])
-        return p_data, q, a_data, b
+        b *= self._b_scale
+        return raw_p, q, raw_a, b
 
     def all_rows(self) -> RowSubset:
         """The subset of every row: the full stacked QP."""
@@ -275,15 +344,32 @@ class StackedQp:
         u_bounds = y[self.n_eq:self.n_eq + n_u].reshape(N, nu, 2)
         x_bounds = y[self.n_eq + n_u:self.n_eq + self.n_bound].reshape(N, nxb, 2)
         return StagewiseSolution(
-            dxs=dxs, dus=stages[:, nx:].copy(), slacks=z[self.n_primal:].reshape(N + 1, ng).copy(),
+            dxs=dxs, dus=stages[:, nx:].copy(), slacks=(z[self.n_primal:] / self.row_scale).reshape(N + 1, ng),
             dynamics=y[nx:self.n_eq].reshape(N, nx).copy(), u_upper=u_bounds[:, :, 0].copy(),
             u_lower=u_bounds[:, :, 1].copy(), x_upper=x_bounds[:, :, 0].copy(), x_lower=x_bounds[:, :, 1].copy(),
-            rows=y[self.soft_row0:self.soft_row0 + self.n_slack].reshape(N + 1, ng).copy())
+            rows=(y[self.soft_row0:self.soft_row0 + self.n_slack] * self.row_scale).reshape(N + 1, ng))
 
     def hessian(self, p_data: np.ndarray) -> sp.csc_matrix:
         """The full symmetric P of stacked data (for checks, not for the loop)."""
         upper = self.P_map.matrix_from_data(p_data)
         return (upper + sp.triu(upper, k=1).T).tocsc()
+
+
+def _settings(tolerance: float, max_iter: int, overrides: dict) -> clarabel.DefaultSettings:
+    """Clarabel's settings for the backend (`ClarabelBackend`), ``overrides`` by name."""
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.presolve_enable = False
+    settings.input_sparse_dropzeros = False
+    settings.iterative_refinement_enable = False
+    settings.max_iter = max_iter
+    for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
+        setattr(settings, name, tolerance)
+    for name, value in overrides.items():
+        if not hasattr(settings, name):
+            raise ValueError(f"Clarabel has no setting {name!r}")
+        setattr(settings, name, value)
+    return settings
 
 
 class ClarabelBackend:
@@ -300,31 +386,23 @@ class ClarabelBackend:
     has_sensitivity = False  #: no sensitivity (`QpBackend`): the feedback solves the QP
 
     def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
-                 screen_rows: bool = True, settings: dict | None = None) -> None:
+                 screen_rows: bool = True, lookahead: int = LOOKAHEAD_NODES, settings: dict | None = None) -> None:
+        if lookahead < 0:
+            raise ValueError(f"lookahead must be a number of nodes >= 0, got {lookahead}")
         self.structure, self.screen_rows = structure, screen_rows
+        self.lookahead = lookahead  #: nodes of look-ahead of a new solver's rows (LOOKAHEAD_NODES)
         overrides = dict(DEFAULT_SETTINGS, **(settings or {}))
         stacked = self.stacked = StackedQp(structure)
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.presolve_enable = False
-        settings.input_sparse_dropzeros = False
-        settings.iterative_refinement_enable = False
-        settings.max_iter = max_iter
-        for name in ("tol_gap_abs", "tol_gap_rel", "tol_feas"):
-            setattr(settings, name, tolerance)
-        for name, value in overrides.items():
-            if not hasattr(settings, name):
-                raise ValueError(f"Clarabel has no setting {name!r}")
-            setattr(settings, name, value)
-        self.settings, self.setting_overrides = settings, overrides
+        self.settings, self.setting_overrides = _settings(tolerance, max_iter, overrides), overrides
         self._all_rows = stacked.all_rows()
-        p_placeholder = stacked.diagonal_mask.astype(float)
-        a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])[stacked._a_source]
+        p_placeholder = np.zeros(stacked.raw_p_size)  # raw vectors (`StackedQp.raw`): ones on P's diagonal
+        p_placeholder[stacked._p_source[stacked.diagonal_mask]] = 1.0
+        a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])
         self._subset = self._all_rows
         self._x0_rows = list(range(structure.nx))
         self._solver = self._set_up(self._subset, p_placeholder, np.zeros(stacked.nz), a_placeholder,
                                     np.zeros(stacked.n_eq + stacked.n_ineq))
-        self._loaded: tuple | None = None  # (data, P data, q, A data, b) of the loaded QP
+        self._loaded: tuple | None = None  # (data, raw P blocks, q, raw A blocks, b) of the loaded QP (`raw`)
         self._step_reach: tuple[np.ndarray, np.ndarray] | None = None  # |dx|, |du| per component, last solve
         self.setups = 1  #: Clarabel solvers set up so far (one per change of the rows kept)
         self.screened_resolves = 0  #: solves repeated because a row left out was violated (module docstring)
@@ -333,8 +411,8 @@ class ClarabelBackend:
         self.negligible = NEGLIGIBLE_ENTRY_FRACTION * tolerance
         self.left_out_entries = 0  #: negligible entries of A left out of the last solve
 
-    def _set_up(self, subset: RowSubset, p_data, q, a_data, b) -> clarabel.DefaultSolver:
-        return subset.solver(p_data, q, a_data, b, self.settings)
+    def _set_up(self, subset: RowSubset, raw_p, q, raw_a, b) -> clarabel.DefaultSolver:
+        return subset.solver(raw_p, q, raw_a, b, self.settings)
 
     # --- the two phases --------------------------------------------------------------------------------------
     def solve(self, data: StageQp) -> QpResult:
@@ -344,8 +422,7 @@ class ClarabelBackend:
     def load(self, data: StageQp) -> None:
         """Stack ``data``, choose the rows it needs and hand every number to a solver for them."""
         self.structure.check(data)
-        p_data, q, a_data, b = self.stacked.stack(data)
-        self._loaded = (data, p_data, q, a_data, b)
+        self._loaded = (data, *self.stacked.raw(data))
         if self.screen_rows:
             bounds_u, bounds_x = bounds_in_reach(data, self._step_reach, self.structure.x_bounded)
             self._use_rows(rows_in_reach(data, self._step_reach).ravel(),
@@ -359,11 +436,11 @@ class ClarabelBackend:
             raise RuntimeError(f"{self.name}: solve_loaded before load")
         if x0.shape != (self.structure.nx,):
             raise ValueError(f"x0 must have shape ({self.structure.nx},), got {x0.shape}")
-        data, p_data, q, a_data, b = self._loaded
+        data, raw_p, q, raw_a, b = self._loaded
         data = replace(data, x0=np.ascontiguousarray(x0, dtype=float))
         b = b.copy()
         b[:self.structure.nx] = x0
-        self._loaded = (data, p_data, q, a_data, b)
+        self._loaded = (data, raw_p, q, raw_a, b)
         self._solver.update(b=(self._x0_rows, b[:self.structure.nx].tolist()))  # the first rows of every subset
         return self._solve(data)
 
@@ -379,41 +456,48 @@ class ClarabelBackend:
 
     # --- screening -------------------------------------------------------------------------------------------
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
-        """Solve with exactly the rows (soft, bounds): the current solver if it has them and every entry of A that
-        is not negligible, else a new one."""
-        a_data = self._loaded[3]
+        """Solve with the rows (soft, bounds): the current solver if it has them (with at most SPARE_FRACTION more,
+        for a QP with rows) and every entry of A that is not negligible, else a new one (with the look-ahead rows)."""
+        raw_a = self._loaded[3]
         subset = self._subset
-        if not subset.fits(soft, bounds, a_data, self.negligible):
-            subset = (self._all_rows if self._all_rows.fits(soft, bounds, a_data, self.negligible)
-                      else self._new_subset(soft, bounds))
+        needed = int(soft.sum() + bounds.sum())
+        spare = int(SPARE_FRACTION * needed) if needed and self.lookahead else 0
+        if not subset.fits(soft, bounds, raw_a, self.negligible, spare):
+            if self._all_rows.fits(soft, bounds, raw_a, self.negligible):
+                subset = self._all_rows
+            elif needed and self.lookahead:
+                subset = self._new_subset(*lookahead(soft, bounds, self.structure, self.lookahead))
+            else:
+                subset = self._new_subset(soft, bounds)
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         NEGLIGIBLE_ENTRY_MARGIN, so that entries near the threshold do not call for a new solver each QP)."""
-        return RowSubset(self.stacked, soft, bounds,
-                         np.abs(self._loaded[3]) > self.negligible / NEGLIGIBLE_ENTRY_MARGIN)
+        stacked = self.stacked
+        a_data = self._loaded[3][stacked._a_source] * stacked._a_scale
+        return RowSubset(stacked, soft, bounds, np.abs(a_data) > self.negligible / NEGLIGIBLE_ENTRY_MARGIN)
 
     def _use_subset(self, subset: RowSubset) -> None:
-        _, p_data, q, a_data, b = self._loaded
+        _, raw_p, q, raw_a, b = self._loaded
         if subset is self._subset:
             # Python lists cross into Clarabel faster than numpy arrays (1.0 against 1.5 ms for P and A at N = 40)
-            self._solver.update(P=p_data[subset.p_kept].tolist(), q=q[subset.cols].tolist(),
-                                A=a_data[subset.a_kept].tolist(), b=b[subset.rows].tolist())
+            p_data, q_data, a_data, b_data = subset.values(raw_p, q, raw_a, b)
+            self._solver.update(P=p_data, q=q_data, A=a_data, b=b_data)
         else:
-            self._solver = self._set_up(subset, p_data, q, a_data, b)
+            self._solver = self._set_up(subset, raw_p, q, raw_a, b)
             self._subset = subset
             self.setups += 1
 
     def _solve(self, data: StageQp) -> QpResult:
         start = time.perf_counter()
-        solution, iterations = self._interior_point()
+        solution, status, z_subset, iterations = self._interior_point()
         if self.screen_rows:
             x_bounded = self.structure.x_bounded
             for round_ in range(SCREEN_ROUNDS + 1):
-                if str(solution.status) not in CLARABEL_SOLVED:
+                if status not in CLARABEL_SOLVED:
                     break
-                dxs, dus = self._step(np.asarray(solution.x))
+                dxs, dus = self._step(z_subset)
                 subset = self._subset
                 soft = violated_rows(data, dxs, dus).ravel() & ~subset.soft
                 bounds_u, bounds_x = violated_bounds(data, dxs, dus, x_bounded)
@@ -425,10 +509,8 @@ class ClarabelBackend:
                 else:
                     self._use_subset(self._all_rows)
                 self.screened_resolves += 1
-                solution, more = self._interior_point()
+                solution, status, z_subset, more = self._interior_point()
                 iterations += more
-        status = str(solution.status)
-        z_subset = np.asarray(solution.x)
         solved = status in CLARABEL_SOLVED and bool(np.all(np.isfinite(z_subset)))
         subset, stacked = self._subset, self.stacked
         self.masked_rows = self._all_rows.size - subset.size
@@ -446,9 +528,11 @@ class ClarabelBackend:
         return QpResult(solution=result, status=status, solved=solved, iterations=iterations,
                         solve_time=time.perf_counter() - start)
 
-    def _interior_point(self):
+    def _interior_point(self) -> tuple[object, str, np.ndarray, int]:
+        """Clarabel's solve: (its solution, status, primal solution, iterations); the primal solution is read once
+        (each read of ``solution.x`` builds a new list)."""
         solution = self._solver.solve()
-        return solution, int(solution.iterations)
+        return solution, str(solution.status), np.asarray(solution.x), int(solution.iterations)
 
     def _step(self, z_subset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dxs, dus) of a solution of the current subset (the primal variables come first in every subset)."""

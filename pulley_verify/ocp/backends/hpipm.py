@@ -16,12 +16,12 @@ component of the previous QP (all rows are kept at the first solve). The kept ro
 interior point does no work for the others (with every row masked instead, which HPIPM also allows, its iterations
 cost as much as with every row imposed: 1.6 against 0.7 ms per QP on fig4a after its tunnel, where no row is in
 reach). One HPIPM problem exists per layout (rows per stage); the last `LAYOUT_CACHE_SIZE` layouts' problems are
-kept, and a new layout costs a new set of structs (about 0.13 ms at N = 40). After the solve every row left out is checked at
-the step, g + G dz <= 0; the rows found violated are put back and the QP solved again (then all rows if that happens
-`SCREEN_ROUNDS` times). The answer is the full QP's: a step that meets every row left out strictly is, with their
-multipliers and slacks zero, a KKT point of the full QP (to the QP's tolerance: with fewer inequalities HPIPM stops
-nearer its tolerance instead of over-solving, so RTI iterates converge to the QP's accuracy, not further). The lower
-sides of the soft rows are not constraints (``lg_mask = 0``); their slacks are unpriced and unbounded
+kept, and a new layout costs a new set of structs (about 0.13 ms at N = 40). After the solve every row left out is
+checked at the step, g + G dz <= 0; the rows found violated are put back and the QP solved again (then all rows if that
+happens `SCREEN_ROUNDS` times). The answer is the full QP's: a step that meets every row left out strictly is, with
+their multipliers and slacks zero, a KKT point of the full QP (to the QP's tolerance: with fewer inequalities HPIPM
+stops nearer its tolerance instead of over-solving, so RTI iterates converge to the QP's accuracy, not further). The
+lower sides of the soft rows are not constraints (``lg_mask = 0``); their slacks are unpriced and unbounded
 (``lls_mask = 0``, zl = 0), so they are exactly 0 and add no inequality to the interior point.
 
 Row scaling: HPIPM sees each soft row multiplied by s = max(l1 / `ROW_PRICE`, 1) (C, D and the bound; the slack's
@@ -63,6 +63,7 @@ from pulley_verify.ocp.backends.base import (
     failed_solution,
     row_values,
     rows_in_reach,
+    soft_row_scale,
     step_reach,
 )
 from pulley_verify.ocp.backends.hpipm_c import (
@@ -79,13 +80,6 @@ from pulley_verify.ocp.backends.optimized import select_library
 #: 1e-5 (relative) even at tight tolerances; partial condensing and warm start were slower with CasADi's BLASFEO.
 DEFAULT_MODE = "speed"
 DEFAULT_BLOCKS = 0
-#: A soft row whose slack's linear price is above this is scaled so that its price is this (module docstring).
-#: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): prices 10 to 100 cut the interior
-#: point's iterations in front of the tunnels by a fifth to a third and solve every QP; 300 and above (the extended
-#: mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations. Scaling a row by s also loosens
-#: the tolerance in the row's own units by up to s: at 30 (s = 33 for the geometry rows) fig4d's closed loop came
-#: 1 mm nearer the plate than unscaled (0.94 against 1.06 cm), at 100 (s = 10) within 0.2 mm (1.04 cm).
-ROW_PRICE = 100.0
 
 #: HPIPM problems kept for reuse (by their rows per stage), the least recently used dropped first.
 LAYOUT_CACHE_SIZE = 16
@@ -268,8 +262,8 @@ class HpipmBackend:
         self._idxbu = _int_array(np.arange(nu))
         nb = self._dims["nbx"] + self._dims["nbu"]
         self._idxs = _int_array(nb[:, None] + np.arange(ng)[None, :])  # (N + 1, ng): the rows, after the boxes
-        # each row scaled so that its slack's linear price is ROW_PRICE (rows with l1 = 0 are not scaled)
-        self.row_scale = np.maximum(st.soft.l1 / ROW_PRICE, 1.0)
+        # each row scaled so that its slack's linear price is at most ROW_PRICE (`soft_row_scale`)
+        self.row_scale = soft_row_scale(st.soft.l1)
         self._l1 = st.soft.l1 / self.row_scale
         self._l2 = st.soft.l2 / self.row_scale ** 2
         # the imposed rows of each stage, packed first (`_pack`): rows, bounds and prices in HPIPM's units
