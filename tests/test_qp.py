@@ -17,9 +17,8 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
-from pulley_verify.ocp.backends.base import soft_row_scale
 from pulley_verify.ocp.backends.clarabel import LOOKAHEAD_NODES, ClarabelBackend, RowSubset
-from pulley_verify.ocp.backends.hpipm import HpipmBackend
+from pulley_verify.ocp.backends.hpipm import ROW_PRICE, HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
 from pulley_verify.ocp.linearization import SoftRowWeights
@@ -140,10 +139,10 @@ def test_soft_rows_match_the_cvxpy_reference_on_recorded_qps(params, scenario, r
     feedback phase of the two-phase RTI), so Gx_0 acts too."""
     solver, records = recorded
     ocp = solver.ocp
-    # the fourth row's price is above ROW_PRICE: the backends solve it scaled (`soft_row_scale`)
+    # the fourth row's price is above HPIPM's ROW_PRICE: HPIPM solves it scaled (`HpipmBackend.row_scale`)
     rng, pattern_x, pattern_u, patterns, soft = _random_row_setup(ocp, 12, [10.0, 3.0, 30.0, 1000.0],
                                                                   [100.0, 20.0, 1.0, 10.0])
-    assert soft_row_scale(soft.l1).max() > 1.0
+    assert soft.l1.max() > ROW_PRICE
     ng = soft.ng
     plain = GaussNewtonQp(ocp.N, ocp.patterns, ocp.bounds, backend_options={"screen_rows": False})
     # with random rows, HPIPM's default "speed" mode stalls above 1e-11 on a few QPs of the strict-mode loop; its
@@ -259,37 +258,43 @@ def _check_screening(ocp, backend, patterns, options, soft, records, screened):
 
 
 def test_clarabel_gathers_a_subsets_numbers_as_the_stacked_qp_holds_them(recorded_with_rows):
-    """`RowSubset.values` (one gather from the stage blocks per matrix, rows scaled) equals the readable path: the
-    stacked QP's matrices (`StackedQp.stack`) restricted to the subset's entries, rows and columns, for random
-    subsets of a recorded QP whose rows are scaled (prices above ROW_PRICE)."""
+    """`RowSubset.values` (one gather from the stage blocks per matrix, into the subset's own CSC structure) equals
+    the readable path: the full stacked QP's matrices (`StackedQp.stack`) sliced by scipy to the subset's rows and
+    columns, the entries it leaves out set to zero, for random subsets of recorded QPs with rows."""
+    import scipy.sparse as sp
+
     structure, recorded = recorded_with_rows
-    backend = ClarabelBackend(structure)
-    stacked = backend.stacked
-    assert stacked.row_scale.max() > 1.0
+    stacked = ClarabelBackend(structure).stacked
     rng = np.random.default_rng(3)
     for record in recorded[::6]:
         p, q, a, b = stacked.stack(record.data)
-        raw = stacked.raw(record.data)
         for fraction in (0.0, 0.1, 0.5):
+            entries = rng.random(stacked.A_map.nnz) < 0.9
             subset = RowSubset(stacked, rng.random(stacked.n_slack) < fraction, rng.random(stacked.n_bound) < fraction,
-                               rng.random(stacked.A_map.nnz) < 0.9)
-            values = subset.values(*raw)
-            expected = (p[subset.p_kept], q[subset.cols], a[subset.a_kept], b[subset.rows])
-            for name, ours, theirs in zip("PqAb", values, expected, strict=True):
-                assert np.array_equal(np.asarray(ours), theirs), name
+                               entries)
+            p_data, q_data, a_data, b_data = subset.values(*stacked.raw(record.data))
+            (p_indices, p_indptr, p_shape), (a_indices, a_indptr, a_shape) = subset._p_lists, subset._a_lists
+            ours_p = sp.csc_matrix((p_data, p_indices, p_indptr), shape=p_shape).toarray()
+            ours_a = sp.csc_matrix((a_data, a_indices, a_indptr), shape=a_shape).toarray()
+            full_p = stacked.P_map.matrix_from_data(p).tocsr()[subset.cols][:, subset.cols].toarray()
+            full_a = stacked.A_map.matrix_from_data(np.where(entries, a, 0.0)).tocsr()
+            assert np.array_equal(ours_p, full_p)
+            assert np.array_equal(ours_a, full_a[subset.rows][:, subset.cols].toarray())
+            assert np.array_equal(q_data, q[subset.cols]) and np.array_equal(b_data, b[subset.rows])
 
 
 def test_clarabel_keeps_the_rows_of_the_next_nodes_and_gives_the_full_qps_solution(recorded_with_rows):
     """Look-ahead (`LOOKAHEAD_NODES`): on the consecutive QPs of a fig4a loop, whose rows in reach move one node per
     step, a solver set up with the rows of the next nodes is reused with rows to spare (fewer set-ups than without
-    the look-ahead), and each solution is a KKT point of the full QP with its optimal value. (The solutions themselves
-    are not compared: where several plate rows are active at once the multipliers, and in flat directions the step,
-    are not unique; the full and the screened solves differ there by up to 100 % and 1e-2, look-ahead or not.)"""
+    the look-ahead), and each solution is a KKT point of the full QP with its optimal value (HPIPM's on the full QP,
+    robust mode at 1e-10). The solutions themselves are not compared: where several plate rows are active at once the
+    multipliers, and in flat directions the step, are not unique (Clarabel's own full solve ends some of these QPs
+    AlmostSolved, 1e-4 below the optimum with rows violated by 4e-8)."""
     structure, recorded = recorded_with_rows
-    tolerance = 1e-9  # at 1e-12 Clarabel ends some of these QPs AlmostSolved, the full ones too
+    tolerance = 1e-9  # at 1e-12 Clarabel ends some of these QPs AlmostSolved
     ahead = ClarabelBackend(structure, tolerance=tolerance, max_iter=200)
     exact = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, lookahead=0)
-    full = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, screen_rows=False)
+    full = HpipmBackend(structure, tolerance=1e-10, max_iter=300, screen_rows=False, mode="robust")
     assert ahead.lookahead == LOOKAHEAD_NODES > 0
     with_rows = spared = 0
     for record in recorded:
@@ -300,7 +305,7 @@ def test_clarabel_keeps_the_rows_of_the_next_nodes_and_gives_the_full_qps_soluti
         residuals = kkt_residuals(record.data, ours.solution, structure.soft, structure.x_bounded)
         assert max(residuals[0], residuals[1], -residuals[2], residuals[3]) < 1e-7, residuals
         value, optimum = (_qp_objective(record.data, result.solution, structure.soft) for result in (ours, theirs))
-        assert abs(value - optimum) < 1e-5 * (1.0 + abs(optimum)), (value, optimum)
+        assert abs(value - optimum) < 1e-6 * (1.0 + abs(optimum)), (value, optimum)
         kept, needed = ahead._subset.size, exact._subset.size
         with_rows += needed > 0
         if kept > needed and ahead.setups == setups:

@@ -37,21 +37,6 @@ from pulley_verify.ocp.linearization import SoftRowWeights
 SCREEN_REACH_FACTOR = 3.0
 #: Re-solves with the violated rows put back before every row is imposed.
 SCREEN_ROUNDS = 2
-#: A soft row whose slack's linear price is above this is scaled so that its price is this (`soft_row_scale`).
-#: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): with HPIPM, prices 10 to 100 cut the
-#: interior point's iterations in front of the tunnels by a fifth to a third and solve every QP; 300 and above (the
-#: extended mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations. Scaling a row by s also
-#: loosens the tolerance in the row's own units by up to s: at 30 (s = 33 for the geometry rows) fig4d's closed loop
-#: came 1 mm nearer the plate than unscaled (0.94 against 1.06 cm), at 100 (s = 10) within 0.2 mm (1.04 cm).
-ROW_PRICE = 100.0
-
-
-def soft_row_scale(l1: np.ndarray) -> np.ndarray:
-    """Per soft row, the factor s = max(l1 / ROW_PRICE, 1) (l1 in the slack's price per unit of its row) by which
-    the interior-point backends multiply the row (its Jacobian and bound; the slack's prices become l1 / s and
-    l2 / s^2): the same QP in units where no slack costs more than ROW_PRICE per unit. Slacks are divided and row
-    multipliers multiplied by s on the way back."""
-    return np.maximum(np.asarray(l1, dtype=float) / ROW_PRICE, 1.0)
 
 
 @dataclass(frozen=True)

@@ -29,10 +29,6 @@ A every entry of magnitude at most NEGLIGIBLE_ENTRY_FRACTION of the tolerance (i
 that per unit of step), which thins Clarabel's factor by a fifth to a quarter at N = 40. The entries kept are part
 of the `RowSubset`: a QP reuses the solver while none of the entries left out is above the threshold in it.
 
-Row scaling (`base.soft_row_scale`, as HPIPM's): each soft row whose slack costs more than `ROW_PRICE` per unit is
-multiplied by s = l1 / ROW_PRICE (its entries of Gx and Gu and its bound; the slack's prices l1 / s and l2 / s^2), and
-slacks are divided and multipliers multiplied by s on the way back.
-
 Two phases: `load` takes the QP's stage blocks (`StackedQp.raw`), screens it and hands Clarabel every number, each
 matrix gathered from the blocks in one step (`RowSubset.values`), setting a solver up if the subset changed;
 `solve_loaded` changes the 20 numbers of dx_0 = x0 and solves.
@@ -56,7 +52,6 @@ from pulley_verify.ocp.backends.base import (
     bounds_in_reach,
     failed_solution,
     rows_in_reach,
-    soft_row_scale,
     step_reach,
     violated_bounds,
     violated_rows,
@@ -76,7 +71,7 @@ NEGLIGIBLE_ENTRY_MARGIN = 100.0
 #: A new solver for a QP with rows also keeps the rows those become over this many shifts of the horizon (a row of
 #: node j at nodes j - 1, ..., j - LOOKAHEAD_NODES: `lookahead`), so that the next QPs, whose rows in reach have moved
 #: one node per step, fit it without a set-up. Measured on the recorded fig4a and fig4d loops (docs/qp-backends.md):
-#: 1 to 3 nodes cut the set-ups by a third to a half with the same iterations; 4 and more, kept rows cost more.
+#: 1 to 4 nodes cut the set-ups by a quarter to a half with the same iterations; 2 was the fastest on both.
 LOOKAHEAD_NODES = 2
 #: A solver is reused for a QP with rows while it holds every row the QP needs and at most this fraction of them
 #: more (the rows it keeps for the next QPs); a QP with no row in reach never reuses a solver with rows (any
@@ -164,11 +159,9 @@ class RowSubset:
         a_inside, self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
         #: entries of A in this subset's rows and columns that it leaves out (CSC data positions)
         self.a_left_out = np.flatnonzero(a_inside & ~self.a_kept)
-        # the same, as positions in the raw block vectors and row scales (`StackedQp.raw`)
-        self._p_source = stacked._p_source[self.p_kept]
-        self._a_source, self._a_scale = stacked._a_source[self.a_kept], stacked._a_scale[self.a_kept]
+        # the same, as positions in the raw block vectors (`StackedQp.raw`)
+        self._p_source, self._a_source = stacked._p_source[self.p_kept], stacked._a_source[self.a_kept]
         self._left_out_source = stacked._a_source[self.a_left_out]
-        self._left_out_scale = stacked._a_scale[self.a_left_out]
         n = self.cols.size
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
@@ -182,14 +175,14 @@ class RowSubset:
         else:
             rows_fit = (not np.any(soft & ~self.soft) and not np.any(bounds & ~self.bounds)
                         and self.size <= int(soft.sum() + bounds.sum()) + spare)
-        return bool(rows_fit and not np.any(np.abs(raw_a[self._left_out_source] * self._left_out_scale) > negligible))
+        return bool(rows_fit and not np.any(np.abs(raw_a[self._left_out_source]) > negligible))
 
     def values(self, raw_p: np.ndarray, q: np.ndarray, raw_a: np.ndarray, b: np.ndarray
                ) -> tuple[list, list, list, list]:
         """This subset's P data, q, A data and b, as lists (`CscLists`), gathered from the raw block vectors
         (`StackedQp.raw`): the same numbers as the subset's entries of `StackedQp.stack`, in one gather each."""
-        return (raw_p[self._p_source].tolist(), q[self.cols].tolist(),
-                (raw_a[self._a_source] * self._a_scale).tolist(), b[self.rows].tolist())
+        return (raw_p[self._p_source].tolist(), q[self.cols].tolist(), raw_a[self._a_source].tolist(),
+                b[self.rows].tolist())
 
     def cones(self) -> list:
         cones = [clarabel.ZeroConeT(self.n_eq)]
@@ -246,10 +239,8 @@ class StackedQp:
         self.P_map = SparsityMap(rows, cols, (self.nz, self.nz))
         self._p_source = self.P_map.data(source)
         self.diagonal_mask = (rows == cols)[self.P_map.to_csc]  #: diagonal entries of P in its CSC data
-        #: each soft row's scale (`soft_row_scale`, as HPIPM's), tiled over the nodes (n_slack,)
-        self.row_scale = np.tile(soft_row_scale(st.soft.l1), N + 1)
-        self._l2_tiled = np.tile(st.soft.l2, N + 1) / self.row_scale ** 2
-        self._l1_tiled = np.tile(st.soft.l1, N + 1) / self.row_scale
+        self._l2_tiled = np.tile(st.soft.l2, N + 1)
+        self._l1_tiled = np.tile(st.soft.l1, N + 1)
 
     def _build_constraints(self) -> None:
         """Entries of A, each with its flat index into [A, B, Gx, Gu, -1, +1]."""
@@ -297,25 +288,18 @@ class StackedQp:
         rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
         self.A_map = SparsityMap(rows, cols, (self.n_eq + self.n_ineq, self.nz))
         self._a_source = self.A_map.data(source)
-        # the soft rows' entries of Gx and Gu (not their slacks' -1) carry the row's scale
-        is_soft_entry = (rows >= self.soft_row0) & (rows < self.soft_row0 + self.n_slack) & (source < minus_one)
-        scale = np.ones(rows.size)
-        scale[is_soft_entry] = self.row_scale[rows[is_soft_entry] - self.soft_row0]
-        self._a_scale = self.A_map.data(scale)
-        self._b_scale = np.ones(self.n_eq + self.n_ineq)
-        self._b_scale[self.soft_row0:self.soft_row0 + self.n_slack] = self.row_scale
         self._slack_signs = np.zeros(self.n_slack)
 
     def stack(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``, the soft rows scaled
-        (`soft_row_scale`): the readable reference of `raw` and `RowSubset.values`."""
+        """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``: the readable reference of
+        `RowSubset.values`."""
         raw_p, q, raw_a, b = self.raw(data)
-        return raw_p[self._p_source], q, raw_a[self._a_source] * self._a_scale, b
+        return raw_p[self._p_source], q, raw_a[self._a_source], b
 
     def raw(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(the blocks of P's entries, q, the blocks of A's entries, b) of ``data``: P's and A's entries are these
         blocks' flat vectors, indexed by the patterns' sources (`stack`, `RowSubset.values`); q and b are the
-        stacked vectors, the soft rows' bounds and slack prices scaled."""
+        stacked vectors."""
         raw_p = np.concatenate([data.Q.ravel(), data.S.ravel(), data.R.ravel(), self._l2_tiled])
         q = np.empty(self.nz)
         primal = q[:self.n_primal]
@@ -327,7 +311,6 @@ class StackedQp:
         b = np.concatenate([data.x0, -data.b.ravel(), np.stack([data.u_high, -data.u_low], axis=-1).ravel(),
                             np.stack([data.x_high, -data.x_low], axis=-1).ravel(), -data.g.ravel(),
                             self._slack_signs])
-        b *= self._b_scale
         return raw_p, q, raw_a, b
 
     def all_rows(self) -> RowSubset:
@@ -344,10 +327,10 @@ class StackedQp:
         u_bounds = y[self.n_eq:self.n_eq + n_u].reshape(N, nu, 2)
         x_bounds = y[self.n_eq + n_u:self.n_eq + self.n_bound].reshape(N, nxb, 2)
         return StagewiseSolution(
-            dxs=dxs, dus=stages[:, nx:].copy(), slacks=(z[self.n_primal:] / self.row_scale).reshape(N + 1, ng),
+            dxs=dxs, dus=stages[:, nx:].copy(), slacks=z[self.n_primal:].reshape(N + 1, ng).copy(),
             dynamics=y[nx:self.n_eq].reshape(N, nx).copy(), u_upper=u_bounds[:, :, 0].copy(),
             u_lower=u_bounds[:, :, 1].copy(), x_upper=x_bounds[:, :, 0].copy(), x_lower=x_bounds[:, :, 1].copy(),
-            rows=(y[self.soft_row0:self.soft_row0 + self.n_slack] * self.row_scale).reshape(N + 1, ng))
+            rows=y[self.soft_row0:self.soft_row0 + self.n_slack].reshape(N + 1, ng).copy())
 
     def hessian(self, p_data: np.ndarray) -> sp.csc_matrix:
         """The full symmetric P of stacked data (for checks, not for the loop)."""
@@ -475,7 +458,7 @@ class ClarabelBackend:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         NEGLIGIBLE_ENTRY_MARGIN, so that entries near the threshold do not call for a new solver each QP)."""
         stacked = self.stacked
-        a_data = self._loaded[3][stacked._a_source] * stacked._a_scale
+        a_data = self._loaded[3][stacked._a_source]
         return RowSubset(stacked, soft, bounds, np.abs(a_data) > self.negligible / NEGLIGIBLE_ENTRY_MARGIN)
 
     def _use_subset(self, subset: RowSubset) -> None:

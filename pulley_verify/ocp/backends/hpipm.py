@@ -63,7 +63,6 @@ from pulley_verify.ocp.backends.base import (
     failed_solution,
     row_values,
     rows_in_reach,
-    soft_row_scale,
     step_reach,
 )
 from pulley_verify.ocp.backends.hpipm_c import (
@@ -80,6 +79,13 @@ from pulley_verify.ocp.backends.optimized import select_library
 #: 1e-5 (relative) even at tight tolerances; partial condensing and warm start were slower with CasADi's BLASFEO.
 DEFAULT_MODE = "speed"
 DEFAULT_BLOCKS = 0
+#: A soft row whose slack's linear price is above this is scaled so that its price is this (module docstring).
+#: Measured on the QPs of fig4a and fig4d closed loops (docs/qp-backends.md): prices 10 to 100 cut the interior
+#: point's iterations in front of the tunnels by a fifth to a third and solve every QP; 300 and above (the extended
+#: mode's rows in m and N are priced 1000 and 100) leave some QPs at MaxIterations. Scaling a row by s also loosens
+#: the tolerance in the row's own units by up to s: at 30 (s = 33 for the geometry rows) fig4d's closed loop came
+#: 1 mm nearer the plate than unscaled (0.94 against 1.06 cm), at 100 (s = 10) within 0.2 mm (1.04 cm).
+ROW_PRICE = 100.0
 
 #: HPIPM problems kept for reuse (by their rows per stage), the least recently used dropped first.
 LAYOUT_CACHE_SIZE = 16
@@ -262,8 +268,8 @@ class HpipmBackend:
         self._idxbu = _int_array(np.arange(nu))
         nb = self._dims["nbx"] + self._dims["nbu"]
         self._idxs = _int_array(nb[:, None] + np.arange(ng)[None, :])  # (N + 1, ng): the rows, after the boxes
-        # each row scaled so that its slack's linear price is at most ROW_PRICE (`soft_row_scale`)
-        self.row_scale = soft_row_scale(st.soft.l1)
+        # each row scaled so that its slack's linear price is ROW_PRICE (rows with l1 = 0 are not scaled)
+        self.row_scale = np.maximum(st.soft.l1 / ROW_PRICE, 1.0)
         self._l1 = st.soft.l1 / self.row_scale
         self._l2 = st.soft.l2 / self.row_scale ** 2
         # the imposed rows of each stage, packed first (`_pack`): rows, bounds and prices in HPIPM's units
