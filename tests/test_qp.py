@@ -17,7 +17,7 @@ from pulley_verify import codegen
 from pulley_verify import state as S
 from pulley_verify.mpc import run_mpc, summarize
 from pulley_verify.names import QP_BACKENDS
-from pulley_verify.ocp.backends.clarabel import LOOKAHEAD_NODES, ClarabelBackend, RowSubset
+from pulley_verify.ocp.backends.clarabel import LOOKAHEAD_NODES, ClarabelBackend, RowSubset, lookahead
 from pulley_verify.ocp.backends.hpipm import ROW_PRICE, HpipmBackend
 from pulley_verify.ocp.backends.hpipm_c import HpipmLibraryError
 from pulley_verify.ocp.backends.optimized import library_builds, library_choice, linked_folder, select_library
@@ -208,7 +208,7 @@ def test_screened_rows_give_the_full_qps_solution(params, scenario, recorded, ba
     *_, patterns, soft = _random_row_setup(ocp, 5, [10.0, 3.0, 30.0, 5.0], [100.0, 20.0, 1.0, 10.0])
     options = {"tolerance": QP_TOLERANCE[backend.split("-")[0]], "soft": soft}
     if backend == "clarabel":
-        without_lookahead = _qp(ocp, backend, patterns, backend_options={"lookahead": 0}, **options)
+        without_lookahead = _qp(ocp, backend, patterns, backend_options={"lookahead_nodes": 0}, **options)
         _check_screening(ocp, backend, patterns, options, soft, records, _qp(ocp, backend, patterns, **options))
         _check_screening(ocp, backend, patterns, options, soft, records, without_lookahead)
     else:
@@ -253,14 +253,15 @@ def _check_screening(ocp, backend, patterns, options, soft, records, screened):
         if backend != "clarabel":  # HPIPM's problem holds the kept rows only, not every row masked
             assert screened.backend.rows_per_stage.sum() == (ocp.N + 1) * ng - screened.backend.masked_rows
     assert masked > 0, "no row was screened out: the comparison did not cover the masks"
-    if getattr(screened.backend, "lookahead", 0) == 0:
+    if getattr(screened.backend, "lookahead_nodes", 0) == 0:
         assert screened.backend.screened_resolves > 0, "no masked row was violated: the re-solve path did not run"
 
 
 def test_clarabel_gathers_a_subsets_numbers_as_the_stacked_qp_holds_them(recorded_with_rows):
     """`RowSubset.values` (one gather from the stage blocks per matrix, into the subset's own CSC structure) equals
     the readable path: the full stacked QP's matrices (`StackedQp.stack`) sliced by scipy to the subset's rows and
-    columns, the entries it leaves out set to zero, for random subsets of recorded QPs with rows."""
+    columns, the entries it leaves out set to zero, for random subsets of recorded QPs with rows. (`stack` reads the
+    same block vectors, `StackedQp.raw`; the cvxpy reference tests and the dense-pattern test check those.)"""
     import scipy.sparse as sp
 
     structure, recorded = recorded_with_rows
@@ -283,6 +284,70 @@ def test_clarabel_gathers_a_subsets_numbers_as_the_stacked_qp_holds_them(recorde
             assert np.array_equal(q_data, q[subset.cols]) and np.array_equal(b_data, b[subset.rows])
 
 
+def test_clarabel_lookahead_keeps_each_row_at_the_nodes_before_it(recorded_with_rows):
+    """`lookahead` against a loop over rows and nodes: a soft row of node k (0..N) is also kept at nodes k - 1 ..
+    k - n (not below 0), an input bound of node k (0..N-1) likewise, a state bound of node k (1..N, stored from
+    node 1) at nodes down to 1; nothing else."""
+    structure, _ = recorded_with_rows
+    N, ng, nu, nxb = structure.N, structure.ng, structure.nu, structure.nxb
+    rng = np.random.default_rng(8)
+    for nodes in (0, 1, 2, N + 3):
+        for _ in range(10):
+            soft = rng.random((N + 1) * ng) < 0.05
+            bounds = rng.random(2 * N * (nu + nxb)) < 0.05
+            ours_soft, ours_bounds = lookahead(soft, bounds, structure, nodes)
+            want_soft = np.zeros((N + 1, ng), dtype=bool)
+            want_u, want_x = np.zeros((N, nu, 2), dtype=bool), np.zeros((N, nxb, 2), dtype=bool)
+            given_u, given_x = bounds[:2 * N * nu].reshape(N, nu, 2), bounds[2 * N * nu:].reshape(N, nxb, 2)
+            for k in range(N + 1):
+                for row in range(ng):
+                    if soft.reshape(N + 1, ng)[k, row]:
+                        want_soft[max(k - nodes, 0):k + 1, row] = True
+            for k in range(N):
+                for i, side in np.argwhere(given_u[k]):
+                    want_u[max(k - nodes, 0):k + 1, i, side] = True
+                for j, side in np.argwhere(given_x[k]):  # row k is node k + 1; node 1 is the first one
+                    want_x[max(k - nodes, 0):k + 1, j, side] = True
+            assert np.array_equal(ours_soft, want_soft.ravel()), nodes
+            assert np.array_equal(ours_bounds, np.concatenate([want_u.ravel(), want_x.ravel()])), nodes
+
+
+def test_clarabel_reuses_its_solver_for_rows_moved_one_node_earlier(recorded_with_rows):
+    """The reuse rule (`LOOKAHEAD_NODES`, `SPARE_FRACTION`): a solver set up for rows in reach at some nodes is reused
+    when the same rows are in reach one and two nodes earlier (the next MPC steps), and for the same rows again, also
+    a single row; it is not reused for rows it lacks, nor for a QP without rows; without the look-ahead only the
+    same rows reuse it."""
+    structure, recorded = recorded_with_rows
+    N, ng = structure.N, structure.ng
+    data = next(record.data for record in recorded if record.data.g.shape[1] > 0)
+    no_bounds = np.zeros(2 * N * (structure.nu + structure.nxb), dtype=bool)
+
+    def rows_at(nodes, row_indices):
+        soft = np.zeros((N + 1, ng), dtype=bool)
+        soft[np.ix_(nodes, row_indices)] = True
+        return soft.ravel()
+
+    for nodes_ahead in (LOOKAHEAD_NODES, 0):
+        backend = ClarabelBackend(structure, lookahead_nodes=nodes_ahead)
+        backend.load(data)  # the first QP: every row
+        sequence = [(rows_at(range(20, 26), [0, 1, 2]), True),  # a new set of rows: a set-up
+                    (rows_at(range(19, 25), [0, 1, 2]), False),  # one node earlier (the next step)
+                    (rows_at(range(18, 24), [0, 1, 2]), False),  # two nodes earlier
+                    (rows_at(range(18, 24), [0, 1, 2]), False),  # the same again
+                    (rows_at(range(18, 24), [0, 1, 3]), True),  # a row it lacks
+                    (rows_at([30], [4]), True),  # a single row
+                    (rows_at([30], [4]), False),  # the same single row
+                    (rows_at([], []), True)]  # no row in reach: a solver without rows
+        for index, (soft, new) in enumerate(sequence):
+            setups = backend.setups
+            backend._use_rows(soft, no_bounds)
+            if nodes_ahead == 0 and index in (1, 2):
+                new = True  # without the look-ahead the moved rows are new rows
+            assert (backend.setups == setups + 1) == new, (nodes_ahead, index)
+            assert not np.any(soft & ~backend._subset.soft)
+        assert backend._subset.size == 0
+
+
 def test_clarabel_keeps_the_rows_of_the_next_nodes_and_gives_the_full_qps_solution(recorded_with_rows):
     """Look-ahead (`LOOKAHEAD_NODES`): on the consecutive QPs of a fig4a loop, whose rows in reach move one node per
     step, a solver set up with the rows of the next nodes is reused with rows to spare (fewer set-ups than without
@@ -293,9 +358,9 @@ def test_clarabel_keeps_the_rows_of_the_next_nodes_and_gives_the_full_qps_soluti
     structure, recorded = recorded_with_rows
     tolerance = 1e-9  # at 1e-12 Clarabel ends some of these QPs AlmostSolved
     ahead = ClarabelBackend(structure, tolerance=tolerance, max_iter=200)
-    exact = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, lookahead=0)
+    exact = ClarabelBackend(structure, tolerance=tolerance, max_iter=200, lookahead_nodes=0)
     full = HpipmBackend(structure, tolerance=1e-10, max_iter=300, screen_rows=False, mode="robust")
-    assert ahead.lookahead == LOOKAHEAD_NODES > 0
+    assert ahead.lookahead_nodes == LOOKAHEAD_NODES > 0
     with_rows = spared = 0
     for record in recorded:
         setups = ahead.setups
@@ -344,7 +409,7 @@ def test_clarabel_leaves_out_only_negligible_entries_of_a(params, scenario, reco
     grown_a = data.A.copy()
     grown_a[k, i, j] = 1e-3
     grown = dataclasses.replace(data, A=grown_a)
-    position = np.flatnonzero(backend.stacked._a_source == (k * S.NX + i) * S.NX + j)  # its place in A's CSC data
+    position = np.flatnonzero(backend.stacked.a_source == (k * S.NX + i) * S.NX + j)  # its place in A's CSC data
     assert position in backend._subset.a_left_out
     setups = backend.setups
     _compare(screened.solve(grown).solution, full.solve(grown).solution, "an entry grown above the threshold")

@@ -17,7 +17,7 @@ CSC structure and the entries it keeps, computed by masks); the solver of the la
 needs its rows, and a solver is set up for the new subset otherwise (about 2 ms at N = 40: AMD ordering, the symbolic
 factorization, equilibration, the data crossing into Clarabel, as Python lists: `CscLists`). A new solver for a QP with
 rows also keeps the rows they become over the next LOOKAHEAD_NODES shifts of the horizon (`lookahead`), and is reused
-while it holds every row a QP needs and at most SPARE_FRACTION of them more: in front of a tunnel the rows in reach move
+while it holds every row a QP needs and not too many more (SPARE_FRACTION): in front of a tunnel the rows in reach move
 one node per step, and without that every step needed a set-up. A QP with no row in reach gets a solver without rows
 (any inequality costs an equality-only QP iterations). After the solve every row left out is checked at the step and the
 QP solved again with the violated ones (`base`): the answer is the full QP's, the rows left out with zero slack and zero
@@ -71,11 +71,13 @@ NEGLIGIBLE_ENTRY_MARGIN = 100.0
 #: A new solver for a QP with rows also keeps the rows those become over this many shifts of the horizon (a row of
 #: node j at nodes j - 1, ..., j - LOOKAHEAD_NODES: `lookahead`), so that the next QPs, whose rows in reach have moved
 #: one node per step, fit it without a set-up. Measured on the recorded fig4a and fig4d loops (docs/qp-backends.md):
-#: 1 to 4 nodes cut the set-ups by a quarter to a half with the same iterations; 2 was the fastest on both.
+#: 1 to 4 nodes cut the set-ups by a quarter to a half with the same iterations; 2 gave the fewest set-ups, and 1 and
+#: 2 were within noise of each other in time.
 LOOKAHEAD_NODES = 2
-#: A solver is reused for a QP with rows while it holds every row the QP needs and at most this fraction of them
-#: more (the rows it keeps for the next QPs); a QP with no row in reach never reuses a solver with rows (any
-#: inequality costs an equality-only QP interior-point iterations).
+#: A solver with rows is reused for a QP that needs some of them while it holds no more rows than a new one would
+#: (the QP's rows and their look-ahead rows) or than this fraction more than the QP needs, whichever is more: the rows
+#: in reach also change at the far end of the horizon and as a tunnel is left, so the look-ahead rows alone rarely
+#: cover the next QP's exactly (with that rule alone, the recorded loops saved no set-up).
 SPARE_FRACTION = 0.5
 
 
@@ -159,29 +161,29 @@ class RowSubset:
         a_inside, self.a_kept, a_indices, a_indptr = stacked.A_map.submatrix(keep_rows, keep_cols, entries)
         #: entries of A in this subset's rows and columns that it leaves out (CSC data positions)
         self.a_left_out = np.flatnonzero(a_inside & ~self.a_kept)
-        # the same, as positions in the raw block vectors (`StackedQp.raw`)
-        self._p_source, self._a_source = stacked._p_source[self.p_kept], stacked._a_source[self.a_kept]
-        self._left_out_source = stacked._a_source[self.a_left_out]
+        #: the positions in the raw block vectors (`StackedQp.raw`) of the entries kept, and of those left out of A
+        self.p_gather, self.a_gather = stacked.p_source[self.p_kept], stacked.a_source[self.a_kept]
+        self.left_out_gather = stacked.a_source[self.a_left_out]
         n = self.cols.size
         self._p_lists = (p_indices, p_indptr, (n, n))
         self._a_lists = (a_indices, a_indptr, (self.rows.size, n))
 
     def fits(self, soft: np.ndarray, bounds: np.ndarray, raw_a: np.ndarray, negligible: float,
-             spare: int = 0) -> bool:
-        """Whether this subset has the rows (soft, bounds) and at most ``spare`` rows more, and, in them, every entry
-        of A (from the raw block vector ``raw_a``, `StackedQp.raw`) of magnitude above ``negligible``."""
-        if spare == 0:
+             max_rows: int | None = None) -> bool:
+        """Whether this subset holds the rows (soft, bounds), in all at most ``max_rows`` rows (None: exactly those
+        rows), and, in them, every entry of A (from the raw block vector ``raw_a``, `StackedQp.raw`) of magnitude
+        above ``negligible``."""
+        if max_rows is None:
             rows_fit = np.array_equal(self.soft, soft) and np.array_equal(self.bounds, bounds)
         else:
-            rows_fit = (not np.any(soft & ~self.soft) and not np.any(bounds & ~self.bounds)
-                        and self.size <= int(soft.sum() + bounds.sum()) + spare)
-        return bool(rows_fit and not np.any(np.abs(raw_a[self._left_out_source]) > negligible))
+            rows_fit = (self.size <= max_rows and not np.any(soft & ~self.soft) and not np.any(bounds & ~self.bounds))
+        return bool(rows_fit and not np.any(np.abs(raw_a[self.left_out_gather]) > negligible))
 
     def values(self, raw_p: np.ndarray, q: np.ndarray, raw_a: np.ndarray, b: np.ndarray
                ) -> tuple[list, list, list, list]:
         """This subset's P data, q, A data and b, as lists (`CscLists`), gathered from the raw block vectors
         (`StackedQp.raw`): the same numbers as the subset's entries of `StackedQp.stack`, in one gather each."""
-        return (raw_p[self._p_source].tolist(), q[self.cols].tolist(), raw_a[self._a_source].tolist(),
+        return (raw_p[self.p_gather].tolist(), q[self.cols].tolist(), raw_a[self.a_gather].tolist(),
                 b[self.rows].tolist())
 
     def cones(self) -> list:
@@ -237,7 +239,7 @@ class StackedQp:
         self.raw_p_size = size_q + size_s + size_r + self.n_slack  #: length of `raw`'s P blocks
         rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
         self.P_map = SparsityMap(rows, cols, (self.nz, self.nz))
-        self._p_source = self.P_map.data(source)
+        self.p_source = self.P_map.data(source)  #: each CSC entry of P: its position in `raw`'s P blocks
         self.diagonal_mask = (rows == cols)[self.P_map.to_csc]  #: diagonal entries of P in its CSC data
         self._l2_tiled = np.tile(st.soft.l2, N + 1)
         self._l1_tiled = np.tile(st.soft.l1, N + 1)
@@ -287,14 +289,14 @@ class StackedQp:
         self.n_ineq = self.n_bound + 2 * self.n_slack
         rows, cols, source = np.concatenate(rows), np.concatenate(cols), np.concatenate(source)
         self.A_map = SparsityMap(rows, cols, (self.n_eq + self.n_ineq, self.nz))
-        self._a_source = self.A_map.data(source)
+        self.a_source = self.A_map.data(source)  #: each CSC entry of A: its position in `raw`'s A blocks
         self._slack_signs = np.zeros(self.n_slack)
 
     def stack(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(P data (upper triangle, CSC order), q, A data (CSC order), b) of ``data``: the readable reference of
         `RowSubset.values`."""
         raw_p, q, raw_a, b = self.raw(data)
-        return raw_p[self._p_source], q, raw_a[self._a_source], b
+        return raw_p[self.p_source], q, raw_a[self.a_source], b
 
     def raw(self, data: StageQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(the blocks of P's entries, q, the blocks of A's entries, b) of ``data``: P's and A's entries are these
@@ -369,17 +371,18 @@ class ClarabelBackend:
     has_sensitivity = False  #: no sensitivity (`QpBackend`): the feedback solves the QP
 
     def __init__(self, structure: QpStructure, *, tolerance: float = 1e-7, max_iter: int = 100,
-                 screen_rows: bool = True, lookahead: int = LOOKAHEAD_NODES, settings: dict | None = None) -> None:
-        if lookahead < 0:
-            raise ValueError(f"lookahead must be a number of nodes >= 0, got {lookahead}")
+                 screen_rows: bool = True, lookahead_nodes: int = LOOKAHEAD_NODES,
+                 settings: dict | None = None) -> None:
+        if lookahead_nodes < 0:
+            raise ValueError(f"lookahead_nodes must be a number of nodes >= 0, got {lookahead_nodes}")
         self.structure, self.screen_rows = structure, screen_rows
-        self.lookahead = lookahead  #: nodes of look-ahead of a new solver's rows (LOOKAHEAD_NODES)
+        self.lookahead_nodes = lookahead_nodes  #: nodes of look-ahead of a new solver's rows (LOOKAHEAD_NODES)
         overrides = dict(DEFAULT_SETTINGS, **(settings or {}))
         stacked = self.stacked = StackedQp(structure)
         self.settings, self.setting_overrides = _settings(tolerance, max_iter, overrides), overrides
         self._all_rows = stacked.all_rows()
         p_placeholder = np.zeros(stacked.raw_p_size)  # raw vectors (`StackedQp.raw`): ones on P's diagonal
-        p_placeholder[stacked._p_source[stacked.diagonal_mask]] = 1.0
+        p_placeholder[stacked.p_source[stacked.diagonal_mask]] = 1.0
         a_placeholder = np.concatenate([np.zeros(stacked.placeholder_size), (-1.0, 1.0)])
         self._subset = self._all_rows
         self._x0_rows = list(range(structure.nx))
@@ -439,26 +442,30 @@ class ClarabelBackend:
 
     # --- screening -------------------------------------------------------------------------------------------
     def _use_rows(self, soft: np.ndarray, bounds: np.ndarray) -> None:
-        """Solve with the rows (soft, bounds): the current solver if it has them (with at most SPARE_FRACTION more,
-        for a QP with rows) and every entry of A that is not negligible, else a new one (with the look-ahead rows)."""
+        """Choose the solver for a QP that needs the rows (soft, bounds) and hand it the loaded numbers: the current
+        solver if it holds those rows, at most as many as SPARE_FRACTION allows, and every entry of A that is not
+        negligible; else a new one with those rows and their look-ahead rows (`lookahead`). A QP without rows in
+        reach gets a solver without rows (any inequality costs an equality-only QP interior-point iterations)."""
         raw_a = self._loaded[3]
-        subset = self._subset
         needed = int(soft.sum() + bounds.sum())
-        spare = int(SPARE_FRACTION * needed) if needed and self.lookahead else 0
-        if not subset.fits(soft, bounds, raw_a, self.negligible, spare):
-            if self._all_rows.fits(soft, bounds, raw_a, self.negligible):
+        if self.lookahead_nodes and needed:
+            kept_soft, kept_bounds = lookahead(soft, bounds, self.structure, self.lookahead_nodes)
+            max_rows = max(int(kept_soft.sum() + kept_bounds.sum()), needed + int(SPARE_FRACTION * needed))
+        else:
+            kept_soft, kept_bounds, max_rows = soft, bounds, None
+        subset = self._subset
+        if not subset.fits(soft, bounds, raw_a, self.negligible, max_rows):
+            if self._all_rows.fits(kept_soft, kept_bounds, raw_a, self.negligible):
                 subset = self._all_rows
-            elif needed and self.lookahead:
-                subset = self._new_subset(*lookahead(soft, bounds, self.structure, self.lookahead))
             else:
-                subset = self._new_subset(soft, bounds)
+                subset = self._new_subset(kept_soft, kept_bounds)
         self._use_subset(subset)
 
     def _new_subset(self, soft: np.ndarray, bounds: np.ndarray) -> RowSubset:
         """The rows (soft, bounds) with the entries of A of the loaded QP that are not negligible (with a margin of
         NEGLIGIBLE_ENTRY_MARGIN, so that entries near the threshold do not call for a new solver each QP)."""
         stacked = self.stacked
-        a_data = self._loaded[3][stacked._a_source]
+        a_data = self._loaded[3][stacked.a_source]
         return RowSubset(stacked, soft, bounds, np.abs(a_data) > self.negligible / NEGLIGIBLE_ENTRY_MARGIN)
 
     def _use_subset(self, subset: RowSubset) -> None:
