@@ -9,6 +9,7 @@ and p99 over the QPs, the approach (the QPs with rows in reach) and the rest, it
 Uses only what the backend's protocol offers, so it runs from any tree with its own ``PYTHONPATH``:
 
     PYTHONPATH=<tree> python benchmarks/clarabel_replay.py [--scenario ocp/fig4a.toml] [--repeats 5] [--json FILE]
+        [--lookahead-nodes N]
 """
 
 from __future__ import annotations
@@ -48,11 +49,11 @@ def recorded_loop(scenario_path: Path):
     return qp.structure, qp.tolerance, qp.max_iter, [(data, x0) for data, x0 in records if x0 is not None]
 
 
-def replay(structure, tolerance, max_iter, qps) -> dict:
+def replay(structure, tolerance, max_iter, qps, options: dict | None = None) -> dict:
     """One replay through a fresh backend: per-QP load and solve times (ms), iterations, rows and set-ups."""
     from pulley_verify.ocp.backends.clarabel import ClarabelBackend
 
-    backend = ClarabelBackend(structure, tolerance=tolerance, max_iter=max_iter)
+    backend = ClarabelBackend(structure, tolerance=tolerance, max_iter=max_iter, **(options or {}))
     load_ms, solve_ms, iterations, rows = [], [], [], []
     for data, x0 in qps:
         start = time.thread_time()
@@ -75,14 +76,17 @@ def main() -> int:
     parser.add_argument("--scenario", type=Path, default=data_dir("ocp") / "fig4a.toml")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--lookahead-nodes", type=int, default=None,
+                        help="the backend's look-ahead (default: its own; not passed to a tree without it)")
     args = parser.parse_args()
     structure, tolerance, max_iter, qps = recorded_loop(args.scenario)
-    runs = [replay(structure, tolerance, max_iter, qps) for _ in range(args.repeats)]
+    options = {} if args.lookahead_nodes is None else {"lookahead_nodes": args.lookahead_nodes}
+    runs = [replay(structure, tolerance, max_iter, qps, options) for _ in range(args.repeats)]
     load_ms = np.min([run["load_ms"] for run in runs], axis=0)
     solve_ms = np.min([run["solve_ms"] for run in runs], axis=0)
     total = load_ms + solve_ms
     approach = runs[0]["masked_rows"] < runs[0]["masked_rows"].max()  # the QPs with some row in reach
-    report = {"scenario": str(args.scenario), "qps": len(qps), "repeats": args.repeats,
+    report = {"scenario": str(args.scenario), "qps": len(qps), "repeats": args.repeats, **options,
               "mean_ms": float(total.mean()), "p99_ms": float(np.percentile(total, 99)),
               "load_mean_ms": float(load_ms.mean()), "solve_mean_ms": float(solve_ms.mean()),
               "approach_qps": int(approach.sum()), "approach_mean_ms": float(total[approach].mean()),

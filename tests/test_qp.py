@@ -312,6 +312,12 @@ def test_clarabel_lookahead_keeps_each_row_at_the_nodes_before_it(recorded_with_
             assert np.array_equal(ours_bounds, np.concatenate([want_u.ravel(), want_x.ravel()])), nodes
 
 
+def test_a_negative_lookahead_is_a_clear_error(recorded_with_rows):
+    structure, _ = recorded_with_rows
+    with pytest.raises(ValueError, match=r"lookahead_nodes must be a number of nodes >= 0, got -1"):
+        ClarabelBackend(structure, lookahead_nodes=-1)
+
+
 def test_clarabel_reuses_its_solver_for_rows_moved_one_node_earlier(recorded_with_rows):
     """The reuse rule (`LOOKAHEAD_NODES`, `SPARE_FRACTION`): a solver set up for rows in reach at some nodes is reused
     when the same rows are in reach one and two nodes earlier (the next MPC steps), and for the same rows again, also

@@ -85,16 +85,14 @@ def lookahead(soft: np.ndarray, bounds: np.ndarray, structure: QpStructure, node
               ) -> tuple[np.ndarray, np.ndarray]:
     """The rows (soft (n_slack,), bounds (n_bound,)) together with the rows that they become over the next ``nodes``
     shifts of the horizon: a row of node j is also kept at nodes j - 1, ..., j - nodes."""
-    st = structure
-    N, nu, ng, nxb = st.N, st.nu, st.ng, st.nxb
-    soft_nodes = soft.reshape(N + 1, ng).copy()
-    u_nodes = bounds[:N * nu * 2].reshape(N, nu * 2).copy()
-    x_nodes = bounds[N * nu * 2:].reshape(N, nxb * 2).copy()
+    N, nu, ng = structure.N, structure.nu, structure.ng
+    by_node = (soft.reshape(N + 1, ng), bounds[:N * nu * 2].reshape(N, -1), bounds[N * nu * 2:].reshape(N, -1))
+    kept = [rows.copy() for rows in by_node]
     for shift in range(1, nodes + 1):
-        soft_nodes[:-shift] |= soft.reshape(N + 1, ng)[shift:]
-        u_nodes[:-shift] |= bounds[:N * nu * 2].reshape(N, nu * 2)[shift:]
-        x_nodes[:-shift] |= bounds[N * nu * 2:].reshape(N, nxb * 2)[shift:]
-    return soft_nodes.ravel(), np.concatenate([u_nodes.ravel(), x_nodes.ravel()])
+        for rows, given in zip(kept, by_node, strict=True):
+            rows[:-shift] |= given[shift:]
+    soft_kept, u_kept, x_kept = kept
+    return soft_kept.ravel(), np.concatenate([u_kept.ravel(), x_kept.ravel()])
 
 
 class SparsityMap:
