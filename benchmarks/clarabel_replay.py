@@ -9,7 +9,10 @@ and p99 over the QPs, the approach (the QPs with rows in reach) and the rest, it
 Uses only what the backend's protocol offers, so it runs from any tree with its own ``PYTHONPATH``:
 
     PYTHONPATH=<tree> python benchmarks/clarabel_replay.py [--scenario ocp/fig4a.toml] [--repeats 5] [--json FILE]
-        [--lookahead-nodes N]
+        [--lookahead-nodes N] [--setting NAME=VALUE ...]
+
+``--setting`` overrides one of Clarabel's settings by name (the backend's ``settings``), the value read as JSON when
+it is JSON and kept as a string otherwise: ``--setting direct_solve_method=mkl`` (docs/qp-backends.md).
 """
 
 from __future__ import annotations
@@ -68,6 +71,17 @@ def replay(structure, tolerance, max_iter, qps, options: dict | None = None) -> 
             "masked_rows": np.array(rows), "setups": backend.setups}
 
 
+def clarabel_setting(text: str) -> tuple[str, object]:
+    """(name, value) of ``NAME=VALUE``: the value as JSON when it parses, else the string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise SystemExit(f"--setting must be NAME=VALUE, got {text!r}")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
 def main() -> int:
     from pulley_verify.io import write_json
     from pulley_verify.resources import data_dir
@@ -78,9 +92,14 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--lookahead-nodes", type=int, default=None,
                         help="the backend's look-ahead (default: its own; not passed to a tree without it)")
+    parser.add_argument("--setting", action="append", default=[], metavar="NAME=VALUE",
+                        help="a Clarabel setting for the replayed backend (repeatable)")
     args = parser.parse_args()
+    settings = dict(clarabel_setting(text) for text in args.setting)
     structure, tolerance, max_iter, qps = recorded_loop(args.scenario)
     options = {} if args.lookahead_nodes is None else {"lookahead_nodes": args.lookahead_nodes}
+    if settings:
+        options["settings"] = settings
     runs = [replay(structure, tolerance, max_iter, qps, options) for _ in range(args.repeats)]
     load_ms = np.min([run["load_ms"] for run in runs], axis=0)
     solve_ms = np.min([run["solve_ms"] for run in runs], axis=0)

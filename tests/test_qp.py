@@ -312,10 +312,12 @@ def test_clarabel_lookahead_keeps_each_row_at_the_nodes_before_it(recorded_with_
             assert np.array_equal(ours_bounds, np.concatenate([want_u.ravel(), want_x.ravel()])), nodes
 
 
-def test_a_negative_lookahead_is_a_clear_error(recorded_with_rows):
+def test_a_negative_lookahead_or_an_unknown_setting_is_a_clear_error(recorded_with_rows):
     structure, _ = recorded_with_rows
     with pytest.raises(ValueError, match=r"lookahead_nodes must be a number of nodes >= 0, got -1"):
         ClarabelBackend(structure, lookahead_nodes=-1)
+    with pytest.raises(ValueError, match=r"Clarabel has no setting 'direct_solve_metod'"):
+        ClarabelBackend(structure, settings={"direct_solve_metod": "mkl"})
 
 
 def test_clarabel_reuses_its_solver_for_rows_moved_one_node_earlier(recorded_with_rows):
@@ -784,3 +786,15 @@ def test_the_linked_folder_names_a_missing_blasfeo(monkeypatch, tmp_path):
     empty.mkdir()
     with pytest.raises(HpipmLibraryError, match=f"no libblasfeo.so in {empty}"):
         linked_folder(empty)
+
+
+def test_the_clarabel_replay_reads_a_setting_as_json_or_as_a_string():
+    """`benchmarks/clarabel_replay.py --setting NAME=VALUE`: numbers and booleans as JSON, names as strings, and a
+    setting without '=' refused, naming it."""
+    from benchmarks.clarabel_replay import clarabel_setting
+
+    assert clarabel_setting("direct_solve_method=mkl") == ("direct_solve_method", "mkl")
+    assert clarabel_setting("max_threads=2") == ("max_threads", 2)
+    assert clarabel_setting("equilibrate_enable=false") == ("equilibrate_enable", False)
+    with pytest.raises(SystemExit, match="'max_threads'"):
+        clarabel_setting("max_threads")
