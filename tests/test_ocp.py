@@ -173,3 +173,35 @@ def test_a_non_finite_measurement_falls_back_on_the_shifted_plan(params, scenari
     u, stats = solver.step(bad, scenario.horizon.dt)
     assert stats.fault == "measured state is not finite"
     np.testing.assert_array_equal(u, planned)
+
+
+def test_a_vehicle_that_cannot_rest_within_the_limits_is_a_clear_error(params):
+    """A hover thrust or pulley torque above its bound, or a load lighter than the minimum tension (no rest state):
+    a ConfigError naming the scenario's key and what the vehicle needs, before anything is built; at the limits
+    themselves, none."""
+    from pulley_verify.dynamics import hover_input
+    from pulley_verify.errors import ConfigError
+    from pulley_verify.ocp.transcription import Transcription, check_rest_within_limits, scenario_bounds
+
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")
+    bounds, g = scenario.bounds, params.g
+    heavy = dataclasses.replace(params, m_Q=bounds.thrust[1] / g - params.m_L + 0.01)
+    with pytest.raises(ConfigError, match=r"fig4a.toml: bounds.thrust = \[0.0, 40.0\]: the vehicle cannot hover "
+                                          r"within it: holding the load still needs thrust f = 40.1 N \(m_Q = 3.58"):
+        Transcription(heavy, scenario)
+    big_spool = dataclasses.replace(params, r=1.01 * bounds.pulley_torque / (params.m_L * g))
+    with pytest.raises(ConfigError, match=r"bounds.pulley_torque = 0.5: .* needs pulley torque tau = -0.505 N m"):
+        Transcription(big_spool, scenario)
+    light = dataclasses.replace(params, m_L=0.99 * scenario.constraints.min_tension / g)
+    with pytest.raises(ConfigError, match=r"constraints.min_tension = 2.0: above the cable's tension at rest, "
+                                          r"m_L g = 1.98 N \(m_L = 0.2018"):
+        Transcription(light, scenario)
+    # the same checks at the limits: a hover thrust of exactly the bound, a load whose weight is the minimum tension
+    limits = scenario_bounds(scenario)
+    at_thrust = dataclasses.replace(params, m_Q=bounds.thrust[1] / g - params.m_L)
+    check_rest_within_limits(at_thrust, scenario, hover_input(at_thrust), limits, True)
+    at_tension = dataclasses.replace(params, m_L=scenario.constraints.min_tension / g)
+    check_rest_within_limits(at_tension, scenario, hover_input(at_tension), limits, True)
+    with pytest.raises(ConfigError, match="min_tension"):
+        check_rest_within_limits(light, scenario, hover_input(light), limits, True)
+    check_rest_within_limits(light, scenario, hover_input(light), limits, False)  # the paper's cost: no such rows

@@ -36,6 +36,7 @@ from pulley_verify.dynamics import (
     paper_hover_input,
     rk4_step_function,
 )
+from pulley_verify.errors import ConfigError
 from pulley_verify.ocp import cost as C
 from pulley_verify.ocp.linearization import Linearization, SoftRowWeights
 from pulley_verify.params import PhysicalParams
@@ -91,13 +92,14 @@ class Transcription:
         #: blocked tunnel
         self.passages = ob.decide_passages(scenario, params)
         self.goal_position = ob.stop_point(scenario, params, self.passages)
+        self.bounds = scenario_bounds(scenario)
+        check_rest_within_limits(params, scenario, self.u_des(), self.bounds, self.extended)  # before any build
         locked = scenario.plant.lock_pulley
         self.f = build_model_dynamics(params, self.dynamics, locked_pulley=locked)
         self.tension = build_model_tension(params, self.dynamics, locked_pulley=locked)
         self.F = rk4_step_function(self.f, h.dt, h.rk4_steps)
         self.F_half = rk4_step_function(self.f, 0.5 * h.dt, h.rk4_steps, name="F_half")
         self._build()
-        self.bounds = self._bounds()
         self.soft_rows = self._soft_row_weights()
         # node parameters of static tunnels are computed once, not per MPC step
         self._moving = any(any(v != 0.0 for v in tunnel.velocity) for tunnel in scenario.tunnels)
@@ -423,18 +425,47 @@ class Transcription:
         ds = np.repeat(self.disturbance[:, None], self.N, axis=1) if ps is None else ps[self.d_slice, :self.N]
         return self._calls["shoot"](xs[:self.N].T, us.T, ds)[0].T - xs[1:]
 
-    def _bounds(self) -> BoundsVectors:
-        """The input bounds and (16) as L_min + tightening <= L <= L_max - tightening at nodes 1..N, with the tilt
-        bounds on roll and pitch."""
-        b = self.scenario.bounds
-        u_low = np.array([b.thrust[0], -b.moment, -b.moment, -b.moment, -b.pulley_torque])
-        u_high = np.array([b.thrust[1], b.moment, b.moment, b.moment, b.pulley_torque])
-        tight = b.cable_length_tightening
-        length_low, length_high = b.cable_length[0] + tight, b.cable_length[1] - tight
-        x_index = np.array([S.L, S.PHI.start, S.PHI.start + 1])
-        x_low = np.array([length_low, -b.tilt, -b.tilt])
-        x_high = np.array([length_high, b.tilt, b.tilt])
-        return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)
+def scenario_bounds(scenario: Scenario) -> BoundsVectors:
+    """The input bounds and (16) as L_min + tightening <= L <= L_max - tightening at nodes 1..N, with the tilt
+    bounds on roll and pitch."""
+    b = scenario.bounds
+    u_low = np.array([b.thrust[0], -b.moment, -b.moment, -b.moment, -b.pulley_torque])
+    u_high = np.array([b.thrust[1], b.moment, b.moment, b.moment, b.pulley_torque])
+    tight = b.cable_length_tightening
+    length_low, length_high = b.cable_length[0] + tight, b.cable_length[1] - tight
+    x_index = np.array([S.L, S.PHI.start, S.PHI.start + 1])
+    x_low = np.array([length_low, -b.tilt, -b.tilt])
+    x_high = np.array([length_high, b.tilt, b.tilt])
+    return BoundsVectors(u_low=u_low, u_high=u_high, x_index=x_index, x_low=x_low, x_high=x_high)
+
+
+#: The inputs in `scenario_bounds`' order: (name, unit, the key of its bound in the scenario's [bounds]).
+INPUT_LIMITS = (("thrust f", "N", "thrust"), ("moment M_x", "N m", "moment"), ("moment M_y", "N m", "moment"),
+                ("moment M_z", "N m", "moment"), ("pulley torque tau", "N m", "pulley_torque"))
+
+
+def check_rest_within_limits(params: PhysicalParams, scenario: Scenario, u_rest: np.ndarray,
+                             bounds: BoundsVectors, tautness_rows: bool) -> None:
+    """A `ConfigError` naming the scenario's limit unless the vehicle can rest within it: ``u_rest`` (5,), the input
+    that holds the load hanging still below a level quadrotor (`Transcription.u_des`, undisturbed), inside the input
+    ``bounds``, and the cable's tension at rest, m_L g (N), at least ``constraints.min_tension`` where the tautness
+    rows hold it (``tautness_rows``). Without a rest state the flight cannot settle: the MPC ends in solver faults
+    (a hover thrust above its bound) or short of the goal (a load lighter than the minimum tension), with no word of
+    why."""
+    vehicle = f"m_Q = {params.m_Q:g} kg, m_L = {params.m_L:g} kg, r = {params.r:g} m"
+    for i, (name, unit, key) in enumerate(INPUT_LIMITS):
+        if key == "pulley_torque" and scenario.plant.lock_pulley:
+            continue  # a locked pulley takes the cable's pull; its motor torque is not used
+        if not bounds.u_low[i] <= u_rest[i] <= bounds.u_high[i]:
+            limit = getattr(scenario.bounds, key)
+            raise ConfigError(f"the vehicle cannot hover within it: holding the load still needs {name} = "
+                              f"{u_rest[i]:.4g} {unit} ({vehicle})", file=scenario.source, key=f"bounds.{key}",
+                              value=list(limit) if isinstance(limit, tuple) else limit)
+    t_min, t_rest = scenario.constraints.min_tension, params.m_L * params.g
+    if tautness_rows and t_min > t_rest:
+        raise ConfigError(f"above the cable's tension at rest, m_L g = {t_rest:.4g} N (m_L = {params.m_L:g} kg): "
+                          "no state at the goal meets it", file=scenario.source, key="constraints.min_tension",
+                          value=t_min)
 
 
 def _connected_blocks(pattern: np.ndarray) -> np.ndarray:
