@@ -204,7 +204,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
              f"{contact.plate} plate)")
           + "; " + ("step replay skipped" if defect is None else f"max step defect {defect:.1e} (tolerance "
                     f"{replay.step_defect_tolerance:g}{'' if replay.step_consistent else ', INCONSISTENT'}"
-                    + ("" if report.judged_on is None else f", on {report.judged_on.plant}") + ")")
+                    + ("" if report.judged_on is None else f", on {report.judged_on.plant}") + ")"
+                    + ("" if not replay.plant_failures else f", REPLAY FAILED in {replay.plant_failures} "
+                       f"interval(s), the first {replay.first_plant_failure}"))
           + ("" if report.model_mismatch is None else
              f"; {report.model_mismatch.model} model mismatch {report.model_mismatch.max_step_defect:.1e}")
           + f"; min tension {tension.min_tension_N:.2f} N"

@@ -246,8 +246,11 @@ class ReplaySummary(JsonRecord):
     worst_step: WorstStep | None = None
     step_defect_per_block: dict[str, float] | None = None
     replay_plant: str | None = None
-    inconsistent_steps: int | None = None
+    inconsistent_steps: int | None = None  #: intervals over the tolerance, and those the plant could not integrate
     replay_skipped: str | None = field(default=None, metadata=OMIT_IF_NONE)
+    #: intervals the replay plant could not integrate (a `PlantFailure`; omitted when none)
+    plant_failures: int | None = field(default=None, metadata=OMIT_IF_NONE)
+    first_plant_failure: str | None = field(default=None, metadata=OMIT_IF_NONE)  #: its time and the plant's message
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,3 +171,27 @@ def test_bad_input_exits_2_with_one_line(fig4a_run, tmp_path):
     assert result.returncode == 2 and "scenario.toml" in result.stderr and "duration" in result.stderr
     result = run_cli("verify", str(fig4a_run), "--subsamples", "2")
     assert result.returncode == 2 and "--subsamples = 2" in result.stderr
+
+
+def test_an_interval_drake_cannot_integrate_fails_the_replay_with_a_verdict(params):
+    """Two recorded intervals of a failed flight (a 4.2 kg vehicle's cable swung past the body's -x axis, the Drake
+    cable joint's singularity): the first replays, the second the plant cannot integrate. The replay counts it,
+    keeps the plant's message, goes on, and is not consistent; the error control stops at MINIMUM_STEP instead of
+    shrinking its step to Drake's 1e-14 s (minutes for one interval)."""
+    import dataclasses
+
+    from pulley_verify.multibody.drake_plant import MINIMUM_STEP, DrakePlant
+    from pulley_verify.verify.consistency import replay_defects
+
+    recorded = read_npz(Path(__file__).resolve().parent / "data" / "singular_cable_interval.npz")
+    vehicle = dataclasses.replace(params, m_Q=3.0, I_Q=2.0 * params.I_Q, m_L=1.2)
+    plant = DrakePlant(vehicle, 0.06, 0.001)
+    assert plant.simulator.get_integrator().get_requested_minimum_step_size() == MINIMUM_STEP
+    report = replay_defects(recorded["t"], recorded["x"], recorded["u"], vehicle, plant=plant)
+    assert report.failed.tolist() == [False, True] and report.plant_failures == 1
+    assert np.isfinite(report.defects[0]) and np.isnan(report.defects[1])
+    assert not report.consistent
+    summary = report.summary()
+    assert summary.step_consistent is False and summary.plant_failures == 1 and summary.inconsistent_steps >= 1
+    assert summary.first_plant_failure.startswith("interval at t = 0.060 s: the drake plant failed at")
+    assert summary.max_step_defect == report.defects[0] and summary.worst_step.k == 0

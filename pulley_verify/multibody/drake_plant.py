@@ -36,6 +36,11 @@ from pulley_verify.params import PhysicalParams
 
 #: Default target accuracy of the continuous plant's RK5 (Drake's relative error measure per step).
 DRAKE_ACCURACY = 1e-12
+#: s: the smallest step the continuous plant's error control may take; below it Drake raises, which is a
+#: `PlantFailure`. The smallest step over every replay of the committed runs in reports/runs was 6.5e-7 s; near the
+#: cable joint's singularity (the cable along the body's x axis) the error control otherwise shrinks its step to
+#: Drake's floor of 1e-14 s, which took one 60 ms interval more than 6 minutes before it failed (0.1-0.3 s now).
+MINIMUM_STEP = 1e-10
 
 
 def _substeps(dt: float, step: float) -> int:
@@ -151,7 +156,8 @@ class _SimulatedPlant:
 
 
 class DrakePlant(_SimulatedPlant):
-    """The continuous Drake plant (the paper's model), RK5 with error control at ``accuracy``."""
+    """The continuous Drake plant (the paper's model), RK5 with error control at ``accuracy``, its steps at least
+    MINIMUM_STEP."""
 
     name = "drake"
 
@@ -160,6 +166,8 @@ class DrakePlant(_SimulatedPlant):
         self.accuracy = float(accuracy)
         integrator = ResetIntegratorFromFlags(self.simulator, "runge_kutta5", float(dt))
         integrator.set_target_accuracy(self.accuracy)
+        integrator.set_requested_minimum_step_size(MINIMUM_STEP)
+        integrator.set_throw_on_minimum_step_size_violation(True)
 
     def describe(self) -> dict:
         return {**super().describe(), "integrator": "runge_kutta5", "accuracy": self.accuracy}

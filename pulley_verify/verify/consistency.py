@@ -9,6 +9,10 @@ Measured on the paper's seven runs (closed-form plant, RK4 at 1 ms): defects of 
 error of the two integrators. `STEP_DEFECT_TOLERANCE` (1e-6) leaves four orders above that and is over three below
 what a 1 % thrust error produces (at least 6e-3 in every 60 ms interval of fig4a; 10 %: 0.06). A run flown on
 another plant (drake-hifi, or a parametric mismatch) shows that plant's mismatch with the model here.
+
+An interval the plant cannot integrate (`PlantFailure`: Drake's error control below the plant's minimum step, as
+near the cable joint's singularity with the cable along the body's x axis) has no defect; it is counted and the
+first failure's message kept, and a replay with any such interval is not consistent: the run is not verified.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pulley_verify import state as S
+from pulley_verify.errors import PlantFailure
 from pulley_verify.params import PhysicalParams
 from pulley_verify.run_record import ReplaySummary, WorstStep
 from pulley_verify.state import state_difference
@@ -33,28 +38,45 @@ class StepConsistencyReport:
     """Per-interval defects of a replay (inf norm), their per-block maxima and the tolerance they are judged by."""
 
     times: np.ndarray  #: (T - 1,) s, start of each interval
-    defects: np.ndarray  #: (T - 1,) inf norm of x_D - x[k + 1]
+    defects: np.ndarray  #: (T - 1,) inf norm of x_D - x[k + 1]; NaN where the plant failed (``failed``)
     block_max: dict[str, float]  #: per state block (`pulley_verify.state.STATE_BLOCKS`), the largest |difference|
     tolerance: float
     replay_plant: str
+    #: (T - 1,) the intervals the plant could not integrate (`PlantFailure`); all False when None
+    failed: np.ndarray | None = None
+    first_failure: str | None = None  #: the first failed interval's time and the plant's message
+
+    @property
+    def plant_failures(self) -> int:
+        return 0 if self.failed is None else int(self.failed.sum())
+
+    @property
+    def _replayed(self) -> np.ndarray:
+        """The defects of the intervals the plant integrated."""
+        return self.defects[~np.isnan(self.defects)]
 
     @property
     def max_defect(self) -> float:
-        return float(self.defects.max()) if len(self.defects) else 0.0
+        """The largest defect of the intervals replayed (0 when none was)."""
+        replayed = self._replayed
+        return float(replayed.max()) if len(replayed) else 0.0
 
     @property
     def consistent(self) -> bool:
-        return self.max_defect <= self.tolerance
+        return self.max_defect <= self.tolerance and not self.plant_failures
 
     def summary(self) -> ReplaySummary:
         """What verify.json records of the replay."""
-        k = int(self.defects.argmax()) if len(self.defects) else None
+        replayed = self._replayed
+        k = int(np.nanargmax(self.defects)) if len(replayed) else None
+        failures = self.plant_failures
         return ReplaySummary(
             max_step_defect=self.max_defect, step_defect_tolerance=self.tolerance, step_consistent=self.consistent,
-            median_step_defect=float(np.median(self.defects)) if len(self.defects) else 0.0,
+            median_step_defect=float(np.median(replayed)) if len(replayed) else 0.0,
             worst_step=None if k is None else WorstStep(k=k, t_s=float(self.times[k])),
             step_defect_per_block=self.block_max, replay_plant=self.replay_plant,
-            inconsistent_steps=int(np.sum(self.defects > self.tolerance)))
+            inconsistent_steps=int(np.sum(replayed > self.tolerance)) + failures,
+            plant_failures=failures or None, first_plant_failure=self.first_failure)
 
 
 def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: PhysicalParams, *, plant=None,
@@ -69,17 +91,27 @@ def replay_defects(t: np.ndarray, x: np.ndarray, u: np.ndarray, params: Physical
 
         dt = float(t[1] - t[0])
         plant = DrakePlant(params, dt, dt)
-    diffs = np.empty((len(u), S.NX))
+    diffs = np.full((len(u), S.NX), np.nan)
+    failed = np.zeros(len(u), dtype=bool)
+    first_failure = None
     for k in tqdm(range(len(u)), desc="replay", unit="step", disable=not progress, leave=False):
-        if latency_steps:
-            previous = u[k - 1] if k else u_before
-            replayed = plant.advance(x[k], u[k], previous, latency_steps)[-1]
-        elif hasattr(plant, "advance_to"):
-            replayed = plant.advance_to(x[k], u[k], float(t[k + 1] - t[k]))
-        else:
-            replayed = plant.advance(x[k], u[k])[-1]
+        try:
+            if latency_steps:
+                previous = u[k - 1] if k else u_before
+                replayed = plant.advance(x[k], u[k], previous, latency_steps)[-1]
+            elif hasattr(plant, "advance_to"):
+                replayed = plant.advance_to(x[k], u[k], float(t[k + 1] - t[k]))
+            else:
+                replayed = plant.advance(x[k], u[k])[-1]
+        except PlantFailure as failure:  # no defect for this interval; the replay goes on from the next state
+            failed[k] = True
+            first_failure = first_failure or f"interval at t = {float(t[k]):.3f} s: {failure}"
+            continue
         diffs[k] = state_difference(replayed, x[k + 1])
-    block_max = {name: float(np.abs(diffs[:, sl]).max()) if len(diffs) else 0.0
+    replayed_rows = np.abs(diffs[~failed])
+    block_max = {name: float(replayed_rows[:, sl].max()) if len(replayed_rows) else 0.0
                  for name, sl in S.STATE_BLOCKS.items()}
-    return StepConsistencyReport(times=t[:-1], defects=np.abs(diffs).max(axis=1) if len(diffs) else np.zeros(0),
-                             block_max=block_max, tolerance=tolerance, replay_plant=plant.name)
+    defects = np.full(len(u), np.nan)
+    defects[~failed] = replayed_rows.max(axis=1) if len(replayed_rows) else 0.0
+    return StepConsistencyReport(times=t[:-1], defects=defects, block_max=block_max, tolerance=tolerance,
+                                 replay_plant=plant.name, failed=failed, first_failure=first_failure)

@@ -109,7 +109,9 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
     failures = []
     if not collisions.collision_free:
         failures.append("collision")
-    if replay.step_consistent is False:
+    if replay.plant_failures:
+        failures.append("step replay failed")
+    if replay.max_step_defect is not None and replay.max_step_defect > replay.step_defect_tolerance:
         failures.append("step defect over tolerance")
     if not tension.taut:
         failures.append("slack cable")
