@@ -181,6 +181,25 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def params_notice(directory: str | Path, params) -> str | None:
+    """A one-line notice when ``params`` (`--params`) differ from the parameters the run in ``directory`` was
+    planned with (its summary.json): `verify` then judges the run as another vehicle's flight, and the step replay
+    measures the difference. None when they agree or the run records none."""
+    from pulley_verify.params import params_from_dict
+    from pulley_verify.run_record import SUMMARY_FILE, read_summary
+
+    data, _ = read_summary(directory)
+    if "params" not in data:
+        return None
+    recorded = params_from_dict(data["params"], Path(directory) / SUMMARY_FILE).to_dict()
+    given = params.to_dict()
+    changed = [name for name in given if name != "source" and given[name] != recorded.get(name)]
+    if not changed:
+        return None
+    return (f"note: judging {directory} with {given['source']}, whose {', '.join(changed)} differ from the parameters "
+            f"it was planned with ({recorded['source']}): the step replay measures that difference")
+
+
 def _cmd_verify(args: argparse.Namespace) -> int:
     from pulley_verify.params import load_params
     from pulley_verify.run_record import verification_path, write_verification
@@ -191,6 +210,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     if not args.tolerance > 0:
         raise ConfigError("must be > 0", key="--tolerance", value=args.tolerance)
     params = load_params(args.params) if args.params else None
+    notice = None if params is None else params_notice(args.directory, params)
+    if notice:
+        print(notice, file=sys.stderr)
     report = verify_run(args.directory, params=params, subsamples=args.subsamples, defect_tolerance=args.tolerance,
                         progress=not args.quiet, model=args.model)
     path = write_verification(args.json or verification_path(args.directory), report)

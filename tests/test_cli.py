@@ -71,3 +71,18 @@ def test_bench_rejects_bad_options_with_one_line(tmp_path):
         result = run_cli("bench", str(scenario), *args)
         assert result.returncode == 2, result.stderr
         assert needle in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_verify_says_when_its_params_are_not_those_the_run_was_planned_with():
+    """`verify --params` with another vehicle's file: a one-line notice naming the parameters that differ; none with
+    the run's own parameters (a committed run of reports/runs, planned with models/default.toml)."""
+    from pathlib import Path
+
+    from pulley_verify.cli import params_notice
+    from pulley_verify.params import load_params
+
+    run = Path(__file__).resolve().parents[1] / "reports" / "runs" / "fig4a"
+    params = load_params()
+    assert params_notice(run, params) is None
+    notice = params_notice(run, params.replace(m_L=1.2, r=0.04))
+    assert notice.startswith(f"note: judging {run} with ") and "whose m_L, r differ from the parameters" in notice
