@@ -58,6 +58,18 @@ def _cmd_check_model(args: argparse.Namespace) -> int:
     return 0 if passed else 1
 
 
+def _collision_word(summary) -> str:
+    """'collision-free', 'COLLISION', or, where the sampled clearance is positive but the certified bound of the
+    verifier's rotor-disc cover is not, 'NOT certified collision-free' with that bound."""
+    if summary.min_clearance_m <= 0:
+        return "COLLISION"
+    bound = summary.quadrotor_cover_clearance_bound_m
+    if summary.collision_free or bound is None:
+        return "collision-free"
+    return (f"NOT certified collision-free: the verifier's rotor-disc cover may touch a plate, lower bound "
+            f"{bound * 100:.2f} cm; run verify")
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
     from pulley_verify.params import load_params
     from pulley_verify.scenario import load_scenario
@@ -76,7 +88,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     print(f"{scenario.name}: {summary.status}; goal {'reached' if summary.reached else 'NOT reached'} "
           f"(final error {summary.final_error_m:.3f} m); "
           + ("no obstacle" if clearance is None else
-             f"min clearance {clearance * 100:.1f} cm ({'collision-free' if clearance > 0 else 'COLLISION'})")
+             f"min clearance {clearance * 100:.1f} cm ({_collision_word(summary)})")
           + ("" if summary.min_tension_N is None else
              f"; min tension {summary.min_tension_N:.2f} N ({'taut' if summary.taut else 'SLACK CABLE'})")
           + f"; L in [{low:.2f}, {high:.2f}] m; "

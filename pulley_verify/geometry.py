@@ -4,7 +4,9 @@ three.
 Bodies: the load a sphere and the cable a segment (its radius subtracted), both exact; the quadrotor a disc (cylinder
 of the rotor span) tilted with the body, sampled at 144 points of its rim and faces, so its clearance can come out
 too large (by up to about 1 cm measured at random poses, where a plate's edge faces the inside of a face): it is
-neither exact nor conservative, and no test judges a margin by it. Plates are zero-thickness horizontal rectangles
+neither exact nor conservative, and no test judges a margin by it. `disc_cover_clearance_bound` is conservative: a
+certified bound of the disc's clearance as the judge measures it (its capsule cover), by which `plan` certifies a
+run collision-free. Plates are zero-thickness horizontal rectangles
 unless a thickness is given. Drake's `SceneGraph` (`pulley_verify.multibody.scene`, used by `pulley-verify verify`
 and `pulley_verify.verify.collisions`), whose rotor disc is covered by capsules (it can only read too small), is the
 judge.
@@ -19,6 +21,11 @@ from pulley_verify.params import PhysicalParams
 from pulley_verify.scenario import Tunnel
 
 BODIES = ("load", "cable", "quadrotor")
+#: m: the largest amount by which the verifier's capsule cover of the rotor disc exceeds the disc (proven when the
+#: cover is built, `pulley_verify.multibody.disc_cover`); `verify` judges the cover, not the disc.
+DISC_COVER_TOLERANCE = 0.005
+#: m: the thickness of a plate as `verify` builds it, its gap-facing face at the scenario's height.
+VERIFY_PLATE_THICKNESS = 0.01
 
 
 def _point_rectangle_distance(points: np.ndarray, x: tuple, y: tuple, z: float, half_thickness: float) -> np.ndarray:
@@ -69,12 +76,7 @@ def clearances(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams, ti
     out = {name: np.full(count, np.inf) for name in BODIES}
     load = xs[:, S.X_L]
     quad = S.quadrotor_position(xs)
-    phi, theta = xs[:, S.PHI.start], xs[:, S.PHI.start + 1]
-    body_z = np.stack([np.cos(xs[:, S.PHI.start + 2]) * np.sin(theta) * np.cos(phi)
-                       + np.sin(xs[:, S.PHI.start + 2]) * np.sin(phi),
-                       np.sin(xs[:, S.PHI.start + 2]) * np.sin(theta) * np.cos(phi)
-                       - np.cos(xs[:, S.PHI.start + 2]) * np.sin(phi),
-                       np.cos(theta) * np.cos(phi)], axis=1)
+    body_z = _body_z(xs)
     for tunnel in tunnels:
         for plate in (0, 1):
             if times is None or not any(tunnel.velocity):
@@ -90,6 +92,43 @@ def clearances(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams, ti
             out["quadrotor"] = np.minimum(out["quadrotor"], _disc_clearance(
                 quad - shift, body_z, geometry.quadrotor_radius, geometry.quadrotor_height, x_rng, y_rng, z, half))
     return out
+
+
+def _body_z(xs: np.ndarray) -> np.ndarray:
+    """The quadrotor's body z axis (T, 3) in the world: the rotor disc's axis."""
+    phi, theta, psi = xs[:, S.PHI.start], xs[:, S.PHI.start + 1], xs[:, S.PHI.start + 2]
+    return np.stack([np.cos(psi) * np.sin(theta) * np.cos(phi) + np.sin(psi) * np.sin(phi),
+                     np.sin(psi) * np.sin(theta) * np.cos(phi) - np.cos(psi) * np.sin(phi),
+                     np.cos(theta) * np.cos(phi)], axis=1)
+
+
+def disc_cover_clearance_bound(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams,
+                               times: np.ndarray | None = None) -> np.ndarray:
+    """A certified bound (T,) in m of the quadrotor's clearance as `verify` measures it (a lower bound where positive;
+    at most -DISC_COVER_TOLERANCE where the box touches a plate, with no depth of penetration): the distance from the
+    rotor disc's axis-aligned bounding box to each plate as the verifier builds it (VERIFY_PLATE_THICKNESS thick, on
+    the side of its face away from the gap), less DISC_COVER_TOLERANCE. The box is exact for the tilted cylinder
+    (half-extent r sqrt(1 - a_i^2) + h/2 |a_i| along axis i, a the disc's axis) and contains it, and the verifier's
+    capsule cover exceeds the disc by at most the tolerance; so where this is positive, so is the distance Drake
+    reports for the cover at that sample (Drake's capsule-box distance errs only upward). Moving tunnels are placed
+    at ``times``; +inf with no tunnel."""
+    geometry = params.geometry
+    xs = np.atleast_2d(xs)
+    axes = _body_z(xs)
+    extent = (geometry.quadrotor_radius * np.sqrt(np.clip(1.0 - axes * axes, 0.0, 1.0))
+              + 0.5 * geometry.quadrotor_height * np.abs(axes))
+    bound = np.full(xs.shape[0], np.inf)
+    for tunnel in tunnels:
+        centres = S.quadrotor_position(xs)
+        if times is not None and any(tunnel.velocity):
+            centres = centres - np.asarray(tunnel.velocity)[None, :] * times[:, None]
+        for plate, away in ((0, -1.0), (1, 1.0)):  # the lower plate below its face, the upper above
+            face, back = tunnel.z[plate], tunnel.z[plate] + away * VERIFY_PLATE_THICKNESS
+            low = np.array([tunnel.x[0], tunnel.y[0], min(face, back)])
+            high = np.array([tunnel.x[1], tunnel.y[1], max(face, back)])
+            gap = np.maximum(0.0, np.maximum(centres - extent - high, low - centres - extent))
+            bound = np.minimum(bound, np.linalg.norm(gap, axis=1))
+    return bound - DISC_COVER_TOLERANCE
 
 
 def _disc_clearance(centres: np.ndarray, axes: np.ndarray, radius: float, height: float, x: tuple, y: tuple,

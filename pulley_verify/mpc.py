@@ -11,7 +11,7 @@ from tqdm import tqdm
 from pulley_verify import state as S
 from pulley_verify.errors import ConfigError, PlantFailure
 from pulley_verify.estimator import StateEstimator
-from pulley_verify.geometry import BODIES, clearances
+from pulley_verify.geometry import BODIES, clearances, disc_cover_clearance_bound
 from pulley_verify.interrupt import DeferredInterrupt
 from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
@@ -217,6 +217,8 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> R
     per_body = {name: float(np.min(clear[name])) if np.isfinite(np.min(clear[name])) else None for name in BODIES}
     finite = [v for v in per_body.values() if v is not None]
     min_clearance = min(finite) if finite else None
+    cover_bound = (float(np.min(disc_cover_clearance_bound(traj.x_fine, list(scenario.tunnels), params, traj.t_fine)))
+                   if scenario.tunnels else None)
     reached = bool(final_error <= scenario.solver.goal_tolerance and traj.status == "completed")
     u = traj.u
     tilt = S.tilt_angle(traj.x_fine)
@@ -226,7 +228,8 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> R
         status=traj.status,
         reached=reached,
         final_error_m=final_error,
-        collision_free=bool(min_clearance is None or min_clearance > 0.0),
+        collision_free=bool((min_clearance is None or min_clearance > 0.0)
+                            and (cover_bound is None or cover_bound > 0.0)),
         min_clearance_m=min_clearance,
         min_clearance_per_body_m=per_body,
         cable_length_range_m=(float(traj.x_fine[:, S.L].min()), float(traj.x_fine[:, S.L].max())),
@@ -242,6 +245,7 @@ def summarize(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> R
         **_tension_summary(traj, params, scenario),
         max_slack=_largest(traj.max_slack),
         max_geometry_slack_m=_largest(traj.max_geometry_slack),
+        quadrotor_cover_clearance_bound_m=cover_bound,
         **_convergence_summary(traj),
         fault_messages=tuple(traj.fault_messages[:20]),
         steps=len(u),

@@ -186,6 +186,10 @@ class RunSummary(JsonRecord):
     taut: bool | None = field(default=None, metadata=OMIT_IF_NONE)  #: T > 0 at every fine sample (verify's criterion)
     max_slack: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest soft-row slack of any step (m, N)
     max_geometry_slack_m: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest geometry-row slack
+    #: m, the smallest certified lower bound of the quadrotor's clearance as verify measures it (its capsule cover:
+    #: `pulley_verify.geometry.disc_cover_clearance_bound`) over the fine samples; absent with no tunnel and in
+    #: summaries written before it existed. `plan` calls a run collision-free only where this is positive too.
+    quadrotor_cover_clearance_bound_m: float | None = field(default=None, metadata=OMIT_IF_NONE)
     sqp_unconverged_steps: int | None = field(default=None, metadata=OMIT_IF_NONE)  #: full SQP only
     sqp_line_search_failures: int | None = field(default=None, metadata=OMIT_IF_NONE)
     max_kkt_residual: float | None = field(default=None, metadata=OMIT_IF_NONE)

@@ -43,15 +43,15 @@ from pydrake.geometry import (
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from pulley_verify import state as S
-from pulley_verify.geometry import BODIES
+from pulley_verify.geometry import BODIES, DISC_COVER_TOLERANCE, VERIFY_PLATE_THICKNESS
 from pulley_verify.multibody.disc_cover import disc_capsule_cover
 from pulley_verify.params import CollisionGeometry
 from pulley_verify.scenario import Tunnel
 
 #: m, default thickness of a tunnel plate.
-PLATE_THICKNESS = 0.01
+PLATE_THICKNESS = VERIFY_PLATE_THICKNESS
 #: m, default largest amount by which the quadrotor's capsule cover exceeds its rotor disc.
-QUADROTOR_TOLERANCE = 0.005
+QUADROTOR_TOLERANCE = DISC_COVER_TOLERANCE
 #: m, default length of one cable capsule.
 CABLE_SEGMENT = 0.1
 PLATES = ("lower", "upper")
