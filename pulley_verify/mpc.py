@@ -15,11 +15,10 @@ from pulley_verify.geometry import BODIES, clearances, disc_cover_clearance_boun
 from pulley_verify.interrupt import DeferredInterrupt
 from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
-from pulley_verify.plant import describe_plant, make_plant
+from pulley_verify.plant import describe_plant, flight_tension, make_plant
 from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
-from pulley_verify.scenario import Scenario
+from pulley_verify.scenario import Scenario, check_input_latency
 from pulley_verify.sensor import Sensor
-from pulley_verify.tension import tension_along
 
 
 def check_endpoints_clear(scenario: Scenario, params: PhysicalParams) -> None:
@@ -72,6 +71,9 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 break
             t = k * h.dt
             estimate = estimator.estimate(sensor(x))
+            if not all(np.all(np.isfinite(v)) for v in (estimate.x0, estimate.disturbance, estimate.backoff)):
+                status = f"diverged: step {k} (t = {t:.2f} s): the estimator's estimate is not finite"
+                break  # the estimator's state is lost: the flight ends here; what was flown is kept
             if estimator.enabled:  # the new estimate reaches the nodes' parameters before this step's feedback
                 mpc.ocp.set_disturbance(estimate.disturbance)
                 mpc.ocp.set_backoff(estimate.backoff)  # the plate rows' tightening for the estimate's spread
@@ -258,12 +260,14 @@ def _largest(values: np.ndarray | None) -> float:
 
 
 def _tension_summary(traj: Trajectory, params: PhysicalParams, scenario: Scenario) -> dict:
-    """``min_tension_N`` at every fine (1 ms) sample and ``taut``: the same function and criterion as `verify`."""
+    """``min_tension_N`` at every fine (1 ms) sample and ``taut``: `verify`'s computation (`flight_tension`: the
+    plant's parameters and tension model, the input latency) and criterion."""
     if not len(traj.u):
         return {"min_tension_N": None, "taut": True}  # no interval: nothing could go slack
-    substeps = (len(traj.t_fine) - 1) // len(traj.u)
-    report = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, substeps, params,
-                           locked_pulley=scenario.plant.lock_pulley)
+    h = scenario.horizon
+    latency_steps = check_input_latency(scenario.measurement.input_latency, h.dt, scenario.plant.step)
+    report = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, traj.u_before, params, scenario,
+                            latency_steps)
     return {"min_tension_N": report.min_tension, "taut": report.taut}
 
 

@@ -11,7 +11,8 @@ from pulley_verify import state as S
 from pulley_verify.dynamics import ModelIntegrator, held_inputs
 from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, PlantSettings, Scenario
+from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, PlantSettings, Scenario, plant_substeps
+from pulley_verify.tension import TensionReport, tension_along
 
 
 class ClosedFormPlant:
@@ -22,10 +23,7 @@ class ClosedFormPlant:
 
     def __init__(self, params: PhysicalParams, dt: float, step: float, *, locked_pulley: bool = False,
                  dynamics: str = "paper") -> None:
-        substeps = round(dt / step)
-        if substeps < 1 or abs(substeps * step - dt) > 1e-9 * dt:
-            raise ConfigError(f"must divide horizon.dt = {dt} into whole steps", key="plant.step", value=step)
-        self.params, self.dt, self.step, self.substeps = params, dt, step, substeps
+        self.params, self.dt, self.step, self.substeps = params, dt, step, plant_substeps(dt, step)
         self._integrator = ModelIntegrator(params, dynamics, step, locked_pulley=locked_pulley)
         self.dynamics = dynamics
 
@@ -48,6 +46,24 @@ def describe_plant(plant) -> dict:
     """JSON-ready description of a plant: its ``describe()`` if it has one, else its name."""
     describe = getattr(plant, "describe", None)
     return describe() if callable(describe) else {"name": str(getattr(plant, "name", type(plant).__name__))}
+
+
+#: The physics of each plant model, as a closed-form model (`pulley_verify.dynamics.MODEL_DYNAMICS`): the paper's, or
+#: the exact one of the rotating-pulley plant (its cable tension (6) included).
+PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact"}
+
+
+def flight_tension(t: np.ndarray, x: np.ndarray, u: np.ndarray, t_fine: np.ndarray, x_fine: np.ndarray,
+                   u_before: np.ndarray | None, params: PhysicalParams, scenario: Scenario,
+                   latency_steps: int) -> TensionReport:
+    """The cable tension of a flight at every fine sample as the plant that flew it had it: its parameters
+    (`plant_params`), its model of the tension (PLANT_DYNAMICS), the input latency of ``latency_steps``
+    plant steps (``u_before`` held before u[0]). The one computation behind `plan`'s summary and `verify`."""
+    substeps = (len(t_fine) - 1) // len(u)
+    return tension_along(t, x, u, t_fine, x_fine, substeps, plant_params(params, scenario),
+                         locked_pulley=scenario.plant.lock_pulley,
+                         dynamics=PLANT_DYNAMICS.get(scenario.plant.model, "paper"),
+                         latency_steps=latency_steps, u_before=u_before if u_before is not None else u[0])
 
 
 def plant_params(params: PhysicalParams, scenario: Scenario) -> PhysicalParams:

@@ -23,6 +23,7 @@ import dataclasses
 import json
 import types
 import typing
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -519,8 +520,9 @@ def _checked_trajectory(npz: Path) -> Trajectory:
         raise ConfigError("is missing: not a run directory written by `pulley-verify plan`", file=npz)
     try:
         arrays = read_npz(npz)
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot be read as .npz: {exc}", file=npz) from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # truncated, empty or corrupted files too
+        raise ConfigError(f"cannot be read as .npz: {' '.join(str(exc).split()) or type(exc).__name__}",
+                          file=npz) from None
     for name in REQUIRED_ARRAYS:
         if name not in arrays:
             raise ConfigError("required array is missing", file=npz, key=name)

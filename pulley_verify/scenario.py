@@ -396,12 +396,24 @@ def _build(root: Table, path: Path) -> Scenario:
     plant.check_locked_pulley(file=path)
     if plant.step > horizon.dt:
         raise ConfigError(f"must not exceed horizon.dt = {horizon.dt}", file=path, key="plant.step", value=plant.step)
+    plant_substeps(horizon.dt, plant.step, path)
     check_input_latency(measurement.input_latency, horizon.dt, plant.step, path)
+    if round(duration / horizon.dt) < 1:  # the closed loop flies round(duration / dt) MPC steps
+        raise ConfigError(f"must be at least one MPC step: horizon.dt = {horizon.dt} s", file=path, key="duration",
+                          value=duration)
     return Scenario(name=path.stem, duration=duration, start_load_position=start_position,
                     start_cable_length=start_length, goal_load_position=goal_position, goal_cable_length=goal_length,
                     tunnels=tunnels, horizon=horizon, cost=cost, weights=weights, potential=potential,
                     constraints=constraints, bounds=bounds, plant=plant, solver=solver, measurement=measurement,
                     model=model, estimator=estimator, source=str(path))
+
+
+def plant_substeps(dt: float, step: float, file: str | Path | None = None) -> int:
+    """The plant steps of ``step`` (s) in one MPC interval ``dt`` (s); a `ConfigError` unless they are whole."""
+    substeps = round(dt / step)
+    if substeps < 1 or abs(substeps * step - dt) > 1e-9 * dt:
+        raise ConfigError(f"must divide horizon.dt = {dt} into whole steps", file=file, key="plant.step", value=step)
+    return substeps
 
 
 def _read_tunnels(root: Table, path: Path) -> tuple[Tunnel, ...]:

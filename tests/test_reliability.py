@@ -51,6 +51,10 @@ SCENARIO_CASES = [
     ("negative dt", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[horizon]\ndt = -0.06"), "horizon.dt = -0.06"),
     ("zero horizon", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[horizon]\nN = 0"), "horizon.N = 0"),
     ("zero plant step", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[plant]\nstep = 0.0"), "plant.step = 0.0"),
+    ("plant step not dividing dt", _edit(FIG4A, "duration = 10.0", "duration = 10.0\n[plant]\nstep = 0.007"),
+     r"plant.step = 0.007: must divide horizon.dt = 0.06 into whole steps"),
+    ("duration under one MPC step", _edit(FIG4A, "duration = 10.0", "duration = 0.03"),
+     r"duration = 0.03: must be at least one MPC step: horizon.dt = 0.06 s"),
     ("zero cable", _edit(FIG4A, "cable_length = 1.0", "cable_length = 0.0"), "start.cable_length = 0.0"),
     ("inverted x", _edit(FIG4A, "x = [2.0, 4.0]", "x = [4.0, 2.0]"), "tunnels[0].x = [4.0, 2.0]"),
     ("inverted y", _edit(FIG4A, "y = [-0.5, 0.5]", "y = [0.5, -0.5]"), "tunnels[0].y = [0.5, -0.5]"),
@@ -310,3 +314,19 @@ def test_fig4a_is_passed_with_measurement_noise(params, drake_clearance):
     clearance, per_body = drake_clearance(traj, scenario, params)
     required = max(drake_clearance.margin - noise.position_noise, 0.0)
     assert summary.reached and clearance > required, per_body
+
+
+def test_an_estimate_that_is_not_finite_ends_the_run_as_diverged_with_what_was_flown(params):
+    """A plant load a quarter of the model's: the offset-free estimator's load-mass estimate blows up (its exp
+    overflows) while the load swings above the vehicle. The flight ends there as "diverged", keeping the steps flown
+    (finite), instead of a ValueError that lost the whole run."""
+    from pulley_verify.mpc import run_mpc
+    from pulley_verify.resources import data_dir
+    from pulley_verify.scenario import load_scenario
+
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_plant(load_mass_factor=0.25).replace(duration=2.0)
+    with np.errstate(over="ignore"):
+        traj = run_mpc(params, scenario)
+    assert traj.status.startswith("diverged: step ") and traj.status.endswith("the estimator's estimate is not finite")
+    assert 5 <= len(traj.u) < round(scenario.duration / scenario.horizon.dt)
+    assert np.all(np.isfinite(traj.x)) and len(traj.t) == len(traj.u) + 1

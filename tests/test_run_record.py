@@ -138,3 +138,27 @@ def test_the_fine_sample_at_each_recorded_time_is_the_recorded_state(short_run, 
     traj, _ = plan(coarse, tmp_path / "coarse", params)
     np.testing.assert_array_equal(traj.x_fine[::3], traj.x)
     assert load_run(tmp_path / "coarse").substeps == 3
+
+
+@pytest.mark.parametrize(("damage", "message"), [("truncated", "File is not a zip file"),
+                                                 ("empty", "No data left in file"),
+                                                 ("flipped", "")])  # CRC or header, by where the byte is
+def test_a_damaged_trajectory_file_is_named_not_a_traceback(short_run, tmp_path, damage, message):
+    """A truncated, empty or bit-flipped trajectory.npz fails `load_run` with a ConfigError naming the file (so
+    `verify` exits 2 with one line, not 1 as for a failed check)."""
+    out, _, _ = short_run
+    broken = tmp_path / damage
+    broken.mkdir()
+    for path in out.iterdir():
+        if path.is_file():
+            (broken / path.name).write_bytes(path.read_bytes())
+    data = bytearray((out / TRAJECTORY_FILE).read_bytes())
+    if damage == "truncated":
+        data = data[:100]
+    elif damage == "empty":
+        data = bytearray()
+    else:
+        data[len(data) // 2] ^= 0xFF
+    (broken / TRAJECTORY_FILE).write_bytes(bytes(data))
+    with pytest.raises(ConfigError, match=rf"{TRAJECTORY_FILE}: cannot be read as .npz: .*{message}"):
+        load_run(broken)

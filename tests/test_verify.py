@@ -195,3 +195,12 @@ def test_an_interval_drake_cannot_integrate_fails_the_replay_with_a_verdict(para
     assert summary.step_consistent is False and summary.plant_failures == 1 and summary.inconsistent_steps >= 1
     assert summary.first_plant_failure.startswith("interval at t = 0.060 s: the drake plant failed at")
     assert summary.max_step_defect == report.defects[0] and summary.worst_step.k == 0
+
+
+def test_plans_tension_is_verifys_on_a_mismatched_plant(params, tmp_path):
+    """A plant load 1.5x the model's: `plan`'s summary reports the tension the plant had (its load mass), the same
+    number `verify` judges (with the model's load mass it read 3.03 N against verify's 3.12 N on the 10 s flight)."""
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_plant(load_mass_factor=1.5).replace(duration=2.0)
+    _, summary = plan(scenario, tmp_path / "heavy", params)
+    report = verify_run(tmp_path / "heavy")
+    assert summary.min_tension_N == report.tension.min_tension_N and summary.taut == report.tension.taut

@@ -28,11 +28,12 @@ from pydrake.systems.primitives import MatrixGain
 
 from pulley_verify import state as S
 from pulley_verify.dynamics import held_inputs
-from pulley_verify.errors import ConfigError, PlantFailure
+from pulley_verify.errors import PlantFailure
 from pulley_verify.multibody.drake_model import DrakeModel
 from pulley_verify.multibody.drake_simulation import PaperInputAdapter
 from pulley_verify.multibody.hifi_model import HifiModel
 from pulley_verify.params import PhysicalParams
+from pulley_verify.scenario import plant_substeps
 
 #: Default target accuracy of the continuous plant's RK5 (Drake's relative error measure per step).
 DRAKE_ACCURACY = 1e-12
@@ -41,13 +42,6 @@ DRAKE_ACCURACY = 1e-12
 #: cable joint's singularity (the cable along the body's x axis) the error control otherwise shrinks its step to
 #: Drake's floor of 1e-14 s, which took one 60 ms interval more than 6 minutes before it failed (0.1-0.3 s now).
 MINIMUM_STEP = 1e-10
-
-
-def _substeps(dt: float, step: float) -> int:
-    substeps = round(dt / step)
-    if substeps < 1 or abs(substeps * step - dt) > 1e-9 * dt:
-        raise ConfigError(f"must divide horizon.dt = {dt} into whole steps", key="plant.step", value=step)
-    return substeps
 
 
 def body_fixed_input_gains(model: DrakeModel, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -79,7 +73,7 @@ class _SimulatedPlant:
 
     def __init__(self, model: DrakeModel, dt: float, step: float) -> None:
         self.model, self.params, self.dt, self.step = model, model.params, float(dt), float(step)
-        self.substeps = _substeps(dt, step)
+        self.substeps = plant_substeps(dt, step)
         builder = DiagramBuilder()
         plant = builder.AddSystem(model.plant)
         gains = body_fixed_input_gains(model)

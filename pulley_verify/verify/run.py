@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from pulley_verify.params import PhysicalParams
-from pulley_verify.plant import plant_params
+from pulley_verify.plant import PLANT_DYNAMICS, flight_tension, plant_params
 from pulley_verify.resources import portable_path
 from pulley_verify.run_record import (
     JudgedOn,
@@ -25,15 +25,12 @@ from pulley_verify.run_record import (
     load_run,
 )
 from pulley_verify.scenario import Scenario, check_input_latency
-from pulley_verify.tension import tension_along
 from pulley_verify.verify.collisions import check_collisions, sample_indices
 from pulley_verify.verify.consistency import replay_defects
 from pulley_verify.verify.settings import MAX_DISTANCE, STEP_DEFECT_TOLERANCE, SUBSAMPLES
 
 #: Why a run with a locked pulley has no step replay.
 REPLAY_SKIPPED_LOCKED = "locked pulley: the Drake plant has no brake on the cable length"
-#: The physics of each plant model, as a closed-form model (`pulley_verify.dynamics.MODEL_DYNAMICS`).
-PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact"}
 
 
 def plant_that_flew(params: PhysicalParams, scenario: Scenario, dt: float):
@@ -102,9 +99,8 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
                                  step_defect_per_block=against_model.step_defect_per_block)
     replay_s = time.perf_counter() - clock
     clock = time.perf_counter()
-    tension = tension_along(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, run.substeps, physical,
-                            locked_pulley=scenario.plant.lock_pulley, dynamics=tension_model,
-                            latency_steps=latency_steps, u_before=u_before).summary()
+    tension = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, u_before, run.params, scenario,
+                             latency_steps).summary()
     tension_s = time.perf_counter() - clock
     failures = []
     if not collisions.collision_free:
