@@ -457,3 +457,25 @@ def test_the_summary_splits_feasible_and_infeasible_cases_and_draws_them(tmp_pat
     text = (tmp_path / "out" / "summary.md").read_text(encoding="utf-8")
     assert "| feasible | 6 | 6 | 4 | 0 | 0 | 0 | 2 | 0 | 0 | 3 | 50.0% | 4 | 66.7% |" in text
     assert "2 feasible case(s) have a gap below the planner's own blocked threshold" in text
+
+
+def test_the_analytic_check_does_not_pass_a_disc_the_verifiers_cover_can_touch(params):
+    """fig4a with a 3 mm margin: the sampled clearance is positive (0.3 cm) but the certified bound of the verifier's
+    disc cover is not (verify finds a collision there); the analytic check calls it collided, saying why, and
+    takes the tension from the summary (the plant's, as verify has it)."""
+    import dataclasses
+
+    from pulley_verify.mpc import plan
+    from pulley_verify.resources import data_dir
+    from pulley_verify.scenario import load_scenario
+    from pulley_verify.sweep.evaluate import analytic_check
+
+    scenario = load_scenario(data_dir("ocp") / "fig4a.toml")
+    scenario = scenario.replace(constraints=dataclasses.replace(scenario.constraints, margin=0.003))
+    trajectory, summary = plan(scenario, None, params)
+    assert summary.min_clearance_m > 0 and summary.quadrotor_cover_clearance_bound_m < 0
+    check = analytic_check(summary, trajectory, None)
+    assert check["collision_free"] is False and check["min_tension_N"] == summary.min_tension_N
+    outcome, reason = outcome_of({"status": summary.status, "reached": summary.reached,
+                                  "final_error_m": summary.final_error_m, **check}, check["contact"])
+    assert outcome == "collided" and reason.startswith("the rotor disc is not certified clear of the plates")

@@ -58,19 +58,20 @@ def verify_check(run_dir: Path) -> dict:
 
 
 def analytic_check(summary: RunSummary, trajectory, case: Case) -> dict:
-    """The case's check without Drake: the clearances of `pulley_verify.geometry.clearances` at every plant sample
-    (already in ``summary``; load and cable exact, the rotor disc sampled, so it can read up to about 1 cm too large)
-    and the cable tension at every plant sample (`pulley_verify.tension.tension_along`); no replay."""
-    from pulley_verify.tension import tension_along
-
+    """The case's check without Drake, from ``summary``: the clearances of `pulley_verify.geometry.clearances` at
+    every plant sample (load and cable exact, the rotor disc sampled, so it can read up to about 1 cm too large),
+    ``collision_free`` also needing the certified bound of the verifier's disc cover positive
+    (`pulley_verify.geometry.disc_cover_clearance_bound`), and the cable tension at every plant sample as the plant
+    had it (`pulley_verify.plant.flight_tension`); no replay."""
     finite = {b: v for b, v in summary.min_clearance_per_body_m.items() if v is not None}
-    substeps = round(case.scenario.horizon.dt / case.scenario.plant.step)
-    tension = tension_along(trajectory.t, trajectory.x, trajectory.u, trajectory.t_fine, trajectory.x_fine, substeps,
-                            case.params, locked_pulley=case.scenario.plant.lock_pulley)
-    return {"check": "analytic", "collision_free": summary.collision_free,
-            "min_clearance_m": summary.min_clearance_m, "min_clearance_analytic_m": summary.min_clearance_m,
-            "closest_body": min(finite, key=finite.get) if finite else "",
-            "min_tension_N": tension.min_tension, "taut": tension.taut}
+    check = {"check": "analytic", "collision_free": summary.collision_free,
+             "min_clearance_m": summary.min_clearance_m, "min_clearance_analytic_m": summary.min_clearance_m,
+             "closest_body": min(finite, key=finite.get) if finite else "",
+             "min_tension_N": summary.min_tension_N, "taut": summary.taut}
+    bound = summary.quadrotor_cover_clearance_bound_m
+    if not summary.collision_free and summary.min_clearance_m is not None and summary.min_clearance_m > 0:
+        check["contact"] = f"the rotor disc is not certified clear of the plates (cover bound {bound * 100:.2f} cm)"
+    return check
 
 
 def _outcome_fields(summary: RunSummary, case: Case) -> dict:
