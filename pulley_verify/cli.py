@@ -242,7 +242,9 @@ def _cmd_verify(args: argparse.Namespace) -> int:
                     + ("" if not replay.plant_failures else f", REPLAY FAILED in {replay.plant_failures} "
                        f"interval(s), the first {replay.first_plant_failure}"))
           + ("" if report.model_mismatch is None else
-             f"; {report.model_mismatch.model} model mismatch {report.model_mismatch.max_step_defect:.1e}")
+             f"; {report.model_mismatch.model} model mismatch {report.model_mismatch.max_step_defect:.1e}"
+             + ("" if not report.model_mismatch.plant_failures else
+                f" ({report.model_mismatch.plant_failures} interval(s) not integrated)"))
           + f"; min tension {tension.min_tension_N:.2f} N"
           + ("" if tension.taut else f", SLACK for {tension.slack_duration_s:.3f} s")
           + f"; {'PASS' if report.passed else 'FAIL'} in {report.timing_s.total:.1f} s; wrote {path}")

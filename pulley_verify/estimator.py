@@ -29,7 +29,7 @@ import numpy as np
 from pulley_verify import state as S
 from pulley_verify.dynamics import ModelIntegrator, build_model_dynamics, rk4_step_function
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import EstimatorSettings, Measurement, Scenario, check_input_latency
+from pulley_verify.scenario import EstimatorSettings, Measurement, Scenario, check_input_latency, plant_substeps
 
 NZ = S.NX + S.ND  #: the EKF's augmented state [x, d]
 
@@ -201,7 +201,7 @@ class StateEstimator:
     def __init__(self, params: PhysicalParams, scenario: Scenario, u_initial: np.ndarray) -> None:
         settings, m = scenario.estimator, scenario.measurement
         self.dt, self.step = scenario.horizon.dt, scenario.plant.step
-        self.substeps = round(self.dt / self.step)
+        self.substeps = plant_substeps(self.dt, self.step, scenario.source)
         self.latency_steps = check_input_latency(m.input_latency, self.dt, self.step, scenario.source)
         self.delay_steps = m.delay_steps
         self.compensate = settings.compensate_delay and (self.delay_steps > 0 or self.latency_steps > 0)

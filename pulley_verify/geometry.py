@@ -26,6 +26,9 @@ BODIES = ("load", "cable", "quadrotor")
 DISC_COVER_TOLERANCE = 0.005
 #: m: the thickness of a plate as `verify` builds it, its gap-facing face at the scenario's height.
 VERIFY_PLATE_THICKNESS = 0.01
+#: m, margin for Drake's sphere-box and capsule-box signed distances coming out below the exact ones (sphere-box is
+#: exact; capsule-box within about 2e-4, see DESIGN "Known pitfalls", and from above when GJK stops early).
+DRAKE_DISTANCE_TOLERANCE = 2e-4
 
 
 def _point_rectangle_distance(points: np.ndarray, x: tuple, y: tuple, z: float, half_thickness: float) -> np.ndarray:
@@ -102,33 +105,50 @@ def _body_z(xs: np.ndarray) -> np.ndarray:
                      np.cos(theta) * np.cos(phi)], axis=1)
 
 
+def plate_boxes(tunnels, thickness: float, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (lo, hi), each (n, plates, 3) m, of every tunnel's lower and upper plate at ``times`` (n,), as the
+    verifier builds them: ``thickness`` thick on the side of each face away from the gap."""
+    rows = []
+    for tunnel in tunnels:
+        rows.append(((tunnel.x[0], tunnel.y[0], tunnel.z[0] - thickness), (tunnel.x[1], tunnel.y[1], tunnel.z[0]),
+                     tunnel.velocity))
+        rows.append(((tunnel.x[0], tunnel.y[0], tunnel.z[1]), (tunnel.x[1], tunnel.y[1], tunnel.z[1] + thickness),
+                     tunnel.velocity))
+    lo, hi, velocity = (np.array([row[k] for row in rows], dtype=float).reshape(-1, 3) for k in range(3))
+    shift = np.asarray(times, dtype=float)[:, None, None] * velocity[None]
+    return lo[None] + shift, hi[None] + shift
+
+
+def disc_distance_lower_bound(xs: np.ndarray, lo: np.ndarray, hi: np.ndarray, geometry) -> np.ndarray:
+    """A lower bound (n,) m of the distance of the rotor disc (the cylinder of ``geometry``'s rotor span and height,
+    tilted with the body) at states xs (n, 20) to its closest plate box (lo, hi: (n, P, 3), `plate_boxes`); 0 where
+    the bound cannot exclude contact. The larger of the distance of the disc's exact axis-aligned bounding box
+    (half-width r sqrt(1 - a_i^2) + h/2 |a_i| along axis i, a the disc's axis) and that of its bounding sphere: each
+    set contains the disc, and a convex set's distance to a box never grows as the set grows."""
+    x_q = S.quadrotor_position(xs)
+    axis = np.moveaxis(S.rotation_zyx(xs[:, S.PHI].T), -1, 0)[:, :, 2]  # the body z axis in the world (n, 3)
+    radius, half = geometry.quadrotor_radius, 0.5 * geometry.quadrotor_height
+    extent = radius * np.sqrt(np.maximum(1.0 - axis**2, 0.0)) + half * np.abs(axis)
+    gaps = np.maximum(np.maximum(lo - (x_q + extent)[:, None, :], (x_q - extent)[:, None, :] - hi), 0.0)
+    box = np.linalg.norm(gaps, axis=-1).min(axis=1)
+    nearest = np.clip(x_q[:, None, :], lo, hi) - x_q[:, None, :]
+    sphere = np.linalg.norm(nearest, axis=-1).min(axis=1) - np.hypot(radius, half)
+    return np.maximum(box, np.maximum(sphere, 0.0))
+
+
 def disc_cover_clearance_bound(xs: np.ndarray, tunnels: list[Tunnel], params: PhysicalParams,
                                times: np.ndarray | None = None) -> np.ndarray:
-    """A certified bound (T,) in m of the quadrotor's clearance as `verify` measures it (a lower bound where positive;
-    at most -DISC_COVER_TOLERANCE where the box touches a plate, with no depth of penetration): the distance from the
-    rotor disc's axis-aligned bounding box to each plate as the verifier builds it (VERIFY_PLATE_THICKNESS thick, on
-    the side of its face away from the gap), less DISC_COVER_TOLERANCE. The box is exact for the tilted cylinder
-    (half-extent r sqrt(1 - a_i^2) + h/2 |a_i| along axis i, a the disc's axis) and contains it, and the verifier's
-    capsule cover exceeds the disc by at most the tolerance; so where this is positive, so is the distance Drake
-    reports for the cover at that sample (Drake's capsule-box distance errs only upward). Moving tunnels are placed
-    at ``times``; +inf with no tunnel."""
-    geometry = params.geometry
+    """A certified bound (T,) m of the quadrotor's clearance as `verify` measures it, its capsule cover against the
+    verifier's plates (VERIFY_PLATE_THICKNESS): `disc_distance_lower_bound` less DISC_COVER_TOLERANCE (the cover
+    exceeds the disc by at most that) and DRAKE_DISTANCE_TOLERANCE (Drake's capsule-box distance may come out that
+    much below the exact one). Where it is positive, so is Drake's distance of the cover at that sample; it is at most
+    minus the two tolerances where contact cannot be excluded (no depth). Moving tunnels are placed at ``times``
+    (zero when None); +inf with no tunnel."""
     xs = np.atleast_2d(xs)
-    axes = _body_z(xs)
-    extent = (geometry.quadrotor_radius * np.sqrt(np.clip(1.0 - axes * axes, 0.0, 1.0))
-              + 0.5 * geometry.quadrotor_height * np.abs(axes))
-    bound = np.full(xs.shape[0], np.inf)
-    for tunnel in tunnels:
-        centres = S.quadrotor_position(xs)
-        if times is not None and any(tunnel.velocity):
-            centres = centres - np.asarray(tunnel.velocity)[None, :] * times[:, None]
-        for plate, away in ((0, -1.0), (1, 1.0)):  # the lower plate below its face, the upper above
-            face, back = tunnel.z[plate], tunnel.z[plate] + away * VERIFY_PLATE_THICKNESS
-            low = np.array([tunnel.x[0], tunnel.y[0], min(face, back)])
-            high = np.array([tunnel.x[1], tunnel.y[1], max(face, back)])
-            gap = np.maximum(0.0, np.maximum(centres - extent - high, low - centres - extent))
-            bound = np.minimum(bound, np.linalg.norm(gap, axis=1))
-    return bound - DISC_COVER_TOLERANCE
+    if not tunnels:
+        return np.full(len(xs), np.inf)
+    lo, hi = plate_boxes(tunnels, VERIFY_PLATE_THICKNESS, np.zeros(len(xs)) if times is None else times)
+    return disc_distance_lower_bound(xs, lo, hi, params.geometry) - DISC_COVER_TOLERANCE - DRAKE_DISTANCE_TOLERANCE
 
 
 def _disc_clearance(centres: np.ndarray, axes: np.ndarray, radius: float, height: float, x: tuple, y: tuple,

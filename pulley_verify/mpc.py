@@ -17,7 +17,7 @@ from pulley_verify.ocp.solver import DEFAULT_SOLVER, SOLVERS, StepStats
 from pulley_verify.params import PhysicalParams, load_params
 from pulley_verify.plant import describe_plant, flight_tension, make_plant
 from pulley_verify.run_record import HorizonSummary, RunSummary, SolveTimes, Trajectory, write_run
-from pulley_verify.scenario import Scenario, check_input_latency
+from pulley_verify.scenario import Scenario
 from pulley_verify.sensor import Sensor
 
 
@@ -71,7 +71,8 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 break
             t = k * h.dt
             estimate = estimator.estimate(sensor(x))
-            if not all(np.all(np.isfinite(v)) for v in (estimate.x0, estimate.disturbance, estimate.backoff)):
+            if estimator.enabled and not all(np.all(np.isfinite(v)) for v in (estimate.x0, estimate.disturbance,
+                                                                              estimate.backoff)):
                 status = f"diverged: step {k} (t = {t:.2f} s): the estimator's estimate is not finite"
                 break  # the estimator's state is lost: the flight ends here; what was flown is kept
             if estimator.enabled:  # the new estimate reaches the nodes' parameters before this step's feedback
@@ -264,10 +265,7 @@ def _tension_summary(traj: Trajectory, params: PhysicalParams, scenario: Scenari
     plant's parameters and tension model, the input latency) and criterion."""
     if not len(traj.u):
         return {"min_tension_N": None, "taut": True}  # no interval: nothing could go slack
-    h = scenario.horizon
-    latency_steps = check_input_latency(scenario.measurement.input_latency, h.dt, scenario.plant.step)
-    report = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, traj.u_before, params, scenario,
-                            latency_steps)
+    report = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, traj.u_before, params, scenario)
     return {"min_tension_N": report.min_tension, "taut": report.taut}
 
 

@@ -11,7 +11,14 @@ from pulley_verify import state as S
 from pulley_verify.dynamics import ModelIntegrator, held_inputs
 from pulley_verify.errors import ConfigError
 from pulley_verify.params import PhysicalParams
-from pulley_verify.scenario import CLOSED_FORM, PLANT_MODELS, PlantSettings, Scenario, plant_substeps
+from pulley_verify.scenario import (
+    CLOSED_FORM,
+    PLANT_MODELS,
+    PlantSettings,
+    Scenario,
+    check_input_latency,
+    plant_substeps,
+)
 from pulley_verify.tension import TensionReport, tension_along
 
 
@@ -54,12 +61,13 @@ PLANT_DYNAMICS = {"closed_form": "paper", "drake": "paper", "drake-hifi": "exact
 
 
 def flight_tension(t: np.ndarray, x: np.ndarray, u: np.ndarray, t_fine: np.ndarray, x_fine: np.ndarray,
-                   u_before: np.ndarray | None, params: PhysicalParams, scenario: Scenario,
-                   latency_steps: int) -> TensionReport:
+                   u_before: np.ndarray | None, params: PhysicalParams, scenario: Scenario) -> TensionReport:
     """The cable tension of a flight at every fine sample as the plant that flew it had it: its parameters
-    (`plant_params`), its model of the tension (PLANT_DYNAMICS), the input latency of ``latency_steps``
-    plant steps (``u_before`` held before u[0]). The one computation behind `plan`'s summary and `verify`."""
-    substeps = (len(t_fine) - 1) // len(u)
+    (`plant_params`), its model of the tension (PLANT_DYNAMICS), its plant steps and input latency (``u_before``
+    held before u[0]; u[0] when None). The one computation behind `plan`'s summary and `verify`."""
+    h, plant = scenario.horizon, scenario.plant
+    substeps = plant_substeps(h.dt, plant.step, scenario.source)
+    latency_steps = check_input_latency(scenario.measurement.input_latency, h.dt, plant.step, scenario.source)
     return tension_along(t, x, u, t_fine, x_fine, substeps, plant_params(params, scenario),
                          locked_pulley=scenario.plant.lock_pulley,
                          dynamics=PLANT_DYNAMICS.get(scenario.plant.model, "paper"),

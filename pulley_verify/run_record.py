@@ -181,8 +181,8 @@ class RunSummary(JsonRecord):
     solve_time_ms: SolveTimes
     faults: int
     qp_fallbacks: int = 0
-    #: at every fine (1 ms) sample (`pulley_verify.tension.tension_along`); the four fields below are None (absent)
-    #: in summaries written before they existed
+    #: at every fine (1 ms) sample (`pulley_verify.plant.flight_tension`); the fields from here to
+    #: quadrotor_cover_clearance_bound_m are None (absent) in summaries written before they existed
     min_tension_N: float | None = field(default=None, metadata=OMIT_IF_NONE)
     taut: bool | None = field(default=None, metadata=OMIT_IF_NONE)  #: T > 0 at every fine sample (verify's criterion)
     max_slack: float | None = field(default=None, metadata=OMIT_IF_NONE)  #: largest soft-row slack of any step (m, N)
@@ -289,9 +289,10 @@ class ModelMismatch(JsonRecord):
 
     model: str  #: "paper" or "exact"
     replay_plant: str
-    max_step_defect: float
+    max_step_defect: float  #: over the intervals replayed (``plant_failures`` counts those that were not)
     median_step_defect: float
     step_defect_per_block: dict[str, float]
+    plant_failures: int | None = field(default=None, metadata=OMIT_IF_NONE)  #: intervals not integrated; absent: none
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -317,7 +318,8 @@ class VerificationReport(JsonRecord):
     steps: int
     subsamples: int
     passed: bool
-    failures: tuple[str, ...]  #: "collision", "step defect over tolerance", "slack cable"
+    #: "collision", "step replay failed", "step defect over tolerance", "slack cable"
+    failures: tuple[str, ...]
     collisions: CollisionSummary = field(metadata=FLATTEN)
     replay: ReplaySummary = field(metadata=FLATTEN)
     tension: TensionSummary = field(metadata=FLATTEN)

@@ -205,3 +205,8 @@ def test_a_vehicle_that_cannot_rest_within_the_limits_is_a_clear_error(params):
     with pytest.raises(ConfigError, match="min_tension"):
         check_rest_within_limits(light, scenario, hover_input(light), limits, True)
     check_rest_within_limits(light, scenario, hover_input(light), limits, False)  # the paper's cost: no such rows
+    # the paper's cost (whose u_des has M = 0): the paper's model still needs M_y = -m_L g r to rest
+    strict = scenario.replace(cost=dataclasses.replace(scenario.cost, mode="strict"),
+                              bounds=dataclasses.replace(scenario.bounds, moment=0.05))
+    with pytest.raises(ConfigError, match=r"bounds.moment = 0.05: .* needs moment M_y = -0.0981 N m"):
+        Transcription(params, strict)

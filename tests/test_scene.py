@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pulley_verify import state as S
-from pulley_verify.geometry import clearances, disc_cover_clearance_bound
+from pulley_verify.geometry import DRAKE_DISTANCE_TOLERANCE, clearances, disc_cover_clearance_bound
 from pulley_verify.multibody.disc_cover import capsule_overshoot, cylinder_signed_distance, disc_capsule_cover
 from pulley_verify.multibody.scene import Scene
 from pulley_verify.scenario import Tunnel
@@ -144,20 +144,21 @@ def test_moving_tunnel_is_posed_at_its_time(params):
 
 def test_the_certified_disc_bound_never_exceeds_drakes_distance_of_the_cover(params, scene_and_poses):
     """`geometry.disc_cover_clearance_bound` (what `plan` certifies collision-free by) is below Drake's distance of
-    the verifier's capsule cover wherever it is positive, and at most -tolerance where Drake sees an overlap; on
-    level poses under the plates it is the exact gap less the tolerance. A moving tunnel's bound at time t equals
-    the bound of the tunnel moved there."""
+    the verifier's capsule cover wherever it is positive, and at most minus the tolerances where Drake sees an
+    overlap; on a level pose between the plates it is the exact gap less the cover's and Drake's tolerances. A
+    moving tunnel's bound at time t equals the bound of the tunnel moved there."""
     scene, states, drake, _ = scene_and_poses
     bound = disc_cover_clearance_bound(states, [TUNNEL], params)
     d = drake["quadrotor"]
     positive = bound > 0.0
-    assert positive.sum() > 20 and (~positive).sum() > 20  # both cases are exercised
-    assert np.all(bound[positive] <= d[positive] + DRAKE_TOLERANCE)
-    assert np.all(bound[d <= 0.0] <= -scene.quadrotor_tolerance + 1e-12)
+    assert positive.sum() > 50 and (~positive).sum() > 10  # both cases are exercised
+    assert np.all(bound[positive] <= d[positive])  # strict: the bound carries Drake's tolerance itself
+    assert np.all(bound[d <= 0.0] <= -scene.quadrotor_tolerance - DRAKE_DISTANCE_TOLERANCE + 1e-12)
     g = params.geometry
     level = S.hanging_state([3.0, 0.0, 1.0], 0.3)  # the disc's top 1.3 + 0.04 m, 0.46 m under the upper plate
     top = S.quadrotor_position(level[None])[0, 2] + 0.5 * g.quadrotor_height
-    expected = min(TUNNEL.z[1] - top, top - g.quadrotor_height - TUNNEL.z[0]) - scene.quadrotor_tolerance
+    expected = (min(TUNNEL.z[1] - top, top - g.quadrotor_height - TUNNEL.z[0]) - scene.quadrotor_tolerance
+                - DRAKE_DISTANCE_TOLERANCE)
     np.testing.assert_allclose(disc_cover_clearance_bound(level[None], [TUNNEL], params), [expected], atol=1e-12)
     moving = Tunnel(x=(2.0, 4.0), y=(-0.5, 0.5), z=(1.2, 1.8), velocity=(0.5, 0.0, -0.1))
     np.testing.assert_allclose(disc_cover_clearance_bound(states, [moving], params, np.full(len(states), 0.8)),

@@ -472,9 +472,9 @@ def test_the_analytic_check_does_not_pass_a_disc_the_verifiers_cover_can_touch(p
 
     scenario = load_scenario(data_dir("ocp") / "fig4a.toml")
     scenario = scenario.replace(constraints=dataclasses.replace(scenario.constraints, margin=0.003))
-    trajectory, summary = plan(scenario, None, params)
+    _, summary = plan(scenario, None, params)
     assert summary.min_clearance_m > 0 and summary.quadrotor_cover_clearance_bound_m < 0
-    check = analytic_check(summary, trajectory, None)
+    check = analytic_check(summary)
     assert check["collision_free"] is False and check["min_tension_N"] == summary.min_tension_N
     outcome, reason = outcome_of({"status": summary.status, "reached": summary.reached,
                                   "final_error_m": summary.final_error_m, **check}, check["contact"])

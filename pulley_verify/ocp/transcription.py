@@ -93,7 +93,9 @@ class Transcription:
         self.passages = ob.decide_passages(scenario, params)
         self.goal_position = ob.stop_point(scenario, params, self.passages)
         self.bounds = scenario_bounds(scenario)
-        check_rest_within_limits(params, scenario, self.u_des(), self.bounds, self.extended)  # before any build
+        # before any build; the model's own rest input (the paper's u_des has M = 0, which the paper's model cannot
+        # rest with: `hover_input`)
+        check_rest_within_limits(params, scenario, hover_input(params, self.dynamics), self.bounds, self.extended)
         locked = scenario.plant.lock_pulley
         self.f = build_model_dynamics(params, self.dynamics, locked_pulley=locked)
         self.tension = build_model_tension(params, self.dynamics, locked_pulley=locked)
@@ -447,11 +449,11 @@ INPUT_LIMITS = (("thrust f", "N", "thrust"), ("moment M_x", "N m", "moment"), ("
 def check_rest_within_limits(params: PhysicalParams, scenario: Scenario, u_rest: np.ndarray,
                              bounds: BoundsVectors, tautness_rows: bool) -> None:
     """A `ConfigError` naming the scenario's limit unless the vehicle can rest within it: ``u_rest`` (5,), the input
-    that holds the load hanging still below a level quadrotor (`Transcription.u_des`, undisturbed), inside the input
-    ``bounds``, and the cable's tension at rest, m_L g (N), at least ``constraints.min_tension`` where the tautness
-    rows hold it (``tautness_rows``). Without a rest state the flight cannot settle: the MPC ends in solver faults
-    (a hover thrust above its bound) or short of the goal (a load lighter than the minimum tension), with no word of
-    why."""
+    that holds the load hanging still below a level quadrotor (`hover_input` of the MPC's model, undisturbed),
+    inside the input ``bounds``, and the cable's tension at rest, m_L g (N), at least ``constraints.min_tension``
+    where the tautness rows hold it (``tautness_rows``). Without a rest state the flight cannot settle: the MPC
+    ends in solver faults (a hover thrust above its bound) or short of the goal (a load lighter than the minimum
+    tension), with no word of why."""
     vehicle = f"m_Q = {params.m_Q:g} kg, m_L = {params.m_L:g} kg, r = {params.r:g} m"
     for i, (name, unit, key) in enumerate(INPUT_LIMITS):
         if key == "pulley_torque" and scenario.plant.lock_pulley:

@@ -316,8 +316,8 @@ def _results_section(results: dict[str, ScenarioResult]) -> tuple[str, str]:
          "cable (cm)", "quadrotor (cm)", "L range (m)", "max tilt (deg)", "f range (N)", "tau range (N m)",
          "solve mean / max (ms)", "faults"], rows)
         + "<p class='small'>Clearances of the plan summary at every 1 ms plant sample (closed-form plant; load and "
-          "cable exact, the rotor disc sampled, so it can read up to about 1 cm too large: Drake's verdict below "
-          "is the judge). "
+          "cable exact, the rotor disc sampled, so it can read up to about 1 cm too large; collision-free also "
+          "needs the certified bound of the verifier's disc cover positive: Drake's verdict below is the judge). "
           "Each scenario name links to its 3-D replay.</p>")
 
 

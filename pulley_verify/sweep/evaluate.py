@@ -57,7 +57,7 @@ def verify_check(run_dir: Path) -> dict:
             "min_tension_N": report.tension.min_tension_N, "taut": report.tension.taut}
 
 
-def analytic_check(summary: RunSummary, trajectory, case: Case) -> dict:
+def analytic_check(summary: RunSummary) -> dict:
     """The case's check without Drake, from ``summary``: the clearances of `pulley_verify.geometry.clearances` at
     every plant sample (load and cable exact, the rotor disc sampled, so it can read up to about 1 cm too large),
     ``collision_free`` also needing the certified bound of the verifier's disc cover positive
@@ -83,11 +83,11 @@ def _outcome_fields(summary: RunSummary, case: Case) -> dict:
 
 def _check(case: Case, run_dir: Path, summary: RunSummary, trajectory) -> dict:
     if case.check == "analytic":
-        return analytic_check(summary, trajectory, case)
+        return analytic_check(summary)
     try:
         return verify_check(run_dir)
     except ConfigError as exc:  # a run verify cannot read (a diverged one: non-finite states)
-        return {**analytic_check(summary, trajectory, case), "check": "analytic", "verify_error": one_line(str(exc)),
+        return {**analytic_check(summary), "check": "analytic", "verify_error": one_line(str(exc)),
                 "verify_failures": one_line(f"not verified: {exc}")}
 
 

@@ -4,7 +4,8 @@ A case's outcome is the first that applies, in this order (so a collision hides 
 missed goal):
 
 - ``collided``: some body touches or penetrates a plate (Drake's signed distance; with ``check = "analytic"``,
-  `pulley_verify.geometry.clearances`);
+  `pulley_verify.geometry.clearances`, or the rotor disc not certified clear by
+  `pulley_verify.geometry.disc_cover_clearance_bound`);
 - ``failed``: the run raised, or its worker died, or it ended with a status other than completed or blocked
   (diverged, stopped by solver faults), or `verify` could not read it;
 - ``slack``: the cable tension of (6) is <= 0 at some 1 ms plant sample (the model's motion is not physics there);

@@ -26,24 +26,10 @@ from __future__ import annotations
 import numpy as np
 
 from pulley_verify import state as S
-from pulley_verify.geometry import BODIES
+from pulley_verify.geometry import BODIES, DRAKE_DISTANCE_TOLERANCE, disc_distance_lower_bound, plate_boxes
 
-#: m, margin for Drake's sphere-box and capsule-box signed distances coming out below the exact ones (sphere-box is
-#: exact; capsule-box within about 2e-4, see DESIGN "Known pitfalls", and from above when GJK stops early).
-DRAKE_DISTANCE_TOLERANCE = 2e-4
-
-
-def plate_boxes(tunnels, thickness: float, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (lo, hi), each (n, plates, 3) m, of every tunnel's lower and upper plate at ``times`` (n,)."""
-    rows = []
-    for tunnel in tunnels:
-        rows.append(((tunnel.x[0], tunnel.y[0], tunnel.z[0] - thickness), (tunnel.x[1], tunnel.y[1], tunnel.z[0]),
-                     tunnel.velocity))
-        rows.append(((tunnel.x[0], tunnel.y[0], tunnel.z[1]), (tunnel.x[1], tunnel.y[1], tunnel.z[1] + thickness),
-                     tunnel.velocity))
-    lo, hi, velocity = (np.array([row[k] for row in rows], dtype=float).reshape(-1, 3) for k in range(3))
-    shift = np.asarray(times, dtype=float)[:, None, None] * velocity[None]
-    return lo[None] + shift, hi[None] + shift
+__all__ = ["DRAKE_DISTANCE_TOLERANCE", "distance_bounds", "plate_boxes", "point_box_signed_distance",
+           "segment_box_distance"]
 
 
 def point_box_signed_distance(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -103,11 +89,7 @@ def distance_bounds(xs: np.ndarray, times: np.ndarray, scene) -> tuple[dict, dic
     rotation = np.moveaxis(S.rotation_zyx(xs[:, S.PHI].T), -1, 0)  # body to world (n, 3, 3)
     radius, half = g.quadrotor_radius, 0.5 * g.quadrotor_height
     axis = rotation[:, :, 2]
-    extent = radius * np.sqrt(np.maximum(1.0 - axis**2, 0.0)) + half * np.abs(axis)  # exact AABB half-widths
-    gaps = np.maximum(np.maximum(lo - (x_q + extent)[:, None, :], (x_q - extent)[:, None, :] - hi), 0.0)
-    box = np.linalg.norm(gaps, axis=-1).min(axis=1)
-    sphere = point_box_signed_distance(x_q[:, None, :], lo, hi).min(axis=1) - np.hypot(radius, half)
-    best = np.maximum(box, sphere)
+    best = disc_distance_lower_bound(xs, lo, hi, g)  # the disc's bounding box and sphere
     lower["quadrotor"] = np.where(best > 0.0, best - scene.quadrotor_tolerance - eps, -np.inf)
     # upper: disc points facing each plate, seen from the centre: the face centre, the rim point and the mid-radius
     # point toward the plate's point nearest the centre (exact for a face-on plate, any disc point is an upper bound)

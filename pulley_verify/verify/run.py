@@ -96,11 +96,12 @@ def verify_run(directory: str | Path, *, params: PhysicalParams | None = None, s
         mismatch = ModelMismatch(model=dynamics, replay_plant=against_model.replay_plant,
                                  max_step_defect=against_model.max_step_defect,
                                  median_step_defect=against_model.median_step_defect,
-                                 step_defect_per_block=against_model.step_defect_per_block)
+                                 step_defect_per_block=against_model.step_defect_per_block,
+                                 plant_failures=against_model.plant_failures)
     replay_s = time.perf_counter() - clock
     clock = time.perf_counter()
-    tension = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, u_before, run.params, scenario,
-                             latency_steps).summary()
+    tension = flight_tension(traj.t, traj.x, traj.u, traj.t_fine, traj.x_fine, u_before, run.params,
+                             scenario).summary()
     tension_s = time.perf_counter() - clock
     failures = []
     if not collisions.collision_free:
