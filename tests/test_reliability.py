@@ -325,7 +325,7 @@ def test_an_estimate_that_is_not_finite_ends_the_run_as_diverged_with_what_was_f
     from pulley_verify.scenario import load_scenario
 
     scenario = load_scenario(data_dir("ocp") / "fig4a.toml").with_plant(load_mass_factor=0.25).replace(duration=2.0)
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore", invalid="ignore"):  # the estimate's overflow, and inf * 0 in its target input
         traj = run_mpc(params, scenario)
     assert traj.status.startswith("diverged: step ") and traj.status.endswith("the estimator's estimate is not finite")
     assert 5 <= len(traj.u) < round(scenario.duration / scenario.horizon.dt)
