@@ -126,7 +126,7 @@ def disc_distance_lower_bound(xs: np.ndarray, lo: np.ndarray, hi: np.ndarray, ge
     (half-width r sqrt(1 - a_i^2) + h/2 |a_i| along axis i, a the disc's axis) and that of its bounding sphere: each
     set contains the disc, and a convex set's distance to a box never grows as the set grows."""
     x_q = S.quadrotor_position(xs)
-    axis = np.moveaxis(S.rotation_zyx(xs[:, S.PHI].T), -1, 0)[:, :, 2]  # the body z axis in the world (n, 3)
+    axis = _body_z(xs)
     radius, half = geometry.quadrotor_radius, 0.5 * geometry.quadrotor_height
     extent = radius * np.sqrt(np.maximum(1.0 - axis**2, 0.0)) + half * np.abs(axis)
     gaps = np.maximum(np.maximum(lo - (x_q + extent)[:, None, :], (x_q - extent)[:, None, :] - hi), 0.0)

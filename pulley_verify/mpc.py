@@ -71,11 +71,10 @@ def run_mpc(params: PhysicalParams, scenario: Scenario, *, solver: str = DEFAULT
                 break
             t = k * h.dt
             estimate = estimator.estimate(sensor(x))
-            if estimator.enabled and not all(np.all(np.isfinite(v)) for v in (estimate.x0, estimate.disturbance,
-                                                                              estimate.backoff)):
-                status = f"diverged: step {k} (t = {t:.2f} s): the estimator's estimate is not finite"
-                break  # the estimator's state is lost: the flight ends here; what was flown is kept
             if estimator.enabled:  # the new estimate reaches the nodes' parameters before this step's feedback
+                if not all(np.all(np.isfinite(v)) for v in (estimate.x0, estimate.disturbance, estimate.backoff)):
+                    status = f"diverged: step {k} (t = {t:.2f} s): the estimator's estimate is not finite"
+                    break  # the estimator's state is lost: the flight ends here; what was flown is kept
                 mpc.ocp.set_disturbance(estimate.disturbance)
                 mpc.ocp.set_backoff(estimate.backoff)  # the plate rows' tightening for the estimate's spread
             u, stats = mpc.feedback(estimate.x0, t + latency)
